@@ -1,0 +1,3 @@
+from mg_factor.cli import main
+
+raise SystemExit(main())
