@@ -1,0 +1,66 @@
+"""``mg-factor demo``: the whole pipeline on a seeded synthetic tabletop scene with exact ground truth."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+from mg_factor.config import PipelineConfig
+from mg_factor.datasets.synthetic import SyntheticSceneConfig, make_tabletop_scene
+from mg_factor.frontends.simulator import SimulatorConfig, all_ordered_pairs, simulate_correspondences, \
+    simulate_predictions
+from mg_factor.io.atomic import write_json
+from mg_factor.pipeline import PipelineResult, run_pipeline
+from mg_factor.progress import Progress
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """The synthetic demo."""
+
+    seed: int = 0
+    """Seed of the scene and of the simulated predictions."""
+    n_views: int = 5
+    """Number of views (paper: N = 5 on GraspNet)."""
+    preset: str = "smooth"
+    """Simulator preset: 'smooth' (smooth-error dominated, default) or 'pixel_noise'."""
+    scene: SyntheticSceneConfig = field(default_factory=SyntheticSceneConfig)
+    """Synthetic scene generator settings (n_views is overridden by ``n_views``)."""
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    """Everything after the front end."""
+
+
+def simulator_preset(name: str) -> SimulatorConfig:
+    presets = {"smooth": SimulatorConfig.smooth, "pixel_noise": SimulatorConfig.pixel_noise}
+    if name not in presets:
+        raise ValueError(f"unknown simulator preset '{name}', choose from {sorted(presets)}")
+    return presets[name]()
+
+
+def run_demo(config: DemoConfig = DemoConfig(), progress: Progress | None = None) -> PipelineResult:
+    """Generate a scene, simulate MASt3R-like predictions, run the pipeline."""
+    progress = progress or Progress(quiet=True)
+    t0 = time.perf_counter()
+    timings = {}
+    with progress.stage("synthetic_scene", timings):
+        syn = make_tabletop_scene(config.seed, replace(config.scene, n_views=config.n_views))
+    scene = syn.scene
+    sim = simulator_preset(config.preset)
+    pairs = all_ordered_pairs(len(scene))
+    with progress.stage("simulate_predictions", timings):
+        preds = simulate_predictions(scene, pairs, sim, config.seed)
+        matches = simulate_correspondences(scene, pairs, sim, config.seed)
+    result = run_pipeline(scene, preds, matches, config.pipeline, progress)
+    result.report["timings_s"] = {**timings, **result.report["timings_s"]}
+    result.report["demo"] = {"seed": config.seed, "n_views": config.n_views, "preset": config.preset,
+                             "correspondences_from": "ground-truth reprojection + simulated noise/outliers"}
+    result.report["timings_s"]["total"] = time.perf_counter() - t0
+    result.extras["synthetic"] = syn
+    return result
+
+
+def write_demo_outputs(result: PipelineResult, out_dir: Path) -> None:
+    """Write report.json (atomically, last, so its presence means the run completed)."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_json(out_dir / "report.json", result.report)
