@@ -238,10 +238,12 @@ def pose_alignment_scales(scene: Scene, predictions: Sequence[PairPrediction], p
             uv = pixel_grid(H, W).reshape(-1, 2)
             X = p.X_ij.reshape(-1, 3).astype(np.float64) * np.exp(-pair_log_offset.get((p.i, p.j), 0.0))
             sel = rng.choice(len(uv), min(max_points, len(uv)), replace=False)
-            ok, rvec, tvec, _ = cv2.solvePnPRansac(X[sel], uv[sel], vj.K, None, reprojectionError=3.0,
-                                                   iterationsCount=200, flags=cv2.SOLVEPNP_EPNP)
-            if not ok:
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(X[sel], uv[sel], vj.K, None, reprojectionError=3.0,
+                                                   iterationsCount=200, flags=cv2.SOLVEPNP_SQPNP)
+            if not ok or inl is None or len(inl) < 6:
                 continue
+            inl = inl.ravel()
+            rvec, tvec = cv2.solvePnPRefineLM(X[sel][inl], uv[sel][inl], vj.K, None, rvec, tvec)
             R, _ = cv2.Rodrigues(rvec)
             est.append((-R.T @ tvec).ravel())  # camera j centre in camera i (pair units)
             known.append(transform(vi.T_cam_world, vj.center_world))

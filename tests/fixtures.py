@@ -1,0 +1,70 @@
+"""Tiny analytic fixtures: cameras looking down at a slanted plane (exact depth, exact matches)."""
+from __future__ import annotations
+
+import numpy as np
+
+from mg_factor.types import Correspondences, PairPrediction, Scene, View, backproject, invert_rigid, \
+    pixel_grid, project, transform
+
+K_SMALL = np.array([[120.0, 0, 63.5], [0, 120.0, 35.5], [0, 0, 1]])
+
+
+def look_at(center, target, up=(0, 0, 1)) -> np.ndarray:
+    """T_world_cam for an OpenCV camera at ``center`` looking at ``target``."""
+    z = np.asarray(target, float) - center
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-6:
+        x = np.cross(z, (0, 1, 0))
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z], 1)
+    T[:3, 3] = center
+    return T
+
+
+def plane_depth(T_world_cam, K, hw, n=(0.1, 0.05, 1.0), d=0.0):
+    """Exact z-depth of the plane n.x = d seen by the camera."""
+    H, W = hw
+    n = np.asarray(n, float) / np.linalg.norm(n)
+    rays_cam = backproject(pixel_grid(H, W), np.ones((H, W)), K)
+    rays_w = rays_cam @ T_world_cam[:3, :3].T
+    c = T_world_cam[:3, 3]
+    t = (d - n @ c) / (rays_w @ n)
+    return t.astype(np.float32)  # rays have z = 1 in camera, so t is the z-depth
+
+
+def plane_scene(n_views=3, hw=(72, 128), radius=0.6, seed=0) -> Scene:
+    rng = np.random.default_rng(seed)
+    views = []
+    for k in range(n_views):
+        az = 2 * np.pi * k / n_views + rng.uniform(-0.2, 0.2)
+        c = np.array([radius * 0.6 * np.cos(az), radius * 0.6 * np.sin(az), radius * 0.8])
+        T = look_at(c, np.array([0.0, 0.0, 0.0]))
+        depth = plane_depth(T, K_SMALL, hw)
+        rgb = (rng.uniform(0, 255, (*hw, 3))).astype(np.uint8)
+        views.append(View(f"v{k}", rgb, K_SMALL, T, depth=depth, depth_is_exact=True))
+    return Scene("plane", tuple(views), "fixture")
+
+
+def exact_matches(scene: Scene, i: int, j: int, stride: int = 4, conf: float = 10.0) -> Correspondences:
+    vi, vj = scene.views[i], scene.views[j]
+    H, W = vi.hw
+    uv = pixel_grid(H, W)[::stride, ::stride].reshape(-1, 2)
+    z = vi.depth[::stride, ::stride].reshape(-1)
+    pw = transform(vi.T_world_cam, backproject(uv, z.astype(np.float64), vi.K))
+    uvj, zj = project(transform(invert_rigid(vj.T_world_cam), pw), vj.K)
+    ok = (zj > 0) & (uvj[:, 0] >= 0) & (uvj[:, 0] <= W - 1) & (uvj[:, 1] >= 0) & (uvj[:, 1] <= H - 1)
+    return Correspondences(i, j, uv[ok], uvj[ok], np.full(ok.sum(), conf))
+
+
+def scaled_prediction(scene: Scene, i: int, j: int, scale: float, conf_ii=None) -> PairPrediction:
+    """Exact pointmaps of the pair multiplied by ``scale`` (MASt3R's unknown pair scale)."""
+    vi, vj = scene.views[i], scene.views[j]
+    H, W = vi.hw
+    X_ii = backproject(pixel_grid(H, W), vi.depth.astype(np.float64), vi.K) * scale
+    pw = transform(vj.T_world_cam, backproject(pixel_grid(H, W), vj.depth.astype(np.float64), vj.K))
+    X_ij = transform(invert_rigid(vi.T_world_cam), pw) * scale
+    C = np.full((H, W), 5.0) if conf_ii is None else conf_ii
+    return PairPrediction(i, j, X_ii, X_ij, C, np.full((H, W), 5.0), np.full((H, W), 8.0), np.full((H, W), 8.0))
