@@ -60,7 +60,14 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: Progress | None = None
 
 
 def write_demo_outputs(result: PipelineResult, out_dir: Path) -> None:
-    """Write report.json (atomically, last, so its presence means the run completed)."""
+    """Write plots, then report.json (atomically, last, so its presence means the run completed)."""
+    from mg_factor.evaluation.plots import plot_depth_errors
+
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    stages = {"scaled": result.depth_scaled, **result.extras.get("depth_stages", {})}
+    # Dense maps (all pixels with an estimate) read better than the sparse valid-match pixels.
+    plot = plot_depth_errors(result.scene, stages, out_dir / "depth_errors.png")
+    if plot is not None:
+        result.report.setdefault("plots", {})["depth_errors"] = plot.name
     write_json(out_dir / "report.json", result.report)
