@@ -48,7 +48,7 @@ def test_aggregation_weights_are_confidence_proportional(scene):
 def test_triangulated_depth_matches_truth(scene):
     m = exact_matches(scene, 0, 1)
     idx, zi, zj = triangulate_pair(scene, m, ScaleConfig(), np.random.default_rng(0))
-    assert len(idx) > 0.9 * min(len(m), 3000)
+    assert len(idx) > 0.9 * min(len(m), 1000)
     ui = np.rint(m.uv_i[idx]).astype(int)
     truth = scene.views[0].depth[ui[:, 1], ui[:, 0]]
     assert np.max(np.abs(zi - truth)) < 1e-5

@@ -308,12 +308,12 @@ def _check_header(f: _File, scene: Optional[Scene]):
             raise InputError(str(e)) from None
         want = spec.K_to_work(K_orig[k])
         if not np.allclose(K_work[k], want, rtol=1e-5, atol=1e-3):
-            raise f.err("K_work", f"[{k}] (view '{names[k]}') = {K_work[k].round(3).tolist()} does not match K_orig "
+            raise f.err(f"K_work[{k}]", f"(view '{names[k]}') = {K_work[k].round(3).tolist()} does not match K_orig "
                                   f"mapped to the working resolution {want.round(3).tolist()}")
         for key, K, (H, W) in (("K_orig", K_orig[k], orig_hw), ("K_work", K_work[k], work_hw)):
             # A principal point far from the image centre means K belongs to another resolution.
             if not (0.25 * W < K[0, 2] < 0.75 * W and 0.25 * H < K[1, 2] < 0.75 * H):
-                raise f.err(key, f"[{k}] (view '{names[k]}') has principal point ({K[0, 2]:.1f}, {K[1, 2]:.1f}) "
+                raise f.err(f"{key}[{k}]", f"(view '{names[k]}') has principal point ({K[0, 2]:.1f}, {K[1, 2]:.1f}) "
                                  f"far from the centre of the {W}x{H} image: K does not match this resolution")
     if scene is not None:
         _check_against_scene(f, scene, names, spec, K_orig)

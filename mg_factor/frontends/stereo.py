@@ -1,0 +1,489 @@
+"""Weight-free two-view front end: rectified semi-global stereo (OpenCV) on every view pair.
+
+From RGB, known intrinsics and known (metric) poses alone it produces the records of the MASt3R front
+end (``PairPrediction`` per ordered pair, dense ``Correspondences``), so the rest of the pipeline runs
+unchanged on real captures without learned weights. Per unordered pair (a, b):
+
+1. Geometry gate: viewing-direction angle, baseline relative to a nominal depth (where the optical
+   axes pass closest, clipped to ``depth_range_m``), and predicted overlap. Pairs that plain rectified
+   stereo cannot handle are dropped with a reason (``StereoResult.dropped``) and logged.
+2. Rectification: ``cv2.stereoRectify`` gives the rectifying rotations (a vertical rectification is
+   turned by 90 degrees so the baseline is always along x). The rectified cameras get one shared focal
+   length (the larger of the two views', so no view loses resolution), shared rows (cy) and one canvas
+   size, but each its own cx so each image's content sits in the canvas; a rectification that would
+   magnify parts of an image very unevenly or need a huge canvas is dropped ("too distorting").
+3. ``cv2.StereoSGBM`` in both directions (the right-to-left run on mirrored images), left-right check.
+4. Back to the original pixel grids: each original pixel's ray is mapped into the rectified image
+   (``cv2.undistortPoints`` with R, P), the disparity is read there (bilinear only when the 4 neighbours
+   are valid and agree, else nearest, so nothing is interpolated across a depth edge), and the depth is
+   the z of the ray at the triangulated rectified depth ``Z = f B / (d - (cx_L - cx_R))``.
+
+Pixel conventions: OpenCV throughout (pixel centres at integers), as in :mod:`mg_factor.types`; the
+maps of ``initUndistortRectifyMap``/``remap`` and the SGBM disparities use the same convention.
+
+Confidences mimic MASt3R's scale (>= 1, larger = better): ``C = 1 + (conf_max - 1) * q`` with
+``q = lr_term * texture_term`` in [0, 1], ``lr_term = 1 - |d_L - d_R| / lr_max_diff_px`` and
+``texture_term = min(1, local grey std / texture_ref)``. Pixels without a consistent disparity get
+``C = Q = 0`` and a hole-filled placeholder depth (a pointmap must have z > 0 everywhere). ``Q = C``
+(no descriptors; ``D`` is None). Because poses are metric, the stereo depth is metric already and
+triangulation-based scale recovery should find s ~ 1.
+"""
+from __future__ import annotations
+
+import itertools
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Optional, Sequence
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from mg_factor.errors import DegenerateError, InputError
+from mg_factor.types import Correspondences, PairPrediction, Scene, View, backproject, invert_rigid, \
+    pixel_grid, project, transform
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class StereoConfig:
+    """Rectified SGBM stereo front end."""
+
+    depth_range_m: tuple[float, float] = (0.15, 2.0)
+    """Depths searched by SGBM, metres (default 0.15-2.0: tabletop captures); sets the disparity range."""
+    max_view_angle_deg: float = 45.0
+    """Pairs whose optical axes differ by more are dropped (degrees; default 45)."""
+    min_baseline_ratio: float = 0.02
+    """Pairs with baseline / nominal depth below this are dropped: disparities too small (default 0.02)."""
+    max_baseline_ratio: float = 0.6
+    """Pairs with baseline / nominal depth above this are dropped: too wide for block matching (default 0.6)."""
+    min_overlap: float = 0.2
+    """Pairs where less than this share of one view's pixels (rays at the nominal depth) land in the other
+    are dropped (default 0.2)."""
+    max_canvas_ratio: float = 4.0
+    """Drop a pair whose rectified canvas would exceed this many times the original pixel count (default 4)."""
+    max_magnification_ratio: float = 4.0
+    """Drop a pair whose rectifying homography magnifies one part of an image more than this many times
+    another part (default 4)."""
+    max_disparities: int = 256
+    """Largest SGBM disparity search range, pixels (multiple of 16; the near depth limit is raised to fit)."""
+    block_size: int = 5
+    """SGBM block size, pixels (odd; default 5)."""
+    p1: int = 8
+    """SGBM smoothness penalty P1 per channel and block pixel (P1 = p1 * 3 * block_size^2; default 8)."""
+    p2: int = 32
+    """SGBM smoothness penalty P2 per channel and block pixel (default 32)."""
+    uniqueness_ratio: int = 10
+    """SGBM uniqueness margin, percent (default 10)."""
+    speckle_window: int = 100
+    """SGBM speckle filter: largest speckle region removed, pixels (default 100; 0 disables)."""
+    speckle_range: int = 2
+    """SGBM speckle filter: disparity variation within one region, pixels (default 2)."""
+    lr_max_diff_px: float = 1.0
+    """Left-right check: largest |d_L - d_R| of a kept pixel, pixels (default 1.0)."""
+    texture_ref: float = 6.0
+    """Local grey-level std (0-255 scale) at which texture confidence saturates (default 6)."""
+    texture_window_px: int = 7
+    """Window of the local grey-level std, pixels (default 7)."""
+    conf_max: float = 10.0
+    """C (and Q) of a perfectly consistent, well-textured pixel; C ranges over [1, conf_max] (default 10)."""
+    min_valid_fraction: float = 0.02
+    """Drop a pair where fewer than this share of either view's pixels pass the left-right check (default 0.02)."""
+    edge_band_px: int = 0
+    """Drop pixels within this distance of a disparity jump (> edge_jump_px), pixels (default 0 = off)."""
+    edge_jump_px: float = 3.0
+    """Disparity difference that counts as a depth edge for ``edge_band_px``, pixels (default 3)."""
+    match_stride_px: int = 1
+    """Stride of the dense correspondence grid, pixels (default 1: every valid pixel)."""
+
+
+@dataclass(frozen=True)
+class PairGeometry:
+    """Rectification of the unordered pair (a, b); 'L'/'R' are SGBM's left/right images.
+
+    R_rect_cam: {view index: 3x3 rotation camera -> rectified frame}; P: {view: 3x3 rectified K};
+    baseline_m: |baseline|; left, right: view indices; canvas_hw: rectified image size;
+    disp_min, num_disp: SGBM disparity range; nominal_depth_m: the depth used by the gates.
+    """
+
+    a: int
+    b: int
+    left: int
+    right: int
+    R_rect_cam: dict
+    P: dict
+    baseline_m: float
+    canvas_hw: tuple[int, int]
+    disp_min: int
+    num_disp: int
+    nominal_depth_m: float
+    view_angle_deg: float
+
+    @property
+    def f(self) -> float:
+        return float(self.P[self.left][0, 0])
+
+    @property
+    def disp_offset(self) -> float:
+        """cx_L - cx_R: the disparity of a point at infinite depth."""
+        return float(self.P[self.left][0, 2] - self.P[self.right][0, 2])
+
+
+@dataclass
+class StereoResult:
+    """Output of :func:`stereo_predictions`.
+
+    predictions: PairPrediction per ordered pair of every kept unordered pair.
+    correspondences: Correspondences per ordered pair (pixels of i with a consistent disparity).
+    dropped: [(i, j, reason)] unordered pairs (i < j) that were not used.
+    diagnostics: {(i, j): dict} per kept pair (valid fractions, disparity range, canvas, seconds).
+    """
+
+    predictions: list = field(default_factory=list)
+    correspondences: list = field(default_factory=list)
+    dropped: list = field(default_factory=list)
+    diagnostics: dict = field(default_factory=dict)
+
+    def views_without_pairs(self, n_views: int) -> list[int]:
+        have = {p.i for p in self.predictions}
+        return [k for k in range(n_views) if k not in have]
+
+
+# --------------------------------------------------------------------------- geometry
+def _focal(K: np.ndarray) -> float:
+    return float(np.sqrt(K[0, 0] * K[1, 1]))
+
+
+def _border_pixels(hw: tuple[int, int], n: int = 16) -> np.ndarray:
+    H, W = hw
+    us, vs = np.linspace(0, W - 1, n), np.linspace(0, H - 1, n)
+    pts = [(u, 0) for u in us] + [(u, H - 1) for u in us] + [(0, v) for v in vs] + [(W - 1, v) for v in vs]
+    return np.array(pts + [((W - 1) / 2, (H - 1) / 2)], dtype=np.float64)
+
+
+def nominal_depth(va: View, vb: View, depth_range_m: tuple[float, float]) -> float:
+    """Depth along the optical axes where they pass closest (clipped to the range); the range's
+    geometric mean when the axes are near parallel or diverge."""
+    ca, cb = va.center_world, vb.center_world
+    za, zb = va.T_world_cam[:3, 2], vb.T_world_cam[:3, 2]
+    lo, hi = depth_range_m
+    A = np.array([[za @ za, -za @ zb], [za @ zb, -zb @ zb]])
+    if abs(np.linalg.det(A)) < 1e-3:  # axes within ~2 degrees of parallel
+        return float(np.sqrt(lo * hi))
+    s, t = np.linalg.solve(A, np.array([(cb - ca) @ za, (cb - ca) @ zb]))
+    if s <= 0 or t <= 0:
+        return float(np.sqrt(lo * hi))
+    return float(np.clip(0.5 * (s + t), lo, hi))
+
+
+def overlap_fraction(va: View, vb: View, depth_m: float, n: int = 24) -> float:
+    """Share of a grid of va's pixels whose rays, at ``depth_m``, project inside vb in front of it."""
+    H, W = va.hw
+    v, u = np.meshgrid(np.linspace(0, H - 1, n), np.linspace(0, W - 1, n), indexing="ij")
+    uv = np.stack([u.ravel(), v.ravel()], axis=-1)
+    p = transform(vb.T_cam_world @ va.T_world_cam, backproject(uv, np.full(len(uv), depth_m), va.K))
+    uvb, z = project(p, vb.K)
+    Hb, Wb = vb.hw
+    ok = (z > 0) & (uvb[:, 0] >= -0.5) & (uvb[:, 0] <= Wb - 0.5) & (uvb[:, 1] >= -0.5) & (uvb[:, 1] <= Hb - 0.5)
+    return float(ok.mean())
+
+
+def rectify_pair(scene: Scene, a: int, b: int, config: StereoConfig = StereoConfig()):
+    """PairGeometry of (a, b), or a string saying why plain rectified stereo cannot handle the pair."""
+    va, vb = scene.views[a], scene.views[b]
+    H, W = va.hw
+    T_b_a = vb.T_cam_world @ va.T_world_cam
+    R, t = T_b_a[:3, :3], T_b_a[:3, 3]
+    B = float(np.linalg.norm(t))
+    angle = float(np.degrees(np.arccos(np.clip(va.T_world_cam[:3, 2] @ vb.T_world_cam[:3, 2], -1, 1))))
+    z_nom = nominal_depth(va, vb, config.depth_range_m)
+    if angle > config.max_view_angle_deg:
+        return f"viewing directions differ by {angle:.0f} deg (> max_view_angle_deg {config.max_view_angle_deg:g}): too wide for rectified stereo"
+    if B / z_nom < config.min_baseline_ratio:
+        return f"baseline {B * 1000:.0f} mm is {B / z_nom:.3f} of the nominal depth {z_nom:.2f} m (< min_baseline_ratio {config.min_baseline_ratio:g}): too small"
+    if B / z_nom > config.max_baseline_ratio:
+        return f"baseline {B * 1000:.0f} mm is {B / z_nom:.2f} of the nominal depth {z_nom:.2f} m (> max_baseline_ratio {config.max_baseline_ratio:g}): too wide"
+    ov = min(overlap_fraction(va, vb, z_nom), overlap_fraction(vb, va, z_nom))
+    if ov < config.min_overlap:
+        return f"only {ov:.0%} of the views overlap at the nominal depth {z_nom:.2f} m (< min_overlap {config.min_overlap:g})"
+
+    zero = np.zeros(5)
+    R1, R2, *_ = cv2.stereoRectify(va.K, zero, vb.K, zero, (W, H), np.ascontiguousarray(R), t.reshape(3, 1).copy(),
+                                 flags=cv2.CALIB_ZERO_DISPARITY)
+    c_b_in_a = -R.T @ t
+    if abs((R1 @ c_b_in_a)[1]) > abs((R1 @ c_b_in_a)[0]):  # vertical rectification: turn baseline onto x
+        R1 = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]) @ R1
+    R2 = R1 @ R.T  # both rectified frames share one orientation
+    bx = float((R1 @ c_b_in_a)[0])
+    rot = {a: R1, b: R2}
+    f = max(_focal(va.K), _focal(vb.K))
+    # Rectified pixel coordinates (with cx = cy = 0) of each image's border, and magnification spread.
+    xs, ys = {}, {}
+    for k, v in ((a, va), (b, vb)):
+        Hk = np.diag([f, f, 1.0]) @ rot[k] @ np.linalg.inv(v.K)
+        p = np.c_[_border_pixels(v.hw), np.ones(len(_border_pixels(v.hw)))] @ Hk.T
+        if np.any(p[:, 2] <= 1e-6 * np.abs(p[:, :2]).max()):
+            return "rectification too distorting: part of an image maps behind the rectified plane"
+        # |det| of the Jacobian of x -> Hk x at each pixel is det(Hk) / w^3 (w = third coordinate).
+        mag = np.abs(np.linalg.det(Hk)) ** 0.5 / np.abs(p[:, 2]) ** 1.5
+        if mag.max() / mag.min() > config.max_magnification_ratio:
+            return (f"rectification too distorting: magnification varies {mag.max() / mag.min():.1f}x over "
+                    f"view {k} (> max_magnification_ratio {config.max_magnification_ratio:g})")
+        xs[k], ys[k] = p[:, 0] / p[:, 2], p[:, 1] / p[:, 2]
+    # Rows only where both images have content (nothing else can be matched); full width of each image.
+    y0 = max(ys[a].min(), ys[b].min())
+    y1 = min(ys[a].max(), ys[b].max())
+    if y1 - y0 < 0.2 * H:
+        return f"only {max(y1 - y0, 0) / H:.0%} of the image height is shared by the rectified views: too little overlap"
+    Hr = int(np.ceil(y1 - y0)) + 1
+    left, right = (a, b) if bx > 0 else (b, a)
+    # Disparity d = x_L - x_R = f B / Z + (cx_L - cx_R). Choose cx_L - cx_R so that the searched depth
+    # range maps to disparities centred on 0, then pad the canvas on both sides by the largest |d|:
+    # SGBM leaves columns x < max(d) and x >= W + min(d) unmatched, so content must sit inside the pad.
+    lo, hi = config.depth_range_m
+    fb = f * abs(bx)
+    span = min(fb / lo - fb / hi, config.max_disparities - 16.0)  # the near limit is raised to fit
+    offset = -(fb / hi + 0.5 * span)
+    disp_min = int(np.floor(-0.5 * span))
+    num = max(16, int(np.ceil((span + 2) / 16.0)) * 16)
+    pad = max(abs(disp_min), abs(disp_min + num)) + 1
+    x0 = min(xs[left].min(), xs[right].min() - offset)
+    x1 = max(xs[left].max(), xs[right].max() - offset)
+    if (x1 - x0) * Hr > config.max_canvas_ratio * H * W:
+        return (f"rectification too distorting: rectified canvas {x1 - x0:.0f}x{Hr} exceeds max_canvas_ratio "
+                f"{config.max_canvas_ratio:g} x the {W}x{H} images")
+    cx = {left: pad - x0, right: pad - x0 - offset}  # offset = cx_L - cx_R
+    Wr = int(np.ceil(x1 - x0)) + 1 + 2 * pad
+    P = {k: np.array([[f, 0.0, cx[k]], [0.0, f, -y0], [0.0, 0.0, 1.0]]) for k in (a, b)}
+    return PairGeometry(a, b, left, right, rot, P, abs(bx), (Hr, Wr), disp_min, num, z_nom, angle)
+
+
+# --------------------------------------------------------------------------- disparity
+def _grey(rgb: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+
+
+def texture_strength(rgb: np.ndarray, window_px: int) -> np.ndarray:
+    """Local standard deviation of the grey image (0-255 scale) in a window_px box."""
+    g = _grey(rgb).astype(np.float32)
+    m = cv2.boxFilter(g, -1, (window_px, window_px), borderType=cv2.BORDER_REFLECT)
+    m2 = cv2.boxFilter(g * g, -1, (window_px, window_px), borderType=cv2.BORDER_REFLECT)
+    return np.sqrt(np.maximum(m2 - m * m, 0.0))
+
+
+def _sgbm(config: StereoConfig, disp_min: int, num: int):
+    bs = config.block_size
+    return cv2.StereoSGBM_create(minDisparity=disp_min, numDisparities=num, blockSize=bs,
+                                 P1=config.p1 * 3 * bs * bs, P2=config.p2 * 3 * bs * bs, disp12MaxDiff=-1,
+                                 uniquenessRatio=config.uniqueness_ratio, speckleWindowSize=config.speckle_window,
+                                 speckleRange=config.speckle_range, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+
+
+def rectified_disparities(scene: Scene, g: PairGeometry, config: StereoConfig):
+    """SGBM both ways on the rectified pair.
+
+    Returns {view: (disparity on its rectified grid, NaN = none, |d_L - d_R| there)}; disparity is
+    always d = x_L - x_R (positive), for the left image at x_L and for the right image at x_R.
+    """
+    Hr, Wr = g.canvas_hw
+    rect, valid = {}, {}
+    for k in (g.left, g.right):
+        v = scene.views[k]
+        m1, m2 = cv2.initUndistortRectifyMap(v.K, None, g.R_rect_cam[k], g.P[k], (Wr, Hr), cv2.CV_32FC1)
+        rect[k] = cv2.remap(v.rgb, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        inside = (m1 >= 0) & (m1 <= v.hw[1] - 1) & (m2 >= 0) & (m2 <= v.hw[0] - 1)
+        valid[k] = inside
+    sgbm = _sgbm(config, g.disp_min, g.num_disp)
+    dL = sgbm.compute(rect[g.left], rect[g.right]).astype(np.float32) / 16.0
+    dR = sgbm.compute(rect[g.right][:, ::-1].copy(), rect[g.left][:, ::-1].copy())[:, ::-1].astype(np.float32) / 16.0
+    bad = g.disp_min - 0.5
+    dL[(dL < bad) | ~valid[g.left]] = np.nan
+    dR[(dR < bad) | ~valid[g.right]] = np.nan
+    cols = np.arange(Wr)[None, :].repeat(Hr, 0)
+    rows = np.arange(Hr)[:, None].repeat(Wr, 1)
+
+    def lr(d_src, d_other, sign):
+        # The other image's disparity at the matched column (x_R = x_L - d, x_L = x_R + d).
+        with np.errstate(invalid="ignore"):
+            x = np.rint(cols + sign * np.nan_to_num(d_src, nan=-1e6)).astype(np.int64)
+        ok = np.isfinite(d_src) & (x >= 0) & (x < Wr)
+        err = np.full(d_src.shape, np.inf, np.float32)
+        err[ok] = np.abs(d_src[ok] - d_other[rows[ok], x[ok]])
+        err[~np.isfinite(err)] = np.inf
+        return err
+
+    eL, eR = lr(dL, dR, -1.0), lr(dR, dL, +1.0)
+    for d, e in ((dL, eL), (dR, eR)):
+        d[~(e <= config.lr_max_diff_px)] = np.nan
+        if config.edge_band_px > 0:
+            # Block matching fattens foreground across depth edges: drop a band around disparity jumps.
+            k = np.ones((2 * config.edge_band_px + 1,) * 2, np.uint8)
+            hi = cv2.dilate(np.nan_to_num(d, nan=-1e4), k)
+            lo = -cv2.dilate(-np.nan_to_num(d, nan=1e4), k)
+            jump = (hi - lo > config.edge_jump_px) & (hi > -1e3) & (lo < 1e3)
+            d[jump] = np.nan
+    return {g.left: (dL, eL), g.right: (dR, eR)}
+
+
+def _sample_edge_aware(d: np.ndarray, e: np.ndarray, xy: np.ndarray):
+    """Disparity (NaN = none) and LR error at float rectified pixels: bilinear when the 4 neighbours are
+    valid and within 1 px of each other, else the nearest pixel."""
+    Hr, Wr = d.shape
+    x, y = xy[..., 0], xy[..., 1]
+    xi, yi = np.rint(x).astype(np.int64), np.rint(y).astype(np.int64)
+    inb = (xi >= 0) & (xi < Wr) & (yi >= 0) & (yi < Hr)
+    out = np.full(x.shape, np.nan, np.float32)
+    err = np.full(x.shape, np.inf, np.float32)
+    out[inb] = d[yi[inb], xi[inb]]
+    err[inb] = e[yi[inb], xi[inb]]
+    x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+    in4 = (x0 >= 0) & (x0 + 1 < Wr) & (y0 >= 0) & (y0 + 1 < Hr)
+    idx = np.flatnonzero(in4)
+    X0, Y0 = x0.ravel()[idx], y0.ravel()[idx]
+    q = np.stack([d[Y0, X0], d[Y0, X0 + 1], d[Y0 + 1, X0], d[Y0 + 1, X0 + 1]])
+    with np.errstate(invalid="ignore"):
+        smooth = np.all(np.isfinite(q), axis=0) & (q.max(axis=0) - q.min(axis=0) <= 1.0)
+    fx, fy = x.ravel()[idx] - X0, y.ravel()[idx] - Y0
+    bil = (1 - fx) * (1 - fy) * q[0] + fx * (1 - fy) * q[1] + (1 - fx) * fy * q[2] + fx * fy * q[3]
+    flat = out.ravel()
+    flat[idx[smooth]] = bil[smooth]
+    return flat.reshape(x.shape), err
+
+
+def depth_on_original_grid(view: View, k: int, g: PairGeometry, disp: np.ndarray, err: np.ndarray):
+    """Depth (NaN = none) and LR error on view k's own pixel grid from its rectified disparity."""
+    H, W = view.hw
+    uv = pixel_grid(H, W).reshape(-1, 1, 2)
+    xy = cv2.undistortPoints(uv, view.K, None, R=g.R_rect_cam[k], P=g.P[k]).reshape(H, W, 2)
+    d, e = _sample_edge_aware(disp, err, xy)
+    P = g.P[k]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        Zr = g.f * g.baseline_m / (d - g.disp_offset)
+    Zr[~(Zr > 0)] = np.nan
+    ray = np.stack([(xy[..., 0] - P[0, 2]) / P[0, 0], (xy[..., 1] - P[1, 2]) / P[1, 1], np.ones((H, W))], -1)
+    z_cam = (ray @ g.R_rect_cam[k])[..., 2] * Zr  # z of R^T (Zr * ray)
+    z_cam[~(z_cam > 0)] = np.nan
+    return z_cam.astype(np.float32), e
+
+
+def _fill_holes(z: np.ndarray) -> np.ndarray:
+    """Placeholder depth for pixels without an estimate: the nearest valid pixel's depth."""
+    bad = ~np.isfinite(z)
+    if not bad.any():
+        return z
+    _, (ri, ci) = ndimage.distance_transform_edt(bad, return_indices=True)
+    return z[ri, ci]
+
+
+# --------------------------------------------------------------------------- records
+def _matches(scene: Scene, i: int, j: int, z_i: np.ndarray, Q_i: np.ndarray, Q_j: np.ndarray,
+             valid_i: np.ndarray, stride: int) -> Correspondences:
+    vi, vj = scene.views[i], scene.views[j]
+    H, W = vi.hw
+    sel = np.zeros_like(valid_i)
+    sel[::stride, ::stride] = True
+    vv, uu = np.nonzero(valid_i & sel)
+    uv_i = np.stack([uu, vv], -1).astype(np.float64)
+    p_j = transform(vj.T_cam_world @ vi.T_world_cam, backproject(uv_i, z_i[vv, uu].astype(np.float64), vi.K))
+    uv_j, zj = project(p_j, vj.K)
+    Hj, Wj = vj.hw
+    ok = (zj > 0) & (uv_j[:, 0] >= 0) & (uv_j[:, 0] <= Wj - 1) & (uv_j[:, 1] >= 0) & (uv_j[:, 1] <= Hj - 1)
+    uv_i, uv_j = uv_i[ok], uv_j[ok]
+    qj = Q_j[np.rint(uv_j[:, 1]).astype(int), np.rint(uv_j[:, 0]).astype(int)]
+    conf = np.sqrt(Q_i[vv[ok], uu[ok]] * qj)
+    return Correspondences(i, j, uv_i, uv_j, conf)
+
+
+def stereo_pair(scene: Scene, a: int, b: int, config: StereoConfig = StereoConfig()):
+    """Both ordered predictions and correspondences of one unordered pair, or a drop reason (str)."""
+    t0 = time.perf_counter()
+    g = rectify_pair(scene, a, b, config)
+    if isinstance(g, str):
+        return g
+    disp = rectified_disparities(scene, g, config)
+    depth, C, valid = {}, {}, {}
+    for k in (a, b):
+        v = scene.views[k]
+        z, e = depth_on_original_grid(v, k, g, *disp[k])
+        ok = np.isfinite(z)
+        if ok.mean() < config.min_valid_fraction:
+            return (f"only {ok.mean():.1%} of view {k}'s pixels have a left-right consistent disparity "
+                    f"(< min_valid_fraction {config.min_valid_fraction:g})")
+        lr_term = np.clip(1.0 - np.where(ok, e, np.inf) / config.lr_max_diff_px, 0.0, 1.0)
+        tex = np.clip(texture_strength(v.rgb, config.texture_window_px) / config.texture_ref, 0.0, 1.0)
+        C[k] = np.where(ok, 1.0 + (config.conf_max - 1.0) * lr_term * tex, 0.0).astype(np.float32)
+        depth[k], valid[k] = _fill_holes(z), ok
+    preds, corrs = [], []
+    for i, j in ((a, b), (b, a)):
+        vi, vj = scene.views[i], scene.views[j]
+        X_ii = backproject(pixel_grid(*vi.hw), depth[i].astype(np.float64), vi.K)
+        X_ij = transform(vi.T_cam_world @ vj.T_world_cam, backproject(pixel_grid(*vj.hw), depth[j].astype(np.float64), vj.K))
+        C_ij = np.where(X_ij[..., 2] > 0, C[j], 0.0)  # points of j behind camera i carry no information
+        preds.append(PairPrediction(i, j, X_ii, X_ij, C[i], C_ij, C[i], C_ij))
+        corrs.append(_matches(scene, i, j, depth[i], C[i], C[j], valid[i], config.match_stride_px))
+    diag = {"valid_fraction": {int(k): float(valid[k].mean()) for k in (a, b)},
+            "baseline_m": g.baseline_m, "view_angle_deg": g.view_angle_deg, "nominal_depth_m": g.nominal_depth_m,
+            "canvas_hw": list(g.canvas_hw), "disparity_range": [g.disp_min, g.disp_min + g.num_disp],
+            "seconds": time.perf_counter() - t0}
+    return preds, corrs, diag, {a: np.where(valid[a], depth[a], 0.0), b: np.where(valid[b], depth[b], 0.0)}
+
+
+def stereo_predictions(scene: Scene, pairs: Optional[Sequence[tuple[int, int]]] = None,
+                       config: StereoConfig = StereoConfig(), progress=None) -> StereoResult:
+    """Run the stereo front end on unordered ``pairs`` (default: all i < j)."""
+    n = len(scene)
+    pairs = list(itertools.combinations(range(n), 2)) if pairs is None else [tuple(sorted(p)) for p in pairs]
+    for a, b in pairs:
+        if not (0 <= a < n and 0 <= b < n) or a == b:
+            raise InputError(f"stereo front end: pair ({a}, {b}) is not a pair of distinct views of {n}")
+    res = StereoResult()
+    items = progress.iterate(pairs, "stereo pair") if progress is not None else pairs
+    for a, b in items:
+        out = stereo_pair(scene, a, b, config)
+        if isinstance(out, str):
+            na, nb = scene.views[a].name, scene.views[b].name
+            log.warning("stereo: dropped pair (%s, %s): %s", na, nb, out)
+            res.dropped.append((a, b, out))
+            continue
+        preds, corrs, diag, _ = out
+        res.predictions.extend(preds)
+        res.correspondences.extend(corrs)
+        res.diagnostics[(a, b)] = diag
+    return res
+
+
+def stereo_depth_maps(scene: Scene, pairs: Optional[Sequence[tuple[int, int]]] = None,
+                      config: StereoConfig = StereoConfig()) -> dict:
+    """{(a, b): {view: depth on its grid, 0 = none}} of every kept pair (for evaluation and plots)."""
+    n = len(scene)
+    pairs = list(itertools.combinations(range(n), 2)) if pairs is None else [tuple(sorted(p)) for p in pairs]
+    out = {}
+    for a, b in pairs:
+        r = stereo_pair(scene, a, b, config)
+        if not isinstance(r, str):
+            out[(a, b)] = r[3]
+    return out
+
+
+def run_stereo_frontend(scene: Scene, config: StereoConfig = StereoConfig(), progress=None) -> StereoResult:
+    """All pairs; raise DegenerateError naming every view left without a usable pair (and why)."""
+    res = stereo_predictions(scene, None, config, progress)
+    lonely = res.views_without_pairs(len(scene))
+    if lonely:
+        why = "; ".join(f"({scene.views[i].name}, {scene.views[j].name}): {r}" for i, j, r in res.dropped
+                        if i in lonely or j in lonely)
+        raise DegenerateError(f"stereo front end: view(s) {', '.join(scene.views[k].name for k in lonely)} have no "
+                              f"usable stereo partner (add views between them or relax StereoConfig); {why}")
+    return res
+
+
+def stereo_report(scene: Scene, res: StereoResult) -> dict:
+    """JSON-ready summary of the front end for report.json."""
+    name = lambda k: scene.views[k].name  # noqa: E731
+    return {"frontend": "stereo",
+            "pairs": [{"views": [name(a), name(b)], **{k: v for k, v in d.items() if k != "valid_fraction"},
+                       "valid_fraction": [d["valid_fraction"][a], d["valid_fraction"][b]]}
+                      for (a, b), d in res.diagnostics.items()],
+            "dropped_pairs": [{"views": [name(a), name(b)], "reason": r} for a, b, r in res.dropped]}

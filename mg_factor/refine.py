@@ -1,0 +1,252 @@
+"""Stage 3 (paper §III-C): two-stage multi-view depth refinement as a GTSAM factor graph.
+
+Stage I minimises the Q-weighted Huber 3D distance between the two back-projected points of every
+correspondence (eq. 9), Stage II, started from Stage I's solution, the symmetric Q-weighted Huber
+reprojection error (eq. 12). Depth variables are per matched pixel (``mode='pixel'``, the paper) or one
+log-scale correction per superpixel of ``Z_tilde`` (``mode='superpixel'``); see ``mg_factor.factors``.
+
+Solve path (chosen by measurement, ``bench/bench_refine.py``): each Levenberg-Marquardt iteration
+linearises all correspondences in bulk with numpy, hands the Gauss-Newton system to GTSAM as
+``HessianFactor``s, and GTSAM orders and eliminates it (``factors.linear``). The same factors exist as
+``gtsam.CustomFactor``s (``factors.consistency``): they are the reference the tests compare against and
+the naive baseline of the benchmark (``LevenbergMarquardtOptimizer`` over Python callbacks).
+
+Documented behaviour on degenerate input:
+* a view with no correspondence keeps its depth unchanged (logged, ``stats['views_without_matches']``);
+* a graph split into disconnected view groups is solved as it is, every group on its own (poses are fixed,
+  or each group anchored by its pose priors); the groups are logged and listed in ``stats['view_groups']``;
+* correspondences whose depth cannot be observed (parallax below ``min_parallax_px``, e.g. a pure rotation
+  pair) are dropped before solving (``stats['dropped']['low_parallax']``);
+* all weights zero (every Q = 0) -> ``DegenerateError``; nothing usable left -> ``DegenerateError``;
+* a singular linear system (should not happen after the parallax test) -> ``DegenerateError`` naming the
+  variable.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Optional, Sequence
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+from mg_factor.errors import DegenerateError, InputError
+from mg_factor.factors import solver as fsolver
+from mg_factor.factors.consistency import stage2_linearize
+from mg_factor.factors.variables import (PixelVariables, SuperpixelVariables, build_observations,
+                                         region_labels)
+from mg_factor.progress import Progress
+from mg_factor.types import Correspondences, DepthMaps, Scene
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Two-stage refinement (paper §III-C)."""
+
+    mode: str = "pixel"
+    """'pixel': one depth variable per matched pixel (paper); 'superpixel': one log-scale per region of Z_tilde.
+    Default 'pixel': the only mode that meets the accuracy bars on both simulator presets, and it also meets
+    the speed bar (bench/bench_refine.py)."""
+    delta_3d_m: float = 0.01
+    """Stage I Huber threshold on the 3D distance, metres (default 0.01). The paper's 0.3 is in MASt3R's
+    normalised pointmap units; our depths are metric, and 1 cm is about 2-3x the typical inlier
+    misalignment after scale recovery on tabletop scenes, so inliers stay quadratic while gross matches
+    (several cm) are down-weighted."""
+    delta_2d_px: float = 3.0
+    """Stage II Huber threshold on each reprojection error, pixels (default 3.0, paper)."""
+    n_3d: int = 100
+    """Stage I maximum iterations (default 100, paper N_3D); stops earlier on convergence."""
+    n_2d: int = 100
+    """Stage II maximum iterations (default 100, paper N_2D); stops earlier on convergence."""
+    rel_cost_tol: float = 1e-5
+    """Convergence: relative cost decrease of a variable group below this (unitless, default 1e-5)."""
+    rel_step_tol: float = 1e-5
+    """Convergence: largest step of a group below this, relative depth (default 1e-5)."""
+    lambda_initial: float = 1e-4
+    """Initial Levenberg-Marquardt damping (relative to the Hessian diagonal, default 1e-4)."""
+    pose_sigma: Optional[tuple] = None
+    """None (default): poses fixed, no pose variables (costs nothing). (rot_rad, trans_m): every
+    T_world_cam becomes a gtsam.Pose3 variable with a PriorFactorPose3 of these sigmas, refined jointly."""
+    min_parallax_px: float = 0.5
+    """Drop a correspondence when a 10 % change of its depth moves its reprojection by less than this
+    (pixels, default 0.5): its depth is unobservable (pure rotation / far point)."""
+    revert_inconsistent: bool = True
+    """Per-pixel mode: after Stage II, a pixel none of whose reprojection errors is below delta_2d_px
+    (all its matches violate the epipolar geometry) keeps its initial depth (default True)."""
+    superpixel_method: str = "slic"
+    """'slic' (skimage SLIC on the RGB image) or 'grid' (square cells), default 'slic'."""
+    n_superpixels: int = 600
+    """Target number of regions per view (default 600; ~245 px each at 512x288)."""
+    slic_compactness: float = 10.0
+    """SLIC compactness (skimage units, default 10)."""
+    slic_downsample: int = 2
+    """SLIC runs on the image subsampled by this factor, labels upsampled (default 2: ~4x faster)."""
+    log_scale_prior_sigma: float = 0.1
+    """Superpixel mode: sigma of a zero-mean Gaussian prior on each log-scale (default 0.1 ~ 10 % depth);
+    keeps regions with few matches well posed and barely biases the others."""
+    key_dim: int = 16
+    """Per-pixel mode: scalar depth variables packed per GTSAM key (default 16, measured fastest)."""
+    solver: str = "gtsam"
+    """'gtsam' (default): GTSAM eliminates every Gauss-Newton system; 'scipy': SuperLU (benchmark only)."""
+
+    def __post_init__(self):
+        if self.mode not in ("pixel", "superpixel"):
+            raise InputError(f"RefineConfig: field 'mode' is {self.mode!r}, expected 'pixel' or 'superpixel'")
+        for name in ("delta_3d_m", "delta_2d_px", "rel_cost_tol", "rel_step_tol", "lambda_initial"):
+            if not getattr(self, name) > 0:
+                raise InputError(f"RefineConfig: field '{name}' must be > 0, got {getattr(self, name)}")
+        if self.n_3d < 0 or self.n_2d < 0:
+            raise InputError("RefineConfig: fields 'n_3d' and 'n_2d' must be >= 0")
+        if self.pose_sigma is not None:
+            if len(self.pose_sigma) != 2 or not all(s > 0 for s in self.pose_sigma):
+                raise InputError(f"RefineConfig: field 'pose_sigma' must be (rot_rad > 0, trans_m > 0), "
+                                 f"got {self.pose_sigma}")
+        if self.solver not in ("gtsam", "scipy"):
+            raise InputError(f"RefineConfig: field 'solver' is {self.solver!r}, expected 'gtsam' or 'scipy'")
+
+
+@dataclass(frozen=True)
+class RefineResult:
+    """Refinement output.
+
+    Attributes:
+        depth_stage1: depth after Stage I (metres; pixels without a variable keep Z_tilde).
+        depth_refined: Z* after Stage II.
+        T_world_cam_refined: poses after refinement (the input poses when they are fixed).
+        stats: iterations / costs / timings per stage, reprojection errors (px) and 3D distances (mm)
+            before and after each stage, numbers of variables and factors, dropped correspondences.
+        graph: the final refinement graph (for ``mg_factor.uncertainty.depth_sigmas``).
+        theta: final variable values (depth in m, or log-scale).
+    """
+
+    depth_stage1: DepthMaps
+    depth_refined: DepthMaps
+    T_world_cam_refined: tuple
+    stats: dict
+    graph: object = field(default=None, repr=False, compare=False)
+    theta: Optional[np.ndarray] = field(default=None, repr=False, compare=False)
+
+
+def _view_groups(n: int, obs) -> list[list[int]]:
+    if not len(obs):
+        return [[v] for v in range(n)]
+    g = sp.coo_matrix((np.ones(len(obs.pairs)), ([p[0] for p in obs.pairs], [p[1] for p in obs.pairs])),
+                      shape=(n, n))
+    k, lab = connected_components(g, directed=False)
+    return [sorted(np.flatnonzero(lab == c).tolist()) for c in range(k)]
+
+
+def _parallax_ok(scene, depth, obs, min_px: float) -> np.ndarray:
+    """Both halves must move >= min_px for a 10 % depth change (linearised at Z_tilde)."""
+    ok = np.ones(len(obs), bool)
+    for i, j, sl in obs.pairs:
+        for s, t, pix, d, x in ((i, j, obs.pix_a, obs.ray_a, obs.uv_b), (j, i, obs.pix_b, obs.ray_b, obs.uv_a)):
+            z = depth[s].reshape(-1)[pix[sl]].astype(np.float64)
+            lin, zt = stage2_linearize(z, np.ones_like(z), d[sl], scene.views[s].T_world_cam, scene.views[t].K,
+                                       scene.views[t].T_world_cam, x[sl])
+            move = np.linalg.norm(lin.J_theta[:, :, 0], axis=1) * 0.1 * z
+            ok[sl] &= (move >= min_px) & (zt > 0)
+    return ok
+
+
+def _reproj_stats(graph, theta, poses) -> dict:
+    _, _, e2 = graph.stage2(theta, poses, jac=False)
+    _, _, e3 = graph.stage1(theta, poses, jac=False)
+    return {"reproj_median_px": float(np.median(e2)), "reproj_mean_px": float(np.mean(np.minimum(e2, 1e3))),
+            "dist3d_median_mm": float(np.median(e3) * 1e3)}
+
+
+def build_graph(scene: Scene, depth: DepthMaps, matches: Sequence[Correspondences], config: RefineConfig,
+                progress: Optional[Progress] = None):
+    """Deduplicate, filter and parameterise: (RefinementGraph, stats dict). Raises on unusable input."""
+    progress = progress or Progress(quiet=True)
+    if len(depth) != len(scene):
+        raise InputError(f"refine: depth has {len(depth)} views, scene '{scene.name}' has {len(scene)}")
+    for k, d in enumerate(depth.depth):
+        if d.shape != scene.hw:
+            raise InputError(f"refine: depth of view '{scene.views[k].name}' is {d.shape}, images are {scene.hw}")
+    stats: dict = {"mode": config.mode, "dropped": {}}
+    obs, info = build_observations(scene, depth.depth, matches)
+    stats["dropped"].update(info)
+    stats["n_correspondences_in"] = obs.n_in
+    if obs.n_in == 0:
+        raise DegenerateError(f"refine: scene '{scene.name}' has no correspondences")
+    if len(obs) and not np.any(obs.q > 0):
+        raise DegenerateError(f"refine: all {len(obs)} correspondences have confidence Q = 0, so every factor "
+                              "weight (Q x Huber weight) is zero; nothing constrains the depths")
+    keep = _parallax_ok(scene, depth.depth, obs, config.min_parallax_px) & (obs.q > 0)
+    stats["dropped"]["low_parallax_or_zero_q"] = int(np.sum(~keep))
+    if not keep.all():
+        obs = obs.subset(keep, scene)
+    if len(obs) == 0:
+        raise DegenerateError(f"refine: scene '{scene.name}': no correspondence left after deduplication and the "
+                              f"parallax test ({stats['dropped']}); depth is unobservable (pure rotation?)")
+    stats["n_correspondences"] = len(obs)
+    seen = set(obs.view_a.tolist()) | set(obs.view_b.tolist())
+    stats["views_without_matches"] = [scene.views[v].name for v in range(len(scene)) if v not in seen]
+    if stats["views_without_matches"]:
+        progress.log(f"refine: views without correspondences keep their depth: {stats['views_without_matches']}")
+    groups = _view_groups(len(scene), obs)
+    groups = [g for g in groups if any(v in seen for v in g)]
+    stats["view_groups"] = [[scene.views[v].name for v in g] for g in groups]
+    if len(groups) > 1:
+        progress.log(f"refine: the correspondence graph splits into {len(groups)} view groups "
+                     f"{stats['view_groups']}; each is refined on its own")
+    if config.mode == "pixel":
+        variables = PixelVariables(scene, depth.depth, obs)
+    else:
+        labels = [region_labels(v.rgb, config.superpixel_method, config.n_superpixels, config.slic_compactness,
+                                config.slic_downsample) for v in scene.views]
+        variables = SuperpixelVariables(scene, depth.depth, obs, labels)
+    graph = fsolver.RefinementGraph(scene, obs, variables, config.delta_3d_m, config.delta_2d_px,
+                                    config.pose_sigma, config.log_scale_prior_sigma, config.key_dim)
+    stats["n_variables"] = int(variables.n_vars)
+    stats["n_components"] = int(variables.n_components)
+    stats["n_pose_variables"] = len(scene) if config.pose_sigma is not None else 0
+    stats["n_factors"] = {"stage1": len(obs), "stage2": 2 * len(obs)}
+    return graph, stats
+
+
+def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Correspondences], config: RefineConfig = RefineConfig(),
+                  progress: Optional[Progress] = None) -> RefineResult:
+    """Two-stage refinement of the scaled depth ``depth`` (Z_tilde) with tau_Q-filtered ``matches``.
+
+    ``matches`` may hold pairs i < j only or both orders; they are canonicalised and deduplicated.
+    """
+    progress = progress or Progress(quiet=True)
+    t0 = time.perf_counter()
+    graph, stats = build_graph(scene, depth, matches, config, progress)
+    timings = {"setup": time.perf_counter() - t0}
+    V = graph.vars
+    poses = [T.copy() for T in graph.poses0]
+    theta = V.theta0.copy()
+    settings1 = fsolver.LMSettings(config.n_3d, config.rel_cost_tol, config.rel_step_tol, config.lambda_initial)
+    settings2 = fsolver.LMSettings(config.n_2d, config.rel_cost_tol, config.rel_step_tol, config.lambda_initial)
+    stats["before"] = _reproj_stats(graph, theta, poses)
+    theta1, poses1, rep1 = fsolver.levenberg_marquardt(graph, 1, theta, poses, settings1, V.component, config.solver)
+    stats["after_stage1"] = _reproj_stats(graph, theta1, poses1)
+    progress.log(f"refine stage I: {rep1.iterations} iterations, cost {rep1.cost_initial:.4g} -> {rep1.cost_final:.4g}")
+    theta2, poses2, rep2 = fsolver.levenberg_marquardt(graph, 2, theta1, poses1, settings2,
+                                                       np.arange(V.n_vars), config.solver)
+    progress.log(f"refine stage II: {rep2.iterations} iterations, cost {rep2.cost_initial:.4g} -> {rep2.cost_final:.4g}")
+    n_reverted = 0
+    if config.mode == "pixel" and config.revert_inconsistent:
+        _, _, e2 = graph.stage2(theta2, poses2, jac=False)
+        best = np.full(V.n_vars, np.inf)
+        np.minimum.at(best, np.r_[V.var_a, V.var_b], e2)
+        bad = best > config.delta_2d_px
+        theta2 = np.where(bad, V.theta0, theta2)
+        n_reverted = int(bad.sum())
+    stats["after_stage2"] = _reproj_stats(graph, theta2, poses2)
+    stats["n_reverted_inconsistent"] = n_reverted
+    timings.update(stage1=rep1.seconds, stage2=rep2.seconds, linear_solve=rep1.seconds_linear_solve + rep2.seconds_linear_solve)
+    timings["total"] = time.perf_counter() - t0
+    stats["stage1"], stats["stage2"] = rep1.as_dict(), rep2.as_dict()
+    stats["iterations"] = {"stage1": rep1.iterations, "stage2": rep2.iterations}
+    stats["final_cost"] = {"stage1": rep1.cost_final, "stage2": rep2.cost_final}
+    stats["timings_s"] = timings
+    conf = depth.conf
+    d1 = DepthMaps(tuple(np.maximum(d, 0) for d in V.depth_maps(theta1)), conf)
+    d2 = DepthMaps(tuple(np.maximum(d, 0) for d in V.depth_maps(theta2)), conf)
+    return RefineResult(d1, d2, tuple(np.asarray(T) for T in poses2), stats, graph, theta2)
