@@ -1,0 +1,283 @@
+"""Bulk linearisation -> GTSAM ``GaussianFactorGraph`` -> elimination, for the refinement's fast path.
+
+Python ``CustomFactor``s make GTSAM call back into Python for every factor and copy Values on every call
+(``../shared/notes/gtsam-python.md``). Here the residuals and Jacobians of *all* correspondences are computed
+with numpy (``factors.consistency``), accumulated into a block-sparse Gauss-Newton system, and handed to GTSAM
+as ``HessianFactor``s, which GTSAM orders (COLAMD or the natural order) and eliminates (Cholesky).
+
+Keys (:class:`KeyLayout`). Scalar depth variables are packed ``D`` at a time into vector-valued GTSAM keys:
+variable ``k`` lives in key ``k // D`` at offset ``k % D``. The refinement numbers per-pixel variables by
+connected component (track), so a key holds whole tracks and only a track cut by a key boundary links two
+neighbouring keys; without pose variables the graph is then a set of small independent cliques that GTSAM
+eliminates in the natural order with no fill, and the number of Python objects per solve drops by ``D``.
+Superpixel variables use ``D = 1`` and COLAMD. Free poses are 6-dof keys after the depth keys
+(tangent ``xi = (omega, v)`` of ``gtsam.Pose3``), eliminated last.
+
+Factors emitted: one ``HessianFactor`` per depth key (its diagonal block), one per linked key pair (the
+off-diagonal block; zero diagonal blocks), one per (depth key, pose) and per pose (pair). The factors are
+individually indefinite but sum to the PSD Gauss-Newton Hessian, which is what GTSAM's Cholesky elimination
+(``EliminatePreferCholesky``, which first sums all factors on a variable) factors.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import gtsam
+import numpy as np
+
+from mg_factor.errors import DegenerateError
+
+
+@dataclass(frozen=True)
+class KeyLayout:
+    """How scalar depth variables and 6-dof poses map to GTSAM keys.
+
+    Attributes:
+        n_vars: number of scalar depth variables.
+        dim: scalar variables per depth key (D).
+        n_poses: number of free pose keys (0 = poses fixed).
+        colamd: order with COLAMD (poses constrained last) instead of the natural order.
+    """
+
+    n_vars: int
+    dim: int = 1
+    n_poses: int = 0
+    colamd: bool = False
+
+    @property
+    def n_keys(self) -> int:
+        return -(-self.n_vars // self.dim)
+
+    def pose_key(self, v: int) -> int:
+        return self.n_keys + v
+
+
+@dataclass
+class BlockSystem:
+    """Block-sparse Gauss-Newton system  H delta = -grad  (grad = J^T W r), as blocks per key.
+
+    G_diag (K, D, D), g (K, D) = -grad; cross_keys (P, 2) with G_cross (P, D, D) for key pairs k < l;
+    dp_keys (Q, 2) [depth key, pose] with G_dp (Q, D, 6); G_pose (N, N, 6, 6), g_pose (N, 6); f = r^T W r.
+    """
+
+    G_diag: np.ndarray
+    g: np.ndarray
+    cross_keys: np.ndarray
+    G_cross: np.ndarray
+    dp_keys: np.ndarray
+    G_dp: np.ndarray
+    G_pose: np.ndarray
+    g_pose: np.ndarray
+    f: float
+
+    def var_diag(self, layout: KeyLayout) -> np.ndarray:
+        """Diagonal of H for each scalar depth variable (n_vars,)."""
+        d = np.einsum("kii->ki", self.G_diag).reshape(-1)
+        return d[:layout.n_vars]
+
+
+@dataclass
+class ResidualTerm:
+    """One kind of residual block, ready to accumulate.
+
+    Attributes:
+        lin: residuals and Jacobians (``factors.consistency.Linearized``).
+        weight: (n,) IRLS weight per block (Q times the Huber weight).
+        var: (n, nt) scalar depth-variable index of each Jacobian column block (-1 = not a variable).
+        pose: (n, npo) view index of each pose Jacobian block (None when poses are fixed).
+    """
+
+    lin: object
+    weight: np.ndarray
+    var: np.ndarray
+    pose: Optional[np.ndarray] = None
+
+
+def accumulate(terms: Sequence[ResidualTerm], layout: KeyLayout) -> BlockSystem:
+    """Sum J^T W J and J^T W r of all terms into the block structure of ``layout`` (vectorised)."""
+    D, K, N = layout.dim, layout.n_keys, layout.n_poses
+    diag_idx, diag_val, cross_a, cross_b, cross_val = [], [], [], [], []
+    grad_idx, grad_val = [], []
+    dp_var, dp_pose, dp_val, pp_idx, pp_val, gp_idx, gp_val = [], [], [], [], [], [], []
+    f = 0.0
+    for t in terms:
+        if len(t.weight) == 0:
+            continue
+        sw = np.sqrt(t.weight)
+        Jt = t.lin.J_theta * sw[:, None, None]          # (n, m, nt)
+        rw = t.lin.r * sw[:, None]                        # (n, m)
+        f += float(np.sum(rw * rw))
+        nt = Jt.shape[2]
+        for a in range(nt):
+            va = t.var[:, a]
+            ok_a = va >= 0
+            grad_idx.append(va[ok_a])
+            grad_val.append(np.einsum("nm,nm->n", Jt[:, :, a], rw)[ok_a])
+            for b in range(nt):
+                vb = t.var[:, b]
+                ok = ok_a & (vb >= 0)
+                h = np.einsum("nm,nm->n", Jt[:, :, a], Jt[:, :, b])[ok]
+                xa, xb = va[ok], vb[ok]
+                ka, kb = xa // D, xb // D
+                same = ka == kb
+                diag_idx.append(ka[same] * D * D + (xa[same] % D) * D + xb[same] % D)
+                diag_val.append(h[same])
+                lo = ka < kb                              # the transpose comes from the (b, a) pass
+                cross_a.append(xa[lo]); cross_b.append(xb[lo]); cross_val.append(h[lo])
+        if t.pose is not None and N:
+            Jp = t.lin.J_pose * sw[:, None, None, None]  # (n, m, npo, 6)
+            npo = Jp.shape[2]
+            for c in range(npo):
+                pc = t.pose[:, c]
+                gp_idx.append((pc[:, None] * 6 + np.arange(6)).ravel())
+                gp_val.append(np.einsum("nmk,nm->nk", Jp[:, :, c], rw).ravel())
+                for a in range(nt):
+                    va = t.var[:, a]
+                    ok = va >= 0
+                    dp_var.append(va[ok]); dp_pose.append(pc[ok])
+                    dp_val.append(np.einsum("nm,nmk->nk", Jt[:, :, a], Jp[:, :, c])[ok])
+                for e in range(npo):
+                    pe = t.pose[:, e]
+                    blk = np.einsum("nmk,nml->nkl", Jp[:, :, c], Jp[:, :, e])   # (n, 6, 6)
+                    pp_idx.append(((pc * N + pe)[:, None] * 36 + np.arange(36)).ravel())
+                    pp_val.append(blk.reshape(-1))
+    cat = lambda xs, dt=float: np.concatenate(xs) if xs else np.zeros(0, dt)
+    G_diag = np.bincount(cat(diag_idx, int), cat(diag_val), minlength=K * D * D).reshape(K, D, D)
+    g = -np.bincount(cat(grad_idx, int), cat(grad_val), minlength=K * D).reshape(K, D)
+    # cross blocks between different depth keys
+    ca, cb, cv = cat(cross_a, int), cat(cross_b, int), cat(cross_val)
+    if len(ca):
+        code = (ca // D) * K + cb // D
+        uniq, inv = np.unique(code, return_inverse=True)
+        cross_keys = np.stack([uniq // K, uniq % K], axis=1)
+        G_cross = np.bincount(inv * D * D + (ca % D) * D + cb % D, cv,
+                              minlength=len(uniq) * D * D).reshape(-1, D, D)
+    else:
+        cross_keys, G_cross = np.zeros((0, 2), int), np.zeros((0, D, D))
+    if N:
+        dv, dpp = cat(dp_var, int), cat(dp_pose, int)
+        dval = np.concatenate(dp_val) if dp_val else np.zeros((0, 6))
+        code = (dv // D) * N + dpp
+        uniq, inv = np.unique(code, return_inverse=True)
+        dp_keys = np.stack([uniq // N, uniq % N], axis=1)
+        idx = ((inv * D + dv % D)[:, None] * 6 + np.arange(6)).ravel()
+        G_dp = np.bincount(idx, dval.ravel(), minlength=len(uniq) * D * 6).reshape(-1, D, 6)
+        G_pose = np.bincount(cat(pp_idx, int), cat(pp_val), minlength=N * N * 36).reshape(N, N, 6, 6)
+        g_pose = -np.bincount(cat(gp_idx, int), cat(gp_val), minlength=N * 6).reshape(N, 6)
+    else:
+        dp_keys, G_dp = np.zeros((0, 2), int), np.zeros((0, D, 6))
+        G_pose, g_pose = np.zeros((0, 0, 6, 6)), np.zeros((0, 6))
+    # padding variables of the last key: identity, zero gradient (they solve to 0)
+    pad = K * D - layout.n_vars
+    for o in range(D - pad, D):
+        G_diag[K - 1, o, o] = 1.0
+    return BlockSystem(G_diag, g, cross_keys, G_cross, dp_keys, G_dp, G_pose, g_pose, f)
+
+
+def damped(system: BlockSystem, layout: KeyLayout, lam_var: np.ndarray, lam_pose: float = 0.0,
+           min_diag: float = 1e-12) -> BlockSystem:
+    """Levenberg-Marquardt copy: H_kk += lam * (H_kk + min_diag) per scalar variable (and per pose)."""
+    K, D = layout.n_keys, layout.dim
+    lam = np.zeros(K * D)
+    lam[:layout.n_vars] = lam_var
+    G = system.G_diag.copy()
+    dg = np.einsum("kii->ki", G)
+    dg += lam.reshape(K, D) * (dg + min_diag) + min_diag
+    Gp = system.G_pose.copy()
+    for v in range(layout.n_poses):
+        d6 = np.einsum("ii->i", Gp[v, v])
+        d6 += lam_pose * (d6 + min_diag)
+    return BlockSystem(G, system.g, system.cross_keys, system.G_cross, system.dp_keys, system.G_dp,
+                       Gp, system.g_pose, system.f)
+
+
+def to_graph(system: BlockSystem, layout: KeyLayout,
+             extra: Sequence[gtsam.GaussianFactor] = ()) -> gtsam.GaussianFactorGraph:
+    """GTSAM GaussianFactorGraph of HessianFactors for ``system`` (plus e.g. linearised pose priors)."""
+    graph = gtsam.GaussianFactorGraph()
+    D = layout.dim
+    zD, z6, zDD, z66 = np.zeros(D), np.zeros(6), np.zeros((D, D)), np.zeros((6, 6))
+    HF = gtsam.HessianFactor
+    f0 = system.f
+    for k in range(layout.n_keys):
+        graph.add(HF(k, system.G_diag[k], system.g[k], f0))
+        f0 = 0.0
+    for (k, l), G in zip(system.cross_keys, system.G_cross):
+        graph.add(HF(int(k), int(l), zDD, G, zD, zDD, zD, 0.0))
+    N = layout.n_poses
+    for (k, v), G in zip(system.dp_keys, system.G_dp):
+        graph.add(HF(int(k), layout.pose_key(int(v)), zDD, G, zD, z66, z6, 0.0))
+    for v in range(N):
+        graph.add(HF(layout.pose_key(v), system.G_pose[v, v], system.g_pose[v], 0.0))
+        for w in range(v + 1, N):
+            if np.any(system.G_pose[v, w]):
+                graph.add(HF(layout.pose_key(v), layout.pose_key(w), z66, system.G_pose[v, w], z6, z66, z6, 0.0))
+    for fct in extra:
+        graph.add(fct)
+    return graph
+
+
+def ordering(graph: gtsam.GaussianFactorGraph, layout: KeyLayout) -> gtsam.Ordering:
+    """Natural order (depth keys, then poses) or COLAMD with the poses constrained last."""
+    if layout.colamd:
+        if layout.n_poses:
+            return gtsam.Ordering.ColamdConstrainedLastGaussianFactorGraph(
+                graph, [layout.pose_key(v) for v in range(layout.n_poses)])
+        return gtsam.Ordering.ColamdGaussianFactorGraph(graph)
+    o = gtsam.Ordering()
+    for k in range(layout.n_keys + layout.n_poses):
+        o.push_back(k)
+    return o
+
+
+def eliminate(graph: gtsam.GaussianFactorGraph, layout: KeyLayout, describe_key=None) -> gtsam.GaussianBayesNet:
+    """Sequential elimination with GTSAM; a singular system becomes a ``DegenerateError`` naming the key."""
+    try:
+        return graph.eliminateSequential(ordering(graph, layout))
+    except RuntimeError as exc:  # gtsam.IndeterminantLinearSystemException derives from RuntimeError
+        msg = str(exc)
+        raise DegenerateError("refinement: the linear system is singular (a variable is unconstrained: "
+                              f"{describe_key(msg) if describe_key else msg.splitlines()[0]})") from exc
+
+
+def solve(system: BlockSystem, layout: KeyLayout, extra=(), describe_key=None):
+    """Eliminate with GTSAM and back-substitute: (delta_theta (n_vars,), delta_pose (N, 6), bayes_net)."""
+    graph = to_graph(system, layout, extra)
+    bn = eliminate(graph, layout, describe_key)
+    vv = bn.optimize()
+    x = vv.vector(list(range(layout.n_keys))).ravel()[:layout.n_vars]
+    dp = np.array([vv.at(layout.pose_key(v)) for v in range(layout.n_poses)]).reshape(-1, 6)
+    return x, dp, bn
+
+
+def solve_scipy(system: BlockSystem, layout: KeyLayout):
+    """The same system assembled as a scipy.sparse matrix and solved with SuperLU (benchmark reference)."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+    K, D, N = layout.n_keys, layout.dim, layout.n_poses
+    rows, cols, vals = [], [], []
+    kk, ii, jj = np.meshgrid(np.arange(K), np.arange(D), np.arange(D), indexing="ij")
+    rows.append((kk * D + ii).ravel()); cols.append((kk * D + jj).ravel()); vals.append(system.G_diag.ravel())
+    if len(system.cross_keys):
+        P = len(system.cross_keys)
+        pk, ii, jj = np.meshgrid(np.arange(P), np.arange(D), np.arange(D), indexing="ij")
+        r = system.cross_keys[pk, 0] * D + ii
+        c = system.cross_keys[pk, 1] * D + jj
+        v = system.G_cross.ravel()
+        rows += [r.ravel(), c.ravel()]; cols += [c.ravel(), r.ravel()]; vals += [v, v]
+    n = K * D + 6 * N
+    if N:
+        Q = len(system.dp_keys)
+        qk, ii, jj = np.meshgrid(np.arange(Q), np.arange(D), np.arange(6), indexing="ij")
+        r = system.dp_keys[qk, 0] * D + ii
+        c = K * D + system.dp_keys[qk, 1] * 6 + jj
+        v = system.G_dp.ravel()
+        rows += [r.ravel(), c.ravel()]; cols += [c.ravel(), r.ravel()]; vals += [v, v]
+        Gp = system.G_pose.transpose(0, 2, 1, 3).reshape(6 * N, 6 * N)
+        pr, pc = np.nonzero(np.ones_like(Gp))
+        rows.append(K * D + pr); cols.append(K * D + pc); vals.append(Gp.ravel())
+    H = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+    rhs = np.concatenate([system.g.ravel(), system.g_pose.ravel()])
+    x = spla.spsolve(H, rhs)
+    return x[:layout.n_vars], x[K * D:].reshape(-1, 6)
