@@ -18,8 +18,7 @@ Instance ids map Open3D geometry ids to 0 (table and room) or k > 0 (object k).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Callable, Optional
+from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
@@ -196,8 +195,11 @@ class _Texture:
     T_local_world: np.ndarray    # 4 x 4
 
     def __call__(self, p_world: np.ndarray) -> np.ndarray:
-        p = p_world @ self.T_local_world[:3, :3].T + self.T_local_world[:3, 3]
-        noise = np.sin(p @ self.dirs.T + self.phases) @ self.amps  # roughly N(0, 1)
+        p = _rigid(self.T_local_world, p_world)
+        # sum of plane waves, written out (float32, no tall-skinny BLAS): roughly N(0, 1)
+        p32, d = p.astype(np.float32), self.dirs.astype(np.float32)
+        arg = p32[:, :1] * d[:, 0] + p32[:, 1:2] * d[:, 1] + p32[:, 2:] * d[:, 2] + self.phases.astype(np.float32)
+        noise = (np.sin(arg, out=arg) * self.amps.astype(np.float32)).sum(axis=1).astype(np.float64)
         if self.kind == "checker":
             c = np.floor(p / self.param).astype(np.int64).sum(axis=1) % 2
             t = 0.15 + 0.7 * c + 0.12 * noise
@@ -209,6 +211,14 @@ class _Texture:
             t = 0.5 + 0.5 * np.tanh(0.9 * noise)
         t = np.clip(t, 0.0, 1.0)[:, None]
         return (1 - t) * self.colors[0] + t * self.colors[1]
+
+
+def _rigid(T: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 transform to N x 3 points, written out per row (tall-skinny BLAS is slow here)."""
+    out = np.empty(p.shape, dtype=np.float64)
+    for r in range(3):
+        out[:, r] = p[:, 0] * T[r, 0] + p[:, 1] * T[r, 1] + p[:, 2] * T[r, 2] + T[r, 3]
+    return out
 
 
 def _random_texture(rng: np.random.Generator, kind: str, T_local_world: np.ndarray, min_wl: float,
@@ -344,7 +354,9 @@ class _Renderer:
         v, u = np.mgrid[0:H, 0:W].astype(np.float64)
         rays_cam = np.stack([(u - K[0, 2] - K[0, 1] * (v - K[1, 2]) / K[1, 1]) / K[0, 0],
                              (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1).reshape(-1, 3)
-        d_world = rays_cam @ T_world_cam[:3, :3].T  # z = 1 in camera: t_hit is the z-depth
+        R = np.eye(4)
+        R[:3, :3] = T_world_cam[:3, :3]
+        d_world = _rigid(R, rays_cam)  # z = 1 in camera: t_hit is the z-depth
         o = np.broadcast_to(T_world_cam[:3, 3], d_world.shape)
         hit = self.rc.cast_rays(o3d.core.Tensor(np.hstack([o, d_world]).astype(np.float32)))
         t = hit["t_hit"].numpy().astype(np.float64)

@@ -94,6 +94,36 @@ class ResidualTerm:
     pose: Optional[np.ndarray] = None
 
 
+def pack(component: np.ndarray, dim: int) -> tuple[np.ndarray, int]:
+    """Slots for scalar variables so that no component of size <= dim is cut by a key boundary.
+
+    ``component`` (n,) labels each variable (variables of one component must be contiguous in the input
+    order). Components of size s <= dim go ``dim // s`` to a key; larger ones take consecutive keys.
+    Returns (slot of each variable (n,), number of slots = n_keys * dim). Unused slots are padding.
+    """
+    n = len(component)
+    if n == 0:
+        return np.zeros(0, np.int64), 0
+    if dim == 1:
+        return np.arange(n, dtype=np.int64), n
+    uniq, start, size = np.unique(component, return_index=True, return_counts=True)
+    local = np.arange(n) - np.repeat(start, size)           # index of each variable inside its component
+    comp_slot = np.zeros(len(uniq), np.int64)                # first slot of each component
+    key = 0
+    for s in np.unique(size):
+        cs = np.flatnonzero(size == s)
+        if s <= dim:
+            per = dim // s
+            rank = np.arange(len(cs))
+            comp_slot[cs] = (key + rank // per) * dim + (rank % per) * s
+            key += -(-len(cs) // per)
+        else:
+            nk = -(-s // dim)
+            comp_slot[cs] = (key + np.arange(len(cs)) * nk) * dim
+            key += nk * len(cs)
+    return np.repeat(comp_slot, size) + local, key * dim
+
+
 def accumulate(terms: Sequence[ResidualTerm], layout: KeyLayout) -> BlockSystem:
     """Sum J^T W J and J^T W r of all terms into the block structure of ``layout`` (vectorised)."""
     D, K, N = layout.dim, layout.n_keys, layout.n_poses
@@ -168,10 +198,9 @@ def accumulate(terms: Sequence[ResidualTerm], layout: KeyLayout) -> BlockSystem:
     else:
         dp_keys, G_dp = np.zeros((0, 2), int), np.zeros((0, D, 6))
         G_pose, g_pose = np.zeros((0, 0, 6, 6)), np.zeros((0, 6))
-    # padding variables of the last key: identity, zero gradient (they solve to 0)
-    pad = K * D - layout.n_vars
-    for o in range(D - pad, D):
-        G_diag[K - 1, o, o] = 1.0
+    # padding / inactive slots (no term touches them): identity, zero gradient, so they solve to 0
+    dg = np.einsum("kii->ki", G_diag)
+    dg[dg == 0] = 1.0
     return BlockSystem(G_diag, g, cross_keys, G_cross, dp_keys, G_dp, G_pose, g_pose, f)
 
 

@@ -75,71 +75,108 @@ class RefinementGraph:
         if variables.log_scale:
             self.layout = KeyLayout(variables.n_vars, 1, N, colamd=True)
         else:
-            self.layout = KeyLayout(variables.n_vars, int(key_dim), N, colamd=False)
+            # natural order is fill-free for small tracks; a large (banded) component needs COLAMD
+            self.layout = KeyLayout(variables.n_vars, int(key_dim), N, colamd=variables.max_component > 2 * key_dim)
         if self.free_poses:
             rot, trans = pose_sigma
             self.pose_noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([rot] * 3 + [trans] * 3, float))
 
     # ------------------------------------------------------------------ endpoints
-    def _z(self, theta):
-        o, v = self.obs, self.vars
-        za, dza = v.depth(theta, v.var_a, v.z0_a)
-        zb, dzb = v.depth(theta, v.var_b, v.z0_b)
+    def _z(self, theta, ia, ib):
+        v = self.vars
+        if v.log_scale:
+            za, dza = v.depth(theta, v.var_a[ia], v.z0_a[ia])
+            zb, dzb = v.depth(theta, v.var_b[ib], v.z0_b[ib])
+        else:
+            za, dza = v.depth(theta, v.var_a[ia], v.off_a[ia])
+            zb, dzb = v.depth(theta, v.var_b[ib], v.off_b[ib])
         return za, dza, zb, dzb
 
+    def _pair_rows(self, rows):
+        """Per view pair: (i, j, row indices into obs) restricted to the boolean mask ``rows`` (M,)."""
+        out = []
+        for i, j, sl in self.obs.pairs:
+            idx = np.arange(sl.start, sl.stop) if rows is None else sl.start + np.flatnonzero(rows[sl])
+            if len(idx):
+                out.append((i, j, idx))
+        return out
+
     # ------------------------------------------------------------------ Stage I
-    def stage1(self, theta, poses, jac: bool = True):
-        """(ResidualTerm, cost per correspondence (M,), residual norm in metres (M,))."""
-        o = self.obs
-        za, dza, zb, dzb = self._z(theta)
-        M = len(o)
-        r = np.empty((M, 3)); Jt = np.empty((M, 3, 2))
-        Jp = np.empty((M, 3, 2, 6)) if (jac and self.free_poses) else None
-        for i, j, sl in o.pairs:
-            lin = stage1_linearize(za[sl], dza[sl], o.ray_a[sl], poses[i], zb[sl], dzb[sl], o.ray_b[sl], poses[j],
+    def stage1(self, theta, poses, jac: bool = True, rows: Optional[np.ndarray] = None):
+        """Stage I over correspondences ``rows`` (bool mask (M,), None = all):
+        (ResidualTerm, cost per row, 3D distance per row in metres)."""
+        o, V = self.obs, self.vars
+        parts = self._pair_rows(rows)
+        idx = np.concatenate([p[2] for p in parts]) if parts else np.zeros(0, np.int64)
+        n = len(idx)
+        r = np.empty((n, 3)); Jt = np.empty((n, 3, 2))
+        Jp = np.empty((n, 3, 2, 6)) if (jac and self.free_poses) else None
+        za_all = np.empty(n); zb_all = np.empty(n)
+        k = 0
+        for i, j, ix in parts:
+            za, dza, zb, dzb = self._z(theta, ix, ix)
+            lin = stage1_linearize(za, dza, o.ray_a[ix], poses[i], zb, dzb, o.ray_b[ix], poses[j],
                                    with_pose=Jp is not None)
-            r[sl], Jt[sl] = lin.r, lin.J_theta
+            s = slice(k, k + len(ix))
+            r[s], Jt[s], za_all[s], zb_all[s] = lin.r, lin.J_theta, za, zb
             if Jp is not None:
-                Jp[sl] = lin.J_pose
+                Jp[s] = lin.J_pose
+            k += len(ix)
         e = np.linalg.norm(r, axis=1)
-        bad = (za <= 0) | (zb <= 0)
-        cost = o.q * huber_loss(e, self.delta_3d)
-        cost[bad] = o.q[bad] * huber_loss(np.full(bad.sum(), 1e3), self.delta_3d)
-        w = o.q * huber_weight(e, self.delta_3d)
+        q = o.q[idx]
+        bad = (za_all <= 0) | (zb_all <= 0)
+        cost = q * huber_loss(e, self.delta_3d)
+        cost[bad] = q[bad] * huber_loss(np.full(bad.sum(), 1e3), self.delta_3d)
+        w = q * huber_weight(e, self.delta_3d)
         w[bad] = 0.0
-        term = ResidualTerm(Linearized(r, Jt, Jp), w, np.stack([self.vars.var_a, self.vars.var_b], 1),
-                            np.stack([o.view_a, o.view_b], 1) if Jp is not None else None)
+        term = ResidualTerm(Linearized(r, Jt, Jp), w, np.stack([V.var_a[idx], V.var_b[idx]], 1),
+                            np.stack([o.view_a[idx], o.view_b[idx]], 1) if Jp is not None else None)
         return term, cost, e
 
     # ------------------------------------------------------------------ Stage II
-    def stage2(self, theta, poses, jac: bool = True):
-        """(ResidualTerm over the 2M halves [a->b rows, then b->a rows], cost (2M,), error norm px (2M,))."""
-        o, v = self.obs, self.vars
-        za, dza, zb, dzb = self._z(theta)
+    def stage2(self, theta, poses, jac: bool = True, rows: Optional[np.ndarray] = None):
+        """Stage II over half-residuals ``rows`` (bool mask (2M,): a->b halves, then b->a; None = all):
+        (ResidualTerm, cost per half, reprojection error per half in pixels)."""
+        o, V = self.obs, self.vars
         M = len(o)
-        r = np.empty((2 * M, 2)); Jt = np.empty((2 * M, 2, 1)); zt = np.empty(2 * M)
-        Jp = np.empty((2 * M, 2, 2, 6)) if (jac and self.free_poses) else None
-        for i, j, sl in o.pairs:
-            for s, t, z, dz, d, x, off in ((i, j, za, dza, o.ray_a, o.uv_b, 0), (j, i, zb, dzb, o.ray_b, o.uv_a, M)):
-                lin, zt_ = stage2_linearize(z[sl], dz[sl], d[sl], poses[s], self.K[t], poses[t], x[sl],
-                                            with_pose=Jp is not None)
-                rs = slice(sl.start + off, sl.stop + off)
-                r[rs], Jt[rs], zt[rs] = lin.r, lin.J_theta, zt_
-                if Jp is not None:
-                    Jp[rs] = lin.J_pose
-        q2 = np.r_[o.q, o.q]
+        ra = None if rows is None else rows[:M]
+        rb = None if rows is None else rows[M:]
+        chunks = []
+        for direction, rr in ((0, ra), (1, rb)):
+            for i, j, ix in self._pair_rows(rr):
+                chunks.append((direction, i, j, ix))
+        n = sum(len(c[3]) for c in chunks)
+        r = np.empty((n, 2)); Jt = np.empty((n, 2, 1)); zt = np.empty(n); zs = np.empty(n)
+        Jp = np.empty((n, 2, 2, 6)) if (jac and self.free_poses) else None
+        var = np.empty(n, np.int64); q = np.empty(n); pose = np.empty((n, 2), np.int64)
+        k = 0
+        for direction, i, j, ix in chunks:
+            za, dza, zb, dzb = self._z(theta, ix, ix)
+            if direction == 0:
+                s_, t_, z, dz, d, x, vv = i, j, za, dza, o.ray_a[ix], o.uv_b[ix], V.var_a[ix]
+            else:
+                s_, t_, z, dz, d, x, vv = j, i, zb, dzb, o.ray_b[ix], o.uv_a[ix], V.var_b[ix]
+            lin, zt_ = stage2_linearize(z, dz, d, poses[s_], self.K[t_], poses[t_], x, with_pose=Jp is not None)
+            sl = slice(k, k + len(ix))
+            r[sl], Jt[sl], zt[sl], zs[sl], var[sl], q[sl] = lin.r, lin.J_theta, zt_, z, vv, o.q[ix]
+            pose[sl] = (s_, t_)
+            if Jp is not None:
+                Jp[sl] = lin.J_pose
+            k += len(ix)
         e = np.linalg.norm(r, axis=1)
-        bad = (zt <= 1e-6) | (np.r_[za, zb] <= 0)
+        bad = (zt <= 1e-6) | (zs <= 0)
         e[bad] = BEHIND_CAMERA_PX
-        cost = q2 * huber_loss(e, self.delta_2d)
-        w = q2 * huber_weight(e, self.delta_2d)
+        cost = q * huber_loss(e, self.delta_2d)
+        w = q * huber_weight(e, self.delta_2d)
         w[bad] = 0.0
         r[bad] = 0.0
-        pose = None
-        if Jp is not None:
-            pose = np.concatenate([np.stack([o.view_a, o.view_b], 1), np.stack([o.view_b, o.view_a], 1)])
-        term = ResidualTerm(Linearized(r, Jt, Jp), w, np.r_[v.var_a, v.var_b][:, None], pose)
+        term = ResidualTerm(Linearized(r, Jt, Jp), w, var[:, None], pose if Jp is not None else None)
         return term, cost, e
+
+    def stage2_order(self, values_halves: np.ndarray) -> np.ndarray:
+        """Identity helper: stage2(rows=None) returns halves in [a->b by pair, b->a by pair] order, which is
+        the obs order because obs rows are sorted by pair."""
+        return values_halves
 
     # ------------------------------------------------------------------ priors
     def prior_term(self, theta):
@@ -189,15 +226,28 @@ class LMSettings:
     rel_step_tol: float = 1e-5
     lambda_initial: float = 1e-4
     lambda_max: float = 1e8
+    global_rel_tol: float = 1e-4
 
 
-def _terms_and_costs(graph: RefinementGraph, stage: int, theta, poses, jac=True):
-    term, cost, _ = (graph.stage1 if stage == 1 else graph.stage2)(theta, poses, jac)
+def _terms_and_costs(graph: RefinementGraph, stage: int, theta, poses, jac=True, rows=None, prior_rows=None):
+    term, cost, _ = (graph.stage1 if stage == 1 else graph.stage2)(theta, poses, jac, rows)
     terms, costs, owners = [term], [cost], [term.var[:, 0]]
     pt, pc = graph.prior_term(theta)
     if pt is not None:
+        if prior_rows is not None:
+            pt = ResidualTerm(Linearized(pt.lin.r[prior_rows], pt.lin.J_theta[prior_rows]), pt.weight[prior_rows],
+                              pt.var[prior_rows])
+            pc = pc[prior_rows]
         terms.append(pt); costs.append(pc); owners.append(pt.var[:, 0])
     return terms, np.concatenate(costs), np.concatenate(owners)
+
+
+def _remap(terms, slot_of_var):
+    out = []
+    for t in terms:
+        v = t.var
+        out.append(ResidualTerm(t.lin, t.weight, np.where(v >= 0, slot_of_var[np.maximum(v, 0)], -1), t.pose))
+    return out
 
 
 def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, poses: list,
@@ -205,48 +255,70 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
                         log=None):
     """Minimise Stage ``stage`` (1 or 2) from (theta, poses); returns (theta, poses, StageReport).
 
-    ``groups`` (n_vars,) labels independent variable groups (None or free poses = one group).
+    ``groups`` (n_vars,) labels independent variable groups (None or free poses = one group). Each
+    iteration only the correspondences and variables of still-active groups are linearised and solved.
     ``solver`` = 'gtsam' (GTSAM elimination; the product path) or 'scipy' (benchmark reference).
     """
     t0 = time.perf_counter()
     rep = StageReport()
-    layout = graph.layout
+    V = graph.vars
     theta = theta.copy()
+    n = len(theta)
     if groups is None or graph.free_poses:
-        groups = np.zeros(len(theta), np.int64)
-    G = int(groups.max()) + 1 if len(groups) else 1
-    _, cost, owner = _terms_and_costs(graph, stage, theta, poses, jac=False)
+        groups = np.zeros(n, np.int64)
+    G = int(groups.max()) + 1 if n else 1
+    pack_comp = V.component if not V.log_scale else np.arange(n)
+    # block ownership: a block belongs to the group of its first variable (Stage I: both are in one group)
+    owner_blocks = V.var_a if stage == 1 else np.r_[V.var_a, V.var_b]
+    _, cost, _ = _terms_and_costs(graph, stage, theta, poses, jac=False)
     priors, pcost = graph.pose_priors(poses)
+    owner = np.r_[owner_blocks, np.arange(n)] if graph.prior_sigma is not None else owner_blocks
     gcost = np.bincount(groups[owner], cost, minlength=G)
     gcost[0] += pcost
     rep.cost_initial = float(gcost.sum())
     lam = np.full(G, settings.lambda_initial)
     active = np.ones(G, bool)
     it = 0
+    prev_total = gcost.sum()
     for it in range(1, settings.max_iterations + 1):
-        terms, _, _ = _terms_and_costs(graph, stage, theta, poses)
-        system = linear.accumulate(terms, layout)
-        dsys = linear.damped(system, layout, lam[groups], float(lam[0]) if graph.free_poses else 0.0)
+        act_var = active[groups]
+        rows = active[groups[owner_blocks]]
+        prior_rows = act_var if graph.prior_sigma is not None else None
+        terms, _, own = _terms_and_costs(graph, stage, theta, poses, True, rows, prior_rows)
+        avars = np.flatnonzero(act_var)
+        slot_local, n_slots = linear.pack(pack_comp[avars], graph.layout.dim)
+        slot_of_var = np.full(n, -1, np.int64)
+        slot_of_var[avars] = slot_local
+        layout = KeyLayout(n_slots, graph.layout.dim, graph.layout.n_poses,
+                           graph.layout.colamd or (not V.log_scale and n_slots and
+                                                   np.bincount(pack_comp[avars]).max() > graph.layout.dim))
+        system = linear.accumulate(_remap(terms, slot_of_var), layout)
+        lam_slot = np.zeros(n_slots)
+        lam_slot[slot_local] = lam[groups[avars]]
+        dsys = linear.damped(system, layout, lam_slot, float(lam[0]) if graph.free_poses else 0.0)
         ts = time.perf_counter()
         if solver == "gtsam":
-            dx, dp, _ = linear.solve(dsys, layout, priors, graph.describe_key)
+            dxs, dp, _ = linear.solve(dsys, layout, priors, graph.describe_key)
         else:
-            dx, dp = linear.solve_scipy(dsys, layout)
+            dxs, dp = linear.solve_scipy(dsys, layout)
         rep.seconds_linear_solve += time.perf_counter() - ts
-        dx[~active[groups]] = 0.0
+        rep.n_factors_gtsam = max(rep.n_factors_gtsam, layout.n_keys)
+        dx = np.zeros(n)
+        dx[avars] = dxs[slot_local]
         new_theta = theta + dx
         new_poses = graph.retract_poses(poses, dp)
-        _, ncost, _ = _terms_and_costs(graph, stage, new_theta, new_poses, jac=False)
+        _, ncost, nown = _terms_and_costs(graph, stage, new_theta, new_poses, False, rows, prior_rows)
         npriors, npcost = graph.pose_priors(new_poses)
-        ngcost = np.bincount(groups[owner], ncost, minlength=G)
+        ngcost = np.bincount(groups[nown], ncost, minlength=G)
         ngcost[0] += npcost
+        ngcost[~active] = gcost[~active]
         accept = active & (ngcost <= gcost)
         rel_dec = (gcost - ngcost) / np.maximum(gcost, 1e-300)
         step = np.zeros(G)
-        scale = np.abs(dx) / np.maximum(np.abs(theta), 1.0) if not graph.vars.log_scale else np.abs(dx)
+        scale = np.abs(dx) if V.log_scale else np.abs(dx) / np.maximum(np.abs(theta), 1.0)
         np.maximum.at(step, groups, scale)
-        if graph.free_poses:
-            step[0] = max(step[0], float(np.abs(dp).max()) if len(dp) else 0.0)
+        if graph.free_poses and len(dp):
+            step[0] = max(step[0], float(np.abs(dp).max()))
         acc_v = accept[groups]
         theta[acc_v] = new_theta[acc_v]
         if graph.free_poses and accept[0]:
@@ -256,10 +328,13 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
         lam = np.where(accept, np.maximum(lam / 10.0, 1e-12), lam * 10.0)
         done |= active & (lam > settings.lambda_max)
         active &= ~done
+        total = gcost.sum()
         if log is not None:
-            log(f"stage {stage} iter {it}: cost {gcost.sum():.6g}, active groups {int(active.sum())}/{G}")
-        if not active.any():
+            log(f"stage {stage} iter {it}: cost {total:.6g}, active groups {int(active.sum())}/{G}")
+        # global stop: the whole objective no longer moves (slow Huber tails of a few groups)
+        if not active.any() or (prev_total - total) < settings.global_rel_tol * max(total, 1e-300):
             break
+        prev_total = total
     rep.iterations = it
     rep.cost_final = float(gcost.sum())
     rep.converged_share = float(1.0 - active.mean())

@@ -19,7 +19,7 @@ from typing import Sequence
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
+from scipy.sparse.csgraph import connected_components, reverse_cuthill_mckee
 
 from mg_factor.errors import InputError
 from mg_factor.factors.consistency import rays
@@ -125,6 +125,29 @@ def build_observations(scene: Scene, depth: Sequence[np.ndarray], matches: Seque
 
 
 # --------------------------------------------------------------------------- per-pixel
+MAX_SUBPIXEL_OFFSET_REL = 0.01
+"""Sub-pixel depth offsets larger than this share of the depth (depth edges) are set to 0."""
+
+
+def _subpixel_offsets(depth, view, uv, pix, hw) -> np.ndarray:
+    import cv2
+    H, W = hw
+    off = np.zeros(len(view))
+    du = uv[:, 0] - pix % W
+    dv = uv[:, 1] - pix // W
+    for v in range(len(depth)):
+        s = view == v
+        if not s.any() or np.all(np.abs(du[s]) + np.abs(dv[s]) < 1e-9):
+            continue
+        Z = cv2.GaussianBlur(depth[v].astype(np.float32), (5, 5), 1.0).astype(np.float64)
+        gv, gu = np.gradient(Z)
+        o = gu.reshape(-1)[pix[s]] * du[s] + gv.reshape(-1)[pix[s]] * dv[s]
+        z = depth[v].reshape(-1)[pix[s]]
+        o[np.abs(o) > MAX_SUBPIXEL_OFFSET_REL * z] = 0.0
+        off[s] = o
+    return off
+
+
 class PixelVariables:
     """One z-depth variable (metres) per matched pixel; see module docstring."""
 
@@ -143,7 +166,10 @@ class PixelVariables:
         nv = len(uniq)
         g = sp.coo_matrix((np.ones(M), (ia, ib)), shape=(nv, nv))
         self.n_components, comp = connected_components(g, directed=False)
-        order = np.argsort(comp, kind="stable")          # number variables by track
+        # Number variables track by track (reverse Cuthill-McKee visits one component at a time and keeps
+        # a large component banded), so GTSAM keys of D consecutive variables hold whole small tracks.
+        order = np.asarray(reverse_cuthill_mckee((g + g.T).tocsr(), symmetric_mode=True), np.int64)
+        order = order[np.argsort(comp[order], kind="stable")]
         rank = np.empty(nv, np.int64)
         rank[order] = np.arange(nv)
         self.var_a, self.var_b = rank[ia], rank[ib]
@@ -154,6 +180,11 @@ class PixelVariables:
         self.n_vars = nv
         self.theta0 = self._gather(self.init_depth)
         self.z0_a = self.z0_b = None
+        self.max_component = int(np.bincount(self.component).max()) if nv else 0
+        # Sub-pixel offsets: the variable is the depth at the pixel centre; an endpoint at float (u, v)
+        # sees theta + grad(Z_tilde) . ((u, v) - pixel), the local plane of the (smoothed) initial depth.
+        self.off_a = _subpixel_offsets(self.init_depth, obs.view_a, obs.uv_a, obs.pix_a, self.hw)
+        self.off_b = _subpixel_offsets(self.init_depth, obs.view_b, obs.uv_b, obs.pix_b, self.hw)
 
     def _gather(self, maps):
         out = np.empty(self.n_vars)
@@ -162,8 +193,8 @@ class PixelVariables:
             out[s] = maps[v].reshape(-1)[self.pix_of_var[s]]
         return out
 
-    def depth(self, theta: np.ndarray, var: np.ndarray, z0: np.ndarray = None):
-        z = theta[var]
+    def depth(self, theta: np.ndarray, var: np.ndarray, off: np.ndarray = None):
+        z = theta[var] if off is None else theta[var] + off
         return z, np.ones_like(z)
 
     def depth_maps(self, theta: np.ndarray) -> list[np.ndarray]:

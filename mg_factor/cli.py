@@ -85,7 +85,7 @@ def _cmd_reconstruct(args) -> int:
                  f"{', '.join(v.name for v in scene.views)}")
     timings = {}
     with progress.stage("stereo_frontend", timings):
-        fr = run_stereo_frontend(scene, StereoConfig(), progress)
+        fr = run_stereo_frontend(scene, StereoConfig(max_view_angle_deg=args.max_view_angle), progress)
     result = run_pipeline(scene, fr.predictions, fr.correspondences, progress=progress)
     result.report["timings_s"] = {**timings, **result.report["timings_s"], "total": time.perf_counter() - t0}
     result.report["capture"] = {"path": str(loader.root), "format": type(loader).__name__, "camera": args.camera,
@@ -94,6 +94,41 @@ def _cmd_reconstruct(args) -> int:
     write_demo_outputs(result, Path(args.out))
     progress.log(f"wrote {Path(args.out) / 'report.json'}")
     print(json.dumps(_summary(result.report), indent=2))
+    return 0
+
+
+def _cmd_evaluate(args) -> int:
+    from mg_factor.evaluation.report import EvaluateConfig, run_evaluation
+    from mg_factor.progress import Progress
+
+    d = EvaluateConfig()
+    cfg = EvaluateConfig(
+        seeds=tuple(args.seeds) if args.seeds else d.seeds, n_views=args.views,
+        width=args.width, height=args.height, preset=args.preset,
+        sweep_views=() if args.no_sweep else tuple(range(args.sweep_min, args.sweep_max + 1)),
+        real_data=tuple(args.real_data or ()), colmap=not args.no_colmap)
+    summary = run_evaluation(Path(args.out), cfg, Progress(quiet=args.quiet))
+    keys = ("ablation", "ours", "colmap_sparse", "checks")
+    print(json.dumps({k: summary.get(k) for k in keys}, indent=2, default=str))
+    return 0
+
+
+def _cmd_compare_colmap(args) -> int:
+    from mg_factor.evaluation.report import CompareConfig, compare_colmap, is_colmap_workspace, load_colmap_workspace
+    from mg_factor.progress import Progress
+
+    progress = Progress(quiet=args.quiet)
+    if is_colmap_workspace(args.scene):
+        scene = load_colmap_workspace(args.scene)
+    else:
+        from mg_factor.datasets.base import LoaderConfig, open_capture
+        from mg_factor.datasets.sampling import choose_view_ids
+        loader = open_capture(args.scene, "auto", loader=LoaderConfig(long_side_px=args.long_side))
+        ids = None if args.view_ids is None else [int(x) for x in args.view_ids.split(",") if x.strip()]
+        scene = loader.load(choose_view_ids(loader, ids, args.views, 0))
+    out = compare_colmap(scene, Path(args.out), CompareConfig(export_workspace=not args.no_export), progress)
+    print(json.dumps({k: out.get(k) for k in ("ours", "colmap_sparse", "colmap_dense", "agreement")}, indent=2,
+                     default=str))
     return 0
 
 
@@ -148,9 +183,38 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0, help="view-sampling seed (default: %(default)s)")
     r.add_argument("--frontend", default="stereo", choices=["stereo"],
                    help="two-view front end: 'stereo' = rectified SGBM, no learned weights (default)")
+    r.add_argument("--max-view-angle", type=float, default=50.0,
+                   help="stereo: drop pairs whose viewing directions differ by more, degrees (default: %(default)s)")
     r.add_argument("--long-side", type=int, default=512, help="working resolution, long side px (default: %(default)s)")
     r.add_argument("--quiet", action="store_true", help="no progress lines")
     r.set_defaults(func=_cmd_reconstruct)
+    e = sub.add_parser("evaluate", help="ablation (scale recovery x refinement), view-count sweep, runtime "
+                       "breakdown and COLMAP comparison on synthetic scenes (+ real captures) -> report folder")
+    e.add_argument("--out", required=True, help="report folder (report.md, summary.json, CSV, PNG)")
+    e.add_argument("--seeds", type=int, nargs="+", default=None, help="synthetic scene seeds (default: 0 1 2)")
+    e.add_argument("--views", type=int, default=5, help="views per ablation scene (default: %(default)s)")
+    e.add_argument("--width", type=int, default=256, help="synthetic image width px (default: %(default)s)")
+    e.add_argument("--height", type=int, default=144, help="synthetic image height px (default: %(default)s)")
+    e.add_argument("--preset", default="smooth", choices=["smooth", "pixel_noise"],
+                   help="simulator error preset (default: %(default)s)")
+    e.add_argument("--sweep-min", type=int, default=2, help="fewest views in the sweep (default: %(default)s)")
+    e.add_argument("--sweep-max", type=int, default=9, help="most views in the sweep (default: %(default)s)")
+    e.add_argument("--no-sweep", action="store_true", help="skip the view-count sweep")
+    e.add_argument("--real-data", nargs="*", default=None,
+                   help="real capture folders (RGB-D sequence or GraspNet scene), e.g. ../shared/data/tabletop_box")
+    e.add_argument("--no-colmap", action="store_true", help="skip the COLMAP baselines")
+    e.add_argument("--quiet", action="store_true", help="no progress lines")
+    e.set_defaults(func=_cmd_evaluate)
+    c = sub.add_parser("compare-colmap", help="ours vs COLMAP (sparse; dense with CUDA) on your scene: a COLMAP "
+                       "workspace (images/ + sparse/) or a capture folder (GraspNet scene / RGB-D sequence)")
+    c.add_argument("scene", help="COLMAP workspace or capture folder")
+    c.add_argument("--out", required=True, help="output folder (compare.json, compare.md, colmap_workspace/)")
+    c.add_argument("--view-ids", default=None, help="capture folders: comma-separated view/frame ids")
+    c.add_argument("--views", type=int, default=5, help="capture folders: coverage-sampled views (default: %(default)s)")
+    c.add_argument("--long-side", type=int, default=512, help="capture folders: working long side px (default: %(default)s)")
+    c.add_argument("--no-export", action="store_true", help="do not write our depth as a COLMAP dense workspace")
+    c.add_argument("--quiet", action="store_true", help="no progress lines")
+    c.set_defaults(func=_cmd_compare_colmap)
     return p
 
 

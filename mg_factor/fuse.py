@@ -21,7 +21,7 @@ MobileSAM because the grasp detector wants object points only; ground-truth clou
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Sequence
 

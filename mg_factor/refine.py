@@ -118,6 +118,7 @@ class RefineResult:
             before and after each stage, numbers of variables and factors, dropped correspondences.
         graph: the final refinement graph (for ``mg_factor.uncertainty.depth_sigmas``).
         theta: final variable values (depth in m, or log-scale).
+        reverted: (n_vars,) bool, per-pixel variables reset to Z_tilde as inconsistent (None otherwise).
     """
 
     depth_stage1: DepthMaps
@@ -126,6 +127,7 @@ class RefineResult:
     stats: dict
     graph: object = field(default=None, repr=False, compare=False)
     theta: Optional[np.ndarray] = field(default=None, repr=False, compare=False)
+    reverted: Optional[np.ndarray] = field(default=None, repr=False, compare=False)
 
 
 def _view_groups(n: int, obs) -> list[list[int]]:
@@ -230,7 +232,7 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
     theta2, poses2, rep2 = fsolver.levenberg_marquardt(graph, 2, theta1, poses1, settings2,
                                                        np.arange(V.n_vars), config.solver)
     progress.log(f"refine stage II: {rep2.iterations} iterations, cost {rep2.cost_initial:.4g} -> {rep2.cost_final:.4g}")
-    n_reverted = 0
+    n_reverted, reverted = 0, None
     if config.mode == "pixel" and config.revert_inconsistent:
         _, _, e2 = graph.stage2(theta2, poses2, jac=False)
         best = np.full(V.n_vars, np.inf)
@@ -238,6 +240,7 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
         bad = best > config.delta_2d_px
         theta2 = np.where(bad, V.theta0, theta2)
         n_reverted = int(bad.sum())
+        reverted = bad
     stats["after_stage2"] = _reproj_stats(graph, theta2, poses2)
     stats["n_reverted_inconsistent"] = n_reverted
     timings.update(stage1=rep1.seconds, stage2=rep2.seconds, linear_solve=rep1.seconds_linear_solve + rep2.seconds_linear_solve)
@@ -249,4 +252,4 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
     conf = depth.conf
     d1 = DepthMaps(tuple(np.maximum(d, 0) for d in V.depth_maps(theta1)), conf)
     d2 = DepthMaps(tuple(np.maximum(d, 0) for d in V.depth_maps(theta2)), conf)
-    return RefineResult(d1, d2, tuple(np.asarray(T) for T in poses2), stats, graph, theta2)
+    return RefineResult(d1, d2, tuple(np.asarray(T) for T in poses2), stats, graph, theta2, reverted)

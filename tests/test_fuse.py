@@ -74,23 +74,7 @@ def box_scene(n_views=3) -> Scene:
 
 def exact_matches(scene: Scene, stride=1):
     """All-pairs correspondences from exact depth with an occlusion test (|z_proj - z_j| < 2 mm)."""
-    out = []
-    for i, vi in enumerate(scene.views):
-        for j, vj in enumerate(scene.views):
-            if i == j:
-                continue
-            uv = pixel_grid(*HW)[::stride, ::stride].reshape(-1, 2)
-            z = vi.depth[::stride, ::stride].reshape(-1).astype(np.float64)
-            ok = z > 0
-            pw = transform(vi.T_world_cam, backproject(uv[ok], z[ok], vi.K))
-            uvj, zj = project(transform(invert_rigid(vj.T_world_cam), pw), vj.K)
-            H, W = HW
-            r = np.rint(uvj).astype(int)
-            inb = (r[:, 0] >= 0) & (r[:, 0] < W) & (r[:, 1] >= 0) & (r[:, 1] < H) & (zj > 0)
-            vis = np.zeros(len(zj), bool)
-            vis[inb] = np.abs(vj.depth[r[inb, 1], r[inb, 0]] - zj[inb]) < 0.002
-            out.append(Correspondences(i, j, uv[ok][vis], uvj[vis], np.full(vis.sum(), 10.0)))
-    return out
+    return exact_matches_tol(scene, 0.002, stride)
 
 
 @pytest.fixture(scope="module")
@@ -319,3 +303,73 @@ def test_bad_inputs_are_reported(scene, matches):
     bad_sigma = tuple(np.full(HW, -1.0, np.float32) for _ in scene.views)
     with pytest.raises(InputError, match="sigma"):
         fuse(scene, exact_depth(scene, sigma=bad_sigma), matches)
+
+
+# --------------------------------------------------------------------------- real capture
+DATA = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "data" / "graspnet"
+
+
+@pytest.mark.realdata
+@pytest.mark.skipif(not DATA.is_dir(), reason="../shared/data/graspnet (GraspNet-1Billion sample) not present")
+def test_graspnet_sensor_depth_fuses_onto_the_table_frame():
+    """Fuse the 4 real GraspNet views' sensor depth: objects sit on the table plane z = 0 (exact there)."""
+    from mg_factor.datasets.graspnet import load_graspnet_scene
+
+    scene = load_graspnet_scene(DATA, camera="both")
+    assert len(scene) == 4 and all(v.instance_ids is not None for v in scene.views)
+    matches = exact_matches_tol(scene, tol=0.01)
+    depth = DepthMaps(tuple(v.depth for v in scene.views), tuple(np.full(scene.hw, 5.0, np.float32) for _ in scene.views))
+    objects = fuse(scene, depth, matches)                                 # default: objects (label > 0)
+    table = fuse(scene, depth, matches, seg=[v.instance_ids == 0 for v in scene.views])
+    assert len(objects) > 5000 and len(table) > 5000
+    z_obj, z_tab = objects.points[:, 2], table.points[:, 2]
+    on_table = np.abs(table.points[:, :2]).max(axis=1) < 0.25
+    assert abs(np.median(z_tab[on_table])) < 0.005                       # sensor noise is a few mm
+    assert np.percentile(z_obj, 1) > -0.01 and np.median(z_obj) > 0.01   # objects stand on the table
+
+
+def exact_matches_tol(scene: Scene, tol: float, stride: int = 4):
+    """Correspondences by reprojecting reference depth, kept where the other view's depth agrees within tol."""
+    H, W = scene.hw
+    out = []
+    for i, vi in enumerate(scene.views):
+        for j, vj in enumerate(scene.views):
+            if i == j:
+                continue
+            uv = pixel_grid(H, W)[::stride, ::stride].reshape(-1, 2)
+            z = vi.depth[::stride, ::stride].reshape(-1).astype(np.float64)
+            ok = z > 0
+            pw = transform(vi.T_world_cam, backproject(uv[ok], z[ok], vi.K))
+            uvj, zj = project(transform(invert_rigid(vj.T_world_cam), pw), vj.K)
+            r = np.rint(uvj).astype(int)
+            inb = (r[:, 0] >= 0) & (r[:, 0] < W) & (r[:, 1] >= 0) & (r[:, 1] < H) & (zj > 0)
+            vis = np.zeros(len(zj), bool)
+            vis[inb] = np.abs(vj.depth[r[inb, 1], r[inb, 0]] - zj[inb]) < tol
+            out.append(Correspondences(i, j, uv[ok][vis], uvj[vis], np.full(vis.sum(), 10.0)))
+    return out
+
+
+def test_sigma_calibration_of_fused_points(scene, matches):
+    """Depth errors drawn from N(0, sigma^2) per pixel: 2-sigma coverage ~95 % unmerged, more when merged."""
+    from mg_factor.evaluation.cloud_metrics import point_errors_along_ray, sigma_calibration
+
+    rng = np.random.default_rng(7)
+    sig = [np.where(np.arange(HW[1])[None, :] < 64, 0.001, 0.004) * np.ones(HW) for _ in scene.views]
+    noisy = tuple((v.depth + rng.normal(size=HW) * s * (v.depth > 0)).astype(np.float32)
+                  for v, s in zip(scene.views, sig))
+    depth = DepthMaps(noisy, tuple(np.full(HW, 5.0, np.float32) for _ in scene.views),
+                      tuple(s.astype(np.float32) for s in sig))
+    raw = fuse(scene, depth, matches, FuseConfig(merge_voxel_m=0, n_min=0))
+    e = point_errors_along_ray(raw, scene)
+    # Error along the ray of an unmerged point is exactly |dz| * |ray| / z.
+    ray = np.linalg.norm(backproject(raw.pixel.astype(float), np.ones(len(raw)), K), axis=1)
+    dz = np.array([noisy[k][r, u] - scene.views[k].depth[r, u] for k, (u, r) in zip(raw.view, raw.pixel)])
+    np.testing.assert_allclose(e, np.abs(dz) * ray, rtol=1e-4, atol=1e-7)
+    cal = sigma_calibration(raw, scene)
+    assert 0.93 < cal["coverage_2sigma"] < 0.98 and cal["spearman"] > 0.3
+    # Merging on a 5 mm grid (~4 points per voxel here): the 'bound' sigma stays calibrated; the
+    # inverse-variance one shrinks below the error that voxel averaging itself adds.
+    bound = sigma_calibration(fuse(scene, depth, matches, FuseConfig(merge_voxel_m=0.005, n_min=0)), scene)
+    iv = sigma_calibration(fuse(scene, depth, matches, FuseConfig(merge_voxel_m=0.005, n_min=0,
+                                                                  sigma_merge="inverse_variance")), scene)
+    assert bound["coverage_2sigma"] > 0.93 and iv["coverage_2sigma"] < bound["coverage_2sigma"] - 0.03

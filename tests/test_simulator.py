@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import cv2
 import numpy as np
 import pytest
 from scipy.stats import spearmanr
@@ -98,7 +99,6 @@ def test_flying_pixels_sit_at_discontinuities(scene, sims):
     dh = np.abs(np.diff(logZ, axis=1)) > CFG.edge_log_jump
     jump[:, 1:] |= dh
     jump[:, :-1] |= dh
-    import cv2
     near = cv2.dilate(jump.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
     dv = np.abs(np.diff(logZ, axis=0)) > CFG.edge_log_jump
     near |= cv2.dilate(np.pad(dv, ((0, 1), (0, 0))).astype(np.uint8), np.ones((7, 7), np.uint8)) > 0

@@ -69,3 +69,50 @@ def evaluate_fused(cloud, scene, config=None, seg: Optional[Sequence[np.ndarray]
     if any(v.depth is None for v in scene.views):
         return None
     return cloud_metrics(cloud, gt_cloud(scene, config or FuseConfig(), seg), threshold_m)
+
+
+def point_errors_along_ray(cloud, scene) -> np.ndarray:
+    """True error of each fused point along the ray of its source view, metres (NaN where unknown).
+
+    The point p (source camera frame) projects to a pixel whose reference depth z_ref gives the true
+    surface point on the same ray, p * z_ref / z; the error is |p| * |1 - z_ref / z|. This is the quantity
+    the per-point ``sigma`` describes. Pixels without reference depth give NaN.
+    """
+    from mg_factor.types import invert_rigid, project, transform
+
+    err = np.full(len(cloud), np.nan)
+    for k, v in enumerate(scene.views):
+        sel = np.flatnonzero(cloud.view == k)
+        if v.depth is None or len(sel) == 0:
+            continue
+        p = transform(invert_rigid(v.T_world_cam), cloud.points[sel])
+        uv, z = project(p, v.K)
+        H, W = v.hw
+        u, r = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
+        ok = (z > 0) & (u >= 0) & (u < W) & (r >= 0) & (r < H)
+        z_ref = np.zeros(len(sel))
+        z_ref[ok] = v.depth[r[ok], u[ok]]
+        ok &= z_ref > 0
+        err[sel[ok]] = np.linalg.norm(p[ok], axis=1) * np.abs(1 - z_ref[ok] / z[ok])
+    return err
+
+
+def sigma_calibration(cloud, scene, k: float = 2.0) -> Optional[dict]:
+    """How well the per-point sigma predicts the true error (points with sigma > 0 and a reference).
+
+    Returns {coverage_2sigma (share with error <= k sigma; ~0.954 for calibrated Gaussian errors at k = 2),
+    spearman (rank correlation of sigma and error), median_z (median error / sigma), n}; None when no
+    point has both.
+    """
+    from scipy.stats import spearmanr
+
+    if any(v.depth is None for v in scene.views):
+        return None
+    e = point_errors_along_ray(cloud, scene)
+    ok = np.isfinite(e) & (cloud.sigma > 0)
+    if ok.sum() < 3:
+        return None
+    e, s = e[ok], cloud.sigma[ok]
+    rho = spearmanr(s, e).statistic if np.ptp(s) > 0 else float("nan")
+    return {"coverage_2sigma": float(np.mean(e <= k * s)), "spearman": float(rho),
+            "median_z": float(np.median(e / s)), "n": int(ok.sum())}

@@ -10,7 +10,8 @@ For an ordered pair (i, j) both pointmaps live in camera i's frame, so every pix
 2. **3D validity.** Keep p only if ``|X_ii(p) - X_ij(x_j)| <= max_dist_rel * z_ij``: rejects occluded and
    out-of-overlap pixels, whose ray hits another surface in image i.
 3. **Descriptor refinement.** Move p to the argmax of ``D_ij(x_j) . D_ii(q)`` over a (2r+1)^2 window
-   around it, coarse to fine: windows of shrinking dilation (default +-6 px in steps of 2, then +-1 px).
+   around it, coarse to fine: windows of shrinking dilation (default +-6 px in steps of 2 on 2x2-averaged
+   descriptors, then +-2 px at full resolution).
 4. **Confidence.** ``Q = sqrt(Q_ii(x_i) Q_ij(x_j))`` (paper eq. 3); keep ``Q > tau_Q``.
 
 Everything is vectorised over all query pixels and over several pairs at once in torch (CPU or CUDA).
@@ -42,9 +43,10 @@ class MatchingConfig:
         lm_lambda: initial LM damping (relative to the Gauss-Newton diagonal). Default 1e-3.
         max_ray_residual: reject when the converged ray error |r_i(p) - ray_j| exceeds this (radians). Default 0.01.
         max_dist_rel: 3D validity check: reject when |X_ii(p) - X_ij(x_j)| > max_dist_rel * z_ij. Default 0.05.
-        refine_windows: descriptor refinement, coarse to fine: (radius r, dilation d) per step, each a
-            (2r+1)^2 window with d pixels between samples centred on the current match; () disables.
-            Default ((3, 2), (1, 1)): +-6 px in steps of 2, then +-1 px (reach 7 px, 58 descriptor dots).
+        refine_windows: descriptor refinement, coarse to fine: (radius r, dilation f) per step, each a
+            (2r+1)^2 window with f pixels between samples around the current match, on descriptors
+            averaged over f x f blocks when f > 1 (anti-aliased); () disables. Default ((3, 2), (2, 1)):
+            +-6 px in steps of 2, then +-2 px at full resolution (reach 8 px, 74 descriptor dots).
         keep_subpixel: when the descriptor argmax is the pixel nearest to the projective solution, keep the
             sub-pixel projective location instead of the integer pixel. Default True.
         border_px: reject matches whose pixel in image i lies closer than this to the border, pixels. Default 1.
@@ -58,7 +60,7 @@ class MatchingConfig:
     lm_lambda: float = 1e-3
     max_ray_residual: float = 0.01
     max_dist_rel: float = 0.05
-    refine_windows: tuple[tuple[int, int], ...] = ((3, 2), (1, 1))
+    refine_windows: tuple[tuple[int, int], ...] = ((3, 2), (2, 1))
     keep_subpixel: bool = True
     border_px: int = 1
     pairs_per_batch: int = 10
@@ -78,16 +80,17 @@ def _unit(x: torch.Tensor) -> torch.Tensor:
 
 def _ray_stack(X: torch.Tensor) -> torch.Tensor:
     """B x H x W x 3 pointmaps -> B x 9 x H x W image of unit rays and their d/du, d/dv (central differences)."""
-    r = _unit(X)
+    x = X.permute(0, 3, 1, 2)
+    r = x / x.norm(dim=1, keepdim=True).clamp_min(1e-12)  # B x 3 x H x W, channel-first for grid_sample
     gu = torch.empty_like(r)
-    gu[:, :, 1:-1] = 0.5 * (r[:, :, 2:] - r[:, :, :-2])
-    gu[:, :, 0] = r[:, :, 1] - r[:, :, 0]
-    gu[:, :, -1] = r[:, :, -1] - r[:, :, -2]
+    gu[..., 1:-1] = 0.5 * (r[..., 2:] - r[..., :-2])
+    gu[..., 0] = r[..., 1] - r[..., 0]
+    gu[..., -1] = r[..., -1] - r[..., -2]
     gv = torch.empty_like(r)
-    gv[:, 1:-1] = 0.5 * (r[:, 2:] - r[:, :-2])
-    gv[:, 0] = r[:, 1] - r[:, 0]
-    gv[:, -1] = r[:, -1] - r[:, -2]
-    return torch.cat([r, gu, gv], dim=-1).permute(0, 3, 1, 2).contiguous()
+    gv[..., 1:-1, :] = 0.5 * (r[..., 2:, :] - r[..., :-2, :])
+    gv[..., 0, :] = r[..., 1, :] - r[..., 0, :]
+    gv[..., -1, :] = r[..., -1, :] - r[..., -2, :]
+    return torch.cat([r, gu, gv], dim=1)
 
 
 def _sample(img: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
@@ -196,9 +199,9 @@ def _match_batch(preds: Sequence[PairPrediction], config: MatchingConfig, dev) -
             n = torch.nonzero(valid[b], as_tuple=True)[0]
             if n.numel() == 0:
                 continue
-            D_ii = torch.from_numpy(pr.D_ii).to(dev).reshape(H * W, -1)
-            d_q = torch.from_numpy(pr.D_ij).to(dev)[gv[n], gu[n]]
-            ref = _refine(D_ii, H, W, d_q, p_int[b, n], config.refine_windows)
+            D_ii = torch.from_numpy(pr.D_ii).to(dev)
+            D_ij = torch.from_numpy(pr.D_ij).to(dev)
+            ref = _refine(D_ii, D_ij, grid[n], p_int[b, n], config.refine_windows)
             pf = ref.to(p.dtype)
             if config.keep_subpixel:
                 same = (ref == p_int[b, n]).all(dim=-1)
@@ -230,19 +233,50 @@ def _window_offsets(radius: int, dilation: int, device) -> torch.Tensor:
     return torch.stack([du.reshape(-1), dv.reshape(-1)], dim=-1)  # K x 2 (du, dv)
 
 
-def _refine(D_flat: torch.Tensor, H: int, W: int, d_q: torch.Tensor, p: torch.Tensor,
+def _pooled(D: torch.Tensor, f: int) -> torch.Tensor:
+    """H x W x d descriptors -> (H // f) x (W // f) x d means over f x f blocks, re-normalised."""
+    H, W, _ = D.shape
+    h, w = H // f, W // f
+    P = sum(D[a:h * f:f, b:w * f:f] for a in range(f) for b in range(f))  # strided sums: fast on CPU
+    return _unit(P)
+
+
+def _argmax_window(table: torch.Tensor, h: int, w: int, d_q: torch.Tensor, c: torch.Tensor, radius: int):
+    """Best of the (2r+1)^2 cells around integer cells c (M x 2) of an (h*w) x d table, by dot with d_q."""
+    cand = c[:, None, :] + _window_offsets(radius, 1, c.device)  # M x K x 2
+    cu = cand[..., 0].clamp(0, w - 1)
+    cv = cand[..., 1].clamp(0, h - 1)
+    score = torch.einsum("mkd,md->mk", F.embedding(cv * w + cu, table), d_q)
+    best = score.argmax(dim=1, keepdim=True)
+    return torch.cat([cu.gather(1, best), cv.gather(1, best)], dim=1)
+
+
+def _refine(D_i: torch.Tensor, D_j: torch.Tensor, x_j: torch.Tensor, p: torch.Tensor,
             windows: Sequence[tuple[int, int]]) -> torch.Tensor:
     """Move integer pixels p (M x 2) of image i to the best descriptor match, window by window.
 
-    ``D_flat`` is image i's (H*W) x d descriptor table, ``d_q`` the M x d query descriptors of image j.
+    ``D_i``, ``D_j``: H x W x d descriptors of images i and j; ``x_j``: M x 2 integer query pixels of j.
+    A window (r, f) with f > 1 searches +-r cells of f x f pooled descriptors (a dilated window on
+    anti-aliased descriptors, so the fine-scale descriptor content cannot alias into false peaks); the
+    query descriptor is the mean over the same f x f block around x_j. f = 1 is a plain full-resolution
+    window.
     """
-    for radius, dilation in windows:
-        cand = p[:, None, :] + _window_offsets(radius, dilation, p.device)  # M x K x 2
-        cu = cand[..., 0].clamp(0, W - 1)
-        cv = cand[..., 1].clamp(0, H - 1)
-        score = torch.einsum("mkd,md->mk", F.embedding(cv * W + cu, D_flat), d_q)
-        best = score.argmax(dim=1, keepdim=True)
-        p = torch.cat([cu.gather(1, best), cv.gather(1, best)], dim=1)
+    H, W, d = D_i.shape
+    for radius, f in windows:
+        lo = (f - 1) // 2  # block of x_j: [x_j - lo, x_j - lo + f - 1]
+        if f == 1:
+            d_q = D_j[x_j[:, 1], x_j[:, 0]]
+            p = _argmax_window(D_i.reshape(H * W, d), H, W, d_q, p, radius)
+            continue
+        o = torch.arange(f, device=p.device) - lo
+        bu = (x_j[:, 0:1] + o.repeat(f)[None]).clamp(0, W - 1)
+        bv = (x_j[:, 1:2] + o.repeat_interleave(f)[None]).clamp(0, H - 1)
+        d_q = _unit(D_j[bv, bu].mean(dim=1))
+        P = _pooled(D_i, f)
+        h, w = P.shape[:2]
+        c = torch.div(p + lo, f, rounding_mode="floor")  # cell whose block [f c - lo, ...] holds p
+        c = _argmax_window(P.reshape(h * w, d), h, w, d_q, c, radius)
+        p = c * f + lo
     return p
 
 

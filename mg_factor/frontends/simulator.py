@@ -30,15 +30,15 @@ Q maps of simulate_predictions for the same seed.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 from typing import Optional, Sequence
 
 import cv2
 import numpy as np
 
 from mg_factor.errors import InputError
-from mg_factor.types import Correspondences, PairPrediction, Scene, View, backproject, invert_rigid, \
-    pixel_grid, project, sample_bilinear, transform
+from mg_factor.types import Correspondences, PairPrediction, Scene, View, backproject, pixel_grid, project, \
+    sample_bilinear
 
 
 @dataclass(frozen=True)
@@ -257,8 +257,12 @@ _S_SCALE, _S_DIST_I, _S_DIST_J, _S_NOISE_I, _S_NOISE_J, _S_CONF, _S_Q, _S_DESC, 
 
 
 def _tf(T: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """``transform`` on (..., 3) arrays through one 2D matmul (numpy's batched path is ~20x slower)."""
-    return (p.reshape(-1, 3) @ T[:3, :3].T + T[:3, 3]).reshape(p.shape)
+    """``transform`` on (..., 3) arrays, written out per row: ~10x faster than a tall-skinny BLAS matmul
+    (which is slow and thread-contended on small CPU machines)."""
+    out = np.empty(p.shape, dtype=np.float64)
+    for r in range(3):
+        out[..., r] = p[..., 0] * T[r, 0] + p[..., 1] * T[r, 1] + p[..., 2] * T[r, 2] + T[r, 3]
+    return out
 
 
 def _rng(seed: int, i: int, j: int, stream: int) -> np.random.Generator:
@@ -376,8 +380,10 @@ class _GroundTruth:
                 wl = np.exp(rng.uniform(*np.log(c.descriptor_wavelengths_m), c.descriptor_dim))
                 self._desc_W = d * (2 * np.pi / wl)[:, None]
                 self._desc_b = rng.uniform(0, 2 * np.pi, c.descriptor_dim)
-            P = t["P_world"].reshape(-1, 3)
-            D = np.cos(P @ self._desc_W.T + self._desc_b).astype(np.float32).reshape(*t["Z"].shape, -1)
+            P = t["P_world"].astype(np.float32)
+            Wd = self._desc_W.astype(np.float32)
+            D = np.cos(P[..., :1] * Wd[:, 0] + P[..., 1:2] * Wd[:, 1] + P[..., 2:] * Wd[:, 2]
+                       + self._desc_b.astype(np.float32))
             t["D"] = D / np.sqrt(np.einsum("hwk,hwk->hw", D, D))[..., None]
         return t["D"]
 

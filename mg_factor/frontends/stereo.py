@@ -9,9 +9,11 @@ unchanged on real captures without learned weights. Per unordered pair (a, b):
    stereo cannot handle are dropped with a reason (``StereoResult.dropped``) and logged.
 2. Rectification: ``cv2.stereoRectify`` gives the rectifying rotations (a vertical rectification is
    turned by 90 degrees so the baseline is always along x). The rectified cameras get one shared focal
-   length (the larger of the two views', so no view loses resolution), shared rows (cy) and one canvas
-   size, but each its own cx so each image's content sits in the canvas; a rectification that would
-   magnify parts of an image very unevenly or need a huge canvas is dropped ("too distorting").
+   length (the larger of the two views', so no view loses resolution), shared rows (cy, cropped to the
+   rows both images cover) and one canvas size, but each its own cx: the cx difference centres the
+   searched disparities on 0 and the canvas is padded by the largest |disparity| on both sides (SGBM
+   leaves those border columns unmatched). A rectification that would magnify parts of an image very
+   unevenly or need a huge canvas is dropped ("too distorting").
 3. ``cv2.StereoSGBM`` in both directions (the right-to-left run on mirrored images), left-right check.
 4. Back to the original pixel grids: each original pixel's ray is mapped into the rectified image
    (``cv2.undistortPoints`` with R, P), the disparity is read there (bilinear only when the 4 neighbours
@@ -41,8 +43,8 @@ import numpy as np
 from scipy import ndimage
 
 from mg_factor.errors import DegenerateError, InputError
-from mg_factor.types import Correspondences, PairPrediction, Scene, View, backproject, invert_rigid, \
-    pixel_grid, project, transform
+from mg_factor.types import Correspondences, PairPrediction, Scene, View, backproject, pixel_grid, project, \
+    transform
 
 log = logging.getLogger(__name__)
 
@@ -53,22 +55,25 @@ class StereoConfig:
 
     depth_range_m: tuple[float, float] = (0.15, 2.0)
     """Depths searched by SGBM, metres (default 0.15-2.0: tabletop captures); sets the disparity range."""
-    max_view_angle_deg: float = 45.0
-    """Pairs whose optical axes differ by more are dropped (degrees; default 45)."""
+    max_view_angle_deg: float = 50.0
+    """Pairs whose optical axes differ by more are dropped (degrees; default 50). Measured on the real
+    captures: pairs up to ~43 deg keep a 4-10 mm median error, at 55-57 deg some pairs fail (> 4 cm)."""
     min_baseline_ratio: float = 0.02
     """Pairs with baseline / nominal depth below this are dropped: disparities too small (default 0.02)."""
-    max_baseline_ratio: float = 0.6
-    """Pairs with baseline / nominal depth above this are dropped: too wide for block matching (default 0.6)."""
+    max_baseline_ratio: float = 1.0
+    """Pairs with baseline / nominal depth above this are dropped: too wide for block matching (default 1.0;
+    converging pairs reach it near 60 deg, so the view angle usually decides)."""
     min_overlap: float = 0.2
     """Pairs where less than this share of one view's pixels (rays at the nominal depth) land in the other
     are dropped (default 0.2)."""
-    max_canvas_ratio: float = 4.0
-    """Drop a pair whose rectified canvas would exceed this many times the original pixel count (default 4)."""
-    max_magnification_ratio: float = 4.0
+    max_canvas_ratio: float = 10.0
+    """Drop a pair whose rectified canvas would exceed this many times the original pixel count (default 10)."""
+    max_magnification_ratio: float = 10.0
     """Drop a pair whose rectifying homography magnifies one part of an image more than this many times
-    another part (default 4)."""
-    max_disparities: int = 256
-    """Largest SGBM disparity search range, pixels (multiple of 16; the near depth limit is raised to fit)."""
+    another part (default 10)."""
+    max_disparities: int = 320
+    """Largest SGBM disparity search range, pixels (multiple of 16; default 320). When the depth range needs
+    more, the window is centred on the nominal depth."""
     block_size: int = 5
     """SGBM block size, pixels (odd; default 5)."""
     p1: int = 8
@@ -244,8 +249,11 @@ def rectify_pair(scene: Scene, a: int, b: int, config: StereoConfig = StereoConf
     # SGBM leaves columns x < max(d) and x >= W + min(d) unmatched, so content must sit inside the pad.
     lo, hi = config.depth_range_m
     fb = f * abs(bx)
-    span = min(fb / lo - fb / hi, config.max_disparities - 16.0)  # the near limit is raised to fit
-    offset = -(fb / hi + 0.5 * span)
+    d_far, d_near = fb / hi, fb / lo
+    span = min(d_near - d_far, config.max_disparities - 16.0)
+    # A capped window is centred on the nominal depth (and kept inside the configured depth range).
+    d_mid = float(np.clip(fb / z_nom, d_far + 0.5 * span, d_near - 0.5 * span))
+    offset = -d_mid
     disp_min = int(np.floor(-0.5 * span))
     num = max(16, int(np.ceil((span + 2) / 16.0)) * 16)
     pad = max(abs(disp_min), abs(disp_min + num)) + 1
