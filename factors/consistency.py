@@ -108,29 +108,39 @@ def stage1_linearize(z_a, dz_a, d_a, T_a, z_b, dz_b, d_b, T_b, with_pose: bool =
     return Linearized(r, Jt, Jp)
 
 
-def stage2_linearize(z, dz, d, T_s, K_t, T_t, x_t, with_pose: bool = False):
+def stage2_linearize(z, dz, d, T_s, K_t, T_t, x_t, with_pose: bool = False, jac: bool = True):
     """Stage II half: project the source point ``T_s (z d)`` into target view t, minus the observed x_t.
 
     Returns (Linearized with r (n, 2), J_theta (n, 2, 1), J_pose (n, 2, 2, 6) [source, target]),
-    and the target-frame depth (n,) so callers can reject points behind the camera.
+    and the target-frame depth (n,) so callers can reject points behind the camera. ``jac=False`` skips
+    the Jacobians (J_theta None).
     """
     Rs, ts, Rt, tt = T_s[:3, :3], T_s[:3, 3], T_t[:3, :3], T_t[:3, 3]
-    p_s = d * z[:, None]
-    p_w = p_s @ Rs.T + ts
-    p_t = (p_w - tt) @ Rt                     # R_t^T (p_w - t_t)
-    uv, Jpi = project_jac(p_t, K_t)
-    r = uv - x_t
     M = Rt.T @ Rs                              # d p_t / d p_s
-    Jt = (Jpi @ (d @ M.T)[:, :, None]) * dz[:, None, None]
+    q = d @ M.T                                # d p_t / d z
+    p_t = q * z[:, None] + (ts - tt) @ Rt      # R_t^T (R_s z d + t_s - t_t)
+    X, Y, Z = p_t[:, 0], p_t[:, 1], p_t[:, 2]
+    iz = 1.0 / np.where(np.abs(Z) < 1e-12, 1e-12, Z)
+    fx, sk, cx, fy, cy = K_t[0, 0], K_t[0, 1], K_t[0, 2], K_t[1, 1], K_t[1, 2]
+    a = (fx * X + sk * Y) * iz
+    b = fy * Y * iz
+    r = np.stack([a + cx - x_t[:, 0], b + cy - x_t[:, 1]], axis=1)
+    if not jac:
+        return Linearized(r, None, None), Z
+    Jt = np.empty((len(r), 2, 1))
+    Jt[:, 0, 0] = ((fx * q[:, 0] + sk * q[:, 1]) - a * q[:, 2]) * iz * dz
+    Jt[:, 1, 0] = (fy * q[:, 1] - b * q[:, 2]) * iz * dz
     Jp = None
     if with_pose:
+        _, Jpi = project_jac(p_t, K_t)
+        p_s = d * z[:, None]
         Jp = np.empty((len(r), 2, 2, 6))
         Jp[:, :, 0] = Jpi @ (Rt.T @ point_pose_jac(Rs, p_s))
         Jt_pose = np.empty((len(r), 3, 6))    # d (T_t^-1 p_w) / d xi_t = [[p_t]x, -I]
         Jt_pose[:, :, :3] = skew(p_t)
         Jt_pose[:, :, 3:] = -np.eye(3)
         Jp[:, :, 1] = Jpi @ Jt_pose
-    return Linearized(r, Jt, Jp), p_t[:, 2]
+    return Linearized(r, Jt, Jp), Z
 
 
 # --------------------------------------------------------------------------- GTSAM CustomFactor versions

@@ -146,7 +146,7 @@ class RefinementGraph:
             for i, j, ix in self._pair_rows(rr):
                 chunks.append((direction, i, j, ix))
         n = sum(len(c[3]) for c in chunks)
-        r = np.empty((n, 2)); Jt = np.empty((n, 2, 1)); zt = np.empty(n); zs = np.empty(n)
+        r = np.empty((n, 2)); Jt = np.empty((n, 2, 1)) if jac else None; zt = np.empty(n); zs = np.empty(n)
         Jp = np.empty((n, 2, 2, 6)) if (jac and self.free_poses) else None
         var = np.empty(n, np.int64); q = np.empty(n); pose = np.empty((n, 2), np.int64)
         k = 0
@@ -156,9 +156,12 @@ class RefinementGraph:
                 s_, t_, z, dz, d, x, vv = i, j, za, dza, o.ray_a[ix], o.uv_b[ix], V.var_a[ix]
             else:
                 s_, t_, z, dz, d, x, vv = j, i, zb, dzb, o.ray_b[ix], o.uv_a[ix], V.var_b[ix]
-            lin, zt_ = stage2_linearize(z, dz, d, poses[s_], self.K[t_], poses[t_], x, with_pose=Jp is not None)
+            lin, zt_ = stage2_linearize(z, dz, d, poses[s_], self.K[t_], poses[t_], x, with_pose=Jp is not None,
+                                        jac=jac)
             sl = slice(k, k + len(ix))
-            r[sl], Jt[sl], zt[sl], zs[sl], var[sl], q[sl] = lin.r, lin.J_theta, zt_, z, vv, o.q[ix]
+            r[sl], zt[sl], zs[sl], var[sl], q[sl] = lin.r, zt_, z, vv, o.q[ix]
+            if jac:
+                Jt[sl] = lin.J_theta
             pose[sl] = (s_, t_)
             if Jp is not None:
                 Jp[sl] = lin.J_pose
@@ -242,6 +245,19 @@ def _terms_and_costs(graph: RefinementGraph, stage: int, theta, poses, jac=True,
     return terms, np.concatenate(costs), np.concatenate(owners)
 
 
+def _group_max(x, groups, G):
+    if G == len(x) and np.array_equal(groups, np.arange(G)):
+        return x.copy()
+    if len(x) and np.all(groups[1:] >= groups[:-1]):        # sorted labels: segment maxima
+        starts = np.flatnonzero(np.r_[True, groups[1:] != groups[:-1]])
+        out = np.zeros(G)
+        out[groups[starts]] = np.maximum.reduceat(x, starts)
+        return out
+    out = np.zeros(G)
+    np.maximum.at(out, groups, x)
+    return out
+
+
 def _remap(terms, slot_of_var):
     out = []
     for t in terms:
@@ -314,9 +330,8 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
         ngcost[~active] = gcost[~active]
         accept = active & (ngcost <= gcost)
         rel_dec = (gcost - ngcost) / np.maximum(gcost, 1e-300)
-        step = np.zeros(G)
         scale = np.abs(dx) if V.log_scale else np.abs(dx) / np.maximum(np.abs(theta), 1.0)
-        np.maximum.at(step, groups, scale)
+        step = _group_max(scale, groups, G)
         if graph.free_poses and len(dp):
             step[0] = max(step[0], float(np.abs(dp).max()))
         acc_v = accept[groups]

@@ -129,7 +129,7 @@ MAX_SUBPIXEL_OFFSET_REL = 0.01
 """Sub-pixel depth offsets larger than this share of the depth (depth edges) are set to 0."""
 
 
-def _subpixel_offsets(depth, view, uv, pix, hw) -> np.ndarray:
+def _subpixel_offsets(depth, view, uv, pix, hw, cache: dict) -> np.ndarray:
     import cv2
     H, W = hw
     off = np.zeros(len(view))
@@ -139,8 +139,11 @@ def _subpixel_offsets(depth, view, uv, pix, hw) -> np.ndarray:
         s = view == v
         if not s.any() or np.all(np.abs(du[s]) + np.abs(dv[s]) < 1e-9):
             continue
-        Z = cv2.GaussianBlur(depth[v].astype(np.float32), (5, 5), 1.0).astype(np.float64)
-        gv, gu = np.gradient(Z)
+        if v not in cache:
+            Z = cv2.GaussianBlur(depth[v].astype(np.float32), (5, 5), 1.0)
+            cache[v] = (cv2.Sobel(Z, cv2.CV_32F, 0, 1, ksize=1, scale=0.5).astype(np.float64),
+                        cv2.Sobel(Z, cv2.CV_32F, 1, 0, ksize=1, scale=0.5).astype(np.float64))
+        gv, gu = cache[v]
         o = gu.reshape(-1)[pix[s]] * du[s] + gv.reshape(-1)[pix[s]] * dv[s]
         z = depth[v].reshape(-1)[pix[s]]
         o[np.abs(o) > MAX_SUBPIXEL_OFFSET_REL * z] = 0.0
@@ -168,8 +171,12 @@ class PixelVariables:
         self.n_components, comp = connected_components(g, directed=False)
         # Number variables track by track (reverse Cuthill-McKee visits one component at a time and keeps
         # a large component banded), so GTSAM keys of D consecutive variables hold whole small tracks.
-        order = np.asarray(reverse_cuthill_mckee((g + g.T).tocsr(), symmetric_mode=True), np.int64)
-        order = order[np.argsort(comp[order], kind="stable")]
+        sizes = np.bincount(comp)
+        if sizes.max() > 32:
+            order = np.asarray(reverse_cuthill_mckee((g + g.T).tocsr(), symmetric_mode=True), np.int64)
+            order = order[np.argsort(comp[order], kind="stable")]
+        else:
+            order = np.argsort(comp, kind="stable")
         rank = np.empty(nv, np.int64)
         rank[order] = np.arange(nv)
         self.var_a, self.var_b = rank[ia], rank[ib]
@@ -183,8 +190,9 @@ class PixelVariables:
         self.max_component = int(np.bincount(self.component).max()) if nv else 0
         # Sub-pixel offsets: the variable is the depth at the pixel centre; an endpoint at float (u, v)
         # sees theta + grad(Z_tilde) . ((u, v) - pixel), the local plane of the (smoothed) initial depth.
-        self.off_a = _subpixel_offsets(self.init_depth, obs.view_a, obs.uv_a, obs.pix_a, self.hw)
-        self.off_b = _subpixel_offsets(self.init_depth, obs.view_b, obs.uv_b, obs.pix_b, self.hw)
+        grads = {}
+        self.off_a = _subpixel_offsets(self.init_depth, obs.view_a, obs.uv_a, obs.pix_a, self.hw, grads)
+        self.off_b = _subpixel_offsets(self.init_depth, obs.view_b, obs.uv_b, obs.pix_b, self.hw, grads)
 
     def _gather(self, maps):
         out = np.empty(self.n_vars)

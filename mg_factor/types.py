@@ -189,18 +189,18 @@ class PairPrediction:
         owner = f"prediction ({self.i}, {self.j})"
         if self.i == self.j:
             raise InputError(f"{owner}: i and j must differ")
-        X = check_array(self.X_ii, "X_ii", owner, (None, None, 3)).astype(np.float32)
+        X = check_array(self.X_ii, "X_ii", owner, (None, None, 3)).astype(np.float32, copy=False)
         H, W = X.shape[:2]
         object.__setattr__(self, "X_ii", X)
-        object.__setattr__(self, "X_ij", check_array(self.X_ij, "X_ij", owner, (H, W, 3)).astype(np.float32))
+        object.__setattr__(self, "X_ij", check_array(self.X_ij, "X_ij", owner, (H, W, 3)).astype(np.float32, copy=False))
         for name in ("C_ii", "C_ij", "Q_ii", "Q_ij"):
-            a = check_array(getattr(self, name), name, owner, (H, W)).astype(np.float32)
+            a = check_array(getattr(self, name), name, owner, (H, W)).astype(np.float32, copy=False)
             if np.any(a < 0):
                 raise InputError(f"{_where(owner, name)} has negative confidences")
             object.__setattr__(self, name, a)
         if self.D_ii is not None or self.D_ij is not None:
-            Dii = check_array(self.D_ii, "D_ii", owner, (H, W, None)).astype(np.float32)
-            Dij = check_array(self.D_ij, "D_ij", owner, (H, W, Dii.shape[2])).astype(np.float32)
+            Dii = check_array(self.D_ii, "D_ii", owner, (H, W, None)).astype(np.float32, copy=False)
+            Dij = check_array(self.D_ij, "D_ij", owner, (H, W, Dii.shape[2])).astype(np.float32, copy=False)
             object.__setattr__(self, "D_ii", Dii)
             object.__setattr__(self, "D_ij", Dij)
         if np.any(X[..., 2] <= 0):
@@ -316,7 +316,9 @@ def project(p_cam: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def transform(T: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Apply a 4x4 rigid transform to points (..., 3)."""
-    return p @ T[:3, :3].T + T[:3, 3]
+    # Flatten first: a batched (H, W, 3) @ (3, 3) matmul is ~10x slower than one 2-D product.
+    flat = np.asarray(p).reshape(-1, 3)
+    return (flat @ T[:3, :3].T + T[:3, 3]).reshape(np.shape(p))
 
 
 def depth_to_world(depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:

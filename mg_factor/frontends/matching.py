@@ -39,7 +39,7 @@ class MatchingConfig:
         tau_Q: keep matches with confidence Q = sqrt(Q_ii Q_ij) above this (paper: 3.0 synthetic/GraspNet,
             1.0 real robot). Default 3.0.
         stride_px: query pixels of image j on a grid with this step, in pixels (1 = every pixel). Default 4.
-        lm_iters: Levenberg-Marquardt iterations of the projective step. Default 6.
+        lm_iters: Levenberg-Marquardt iterations of the projective step. Default 4.
         lm_lambda: initial LM damping (relative to the Gauss-Newton diagonal). Default 1e-3.
         max_ray_residual: reject when the converged ray error |r_i(p) - ray_j| exceeds this (radians). Default 0.01.
         max_dist_rel: 3D validity check: reject when |X_ii(p) - X_ij(x_j)| > max_dist_rel * z_ij. Default 0.05.
@@ -56,7 +56,7 @@ class MatchingConfig:
 
     tau_Q: float = 3.0
     stride_px: int = 4
-    lm_iters: int = 6
+    lm_iters: int = 4
     lm_lambda: float = 1e-3
     max_ray_residual: float = 0.01
     max_dist_rel: float = 0.05
@@ -80,17 +80,20 @@ def _unit(x: torch.Tensor) -> torch.Tensor:
 
 def _ray_stack(X: torch.Tensor) -> torch.Tensor:
     """B x H x W x 3 pointmaps -> B x 9 x H x W image of unit rays and their d/du, d/dv (central differences)."""
+    B, H, W, _ = X.shape
     x = X.permute(0, 3, 1, 2)
-    r = x / x.norm(dim=1, keepdim=True).clamp_min(1e-12)  # B x 3 x H x W, channel-first for grid_sample
-    gu = torch.empty_like(r)
-    gu[..., 1:-1] = 0.5 * (r[..., 2:] - r[..., :-2])
+    out = torch.empty((B, 9, H, W), dtype=X.dtype, device=X.device)  # channel-first for grid_sample
+    r, gu, gv = out[:, 0:3], out[:, 3:6], out[:, 6:9]
+    torch.div(x, x.norm(dim=1, keepdim=True).clamp_min(1e-12), out=r)
+    torch.sub(r[..., 2:], r[..., :-2], out=gu[..., 1:-1])
+    gu[..., 1:-1] *= 0.5
     gu[..., 0] = r[..., 1] - r[..., 0]
     gu[..., -1] = r[..., -1] - r[..., -2]
-    gv = torch.empty_like(r)
-    gv[..., 1:-1, :] = 0.5 * (r[..., 2:, :] - r[..., :-2, :])
+    torch.sub(r[..., 2:, :], r[..., :-2, :], out=gv[..., 1:-1, :])
+    gv[..., 1:-1, :] *= 0.5
     gv[..., 0, :] = r[..., 1, :] - r[..., 0, :]
     gv[..., -1, :] = r[..., -1, :] - r[..., -2, :]
-    return torch.cat([r, gu, gv], dim=1)
+    return out
 
 
 def _sample(img: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
