@@ -56,11 +56,11 @@ class FuseConfig:
     for any correlation; per-pixel sigmas are marginals of one joint posterior, so the views' errors are
     correlated and the independent formula would double count evidence. 'inverse_variance':
     1 / sqrt(sum_k 1 / sigma_k^2), exact for independent errors."""
-    match_dilate_px: int = 2
-    """Dilate the correspondence mask M_i by this many pixels (square). The paper matches every pixel;
-    mg-factor's matcher and simulator query a 4 px grid (``MatchingConfig.stride_px``,
-    ``SimulatorConfig.match_stride_px``), so the default 2 (= stride // 2) lets each matched grid pixel
-    stand for its cell. Use 0 for per-pixel matches."""
+    match_dilate_px: int = 0
+    """Dilate the correspondence mask M_i by this many pixels (square). Default 0, as the paper: only matched
+    pixels, which are exactly the pixels that carry a refinement variable (refined depth Z* and a marginal
+    sigma). With a strided matcher (4 px grid by default) a dilation of stride // 2 gives a denser cloud, but
+    the added pixels keep the unrefined depth and have unknown sigma."""
     segmentation: str = "auto"
     """S_i: 'auto' (default: 'objects' when every view has instance_ids, else 'all'), 'objects'
     (instance_ids > 0; the table is background), 'all' (no segmentation), 'masks' (user masks, see

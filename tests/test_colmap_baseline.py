@@ -1,6 +1,8 @@
 """COLMAP baselines (SIFT + fixed-pose triangulation on the CPU; PatchMatch when CUDA exists) vs exact geometry."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pycolmap
 import pytest
@@ -78,3 +80,20 @@ def test_dense_baseline_on_exact_scene(scene):
     out = cb.run_colmap_dense(scene)
     assert not out.skipped and len(out) > 1000
     assert np.median(mesh_distance(out.points)) < 2e-3
+
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "tabletop_box"
+
+
+@pytest.mark.realdata
+@pytest.mark.skipif(not DATA.is_dir(), reason=f"real capture not found at {DATA}")
+def test_sparse_baseline_on_the_real_capture_matches_sensor_depth():
+    from mg_factor.datasets.base import LoaderConfig
+    from mg_factor.datasets.rgbd_sequence import RGBDSequenceConfig, load_rgbd_sequence
+
+    scene = load_rgbd_sequence(DATA, [15, 25, 35], RGBDSequenceConfig(loader=LoaderConfig(long_side_px=320)))
+    out = cb.run_colmap_sparse(scene)
+    ref = np.concatenate([depth_to_world(v.depth, v.K, v.T_world_cam)[v.depth > 0] for v in scene.views])
+    m = cb.score_cloud(out.points, ref)
+    # Sensor depth has a few mm of noise and holes: COLMAP's points agree with it to a few mm.
+    assert len(out) > 100 and m["median_accuracy_mm"] < 6.0 and m["precision_1cm"] > 0.7, m

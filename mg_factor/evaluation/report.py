@@ -218,13 +218,19 @@ def _checks(summary: dict, sweep: list) -> dict:
                                                          and ab["B"]["fscore_5mm"] > ab["none"]["fscore_5mm"])
     except KeyError:
         pass
-    ours, col = summary.get("ours", {}), summary.get("colmap_sparse", {})
-    if ours and col and col.get("n_scenes"):
-        c["ours_accuracy_mm"] = ours.get("median_accuracy_mm")
-        c["colmap_sparse_accuracy_mm"] = col.get("median_accuracy_mm")
-        c["ours_at_least_as_accurate_as_colmap_sparse"] = bool(ours["median_accuracy_mm"] <= col["median_accuracy_mm"])
-        c["completeness_5mm_ratio_ours_over_colmap"] = (ours["completeness_5mm"] / col["completeness_5mm"]
-                                                        if col.get("completeness_5mm", 0) > 0 else float("inf"))
+    # Accuracy as cloud_metrics defines it (mean distance to the reference); the median is listed too.
+    pairs = [("", summary.get("ours", {}), summary.get("colmap_sparse", {}))]
+    pairs += [(f"real_{name}_", r.get("ours", {}), r.get("colmap_sparse", {})) for name, r in summary.get("real", {}).items()]
+    for pre, ours, col in pairs:
+        if not (ours and col and "accuracy_mm" in ours and "accuracy_mm" in col):
+            continue
+        c[pre + "ours_accuracy_mm"] = ours["accuracy_mm"]
+        c[pre + "colmap_sparse_accuracy_mm"] = col["accuracy_mm"]
+        c[pre + "ours_median_accuracy_mm"] = ours.get("median_accuracy_mm")
+        c[pre + "colmap_sparse_median_accuracy_mm"] = col.get("median_accuracy_mm")
+        c[pre + "ours_at_least_as_accurate_as_colmap_sparse"] = bool(ours["accuracy_mm"] <= col["accuracy_mm"])
+        c[pre + "completeness_5mm_ratio_ours_over_colmap"] = (ours["completeness_5mm"] / col["completeness_5mm"]
+                                                              if col.get("completeness_5mm", 0) > 0 else float("inf"))
     comp = {r["n_views"]: r["completeness_5mm"] for r in sweep}
     ks = [k for k in sorted(comp) if 2 <= k <= 5]
     if len(ks) >= 2:
@@ -405,8 +411,9 @@ def _markdown(summary: dict, figs: dict) -> str:
                  f"{_fmt(m.get('completeness_1cm'), 3)} | {_fmt(m.get('fscore_5mm'), 3)} | {_fmt(m.get('runtime_s'))} |")
     ch = summary.get("checks", {})
     if "completeness_5mm_ratio_ours_over_colmap" in ch:
-        L += ["", f"Ours: median accuracy {_fmt(ch['ours_accuracy_mm'])} mm vs COLMAP sparse "
-                  f"{_fmt(ch['colmap_sparse_accuracy_mm'])} mm, at {_fmt(ch['completeness_5mm_ratio_ours_over_colmap'], 1)}x "
+        L += ["", f"Ours: mean accuracy {_fmt(ch['ours_accuracy_mm'])} mm (median {_fmt(ch['ours_median_accuracy_mm'])}) "
+                  f"vs COLMAP sparse {_fmt(ch['colmap_sparse_accuracy_mm'])} mm (median "
+                  f"{_fmt(ch['colmap_sparse_median_accuracy_mm'])}), at {_fmt(ch['completeness_5mm_ratio_ours_over_colmap'], 1)}x "
                   "its completeness (5 mm). Runtime of ours excludes the front end (simulated here; MASt3R in the paper)."]
     for f in ("ours_vs_colmap", "clouds_top_view"):
         if f in figs:

@@ -244,14 +244,38 @@ def _pooled(D: torch.Tensor, f: int) -> torch.Tensor:
     return _unit(P)
 
 
-def _argmax_window(table: torch.Tensor, h: int, w: int, d_q: torch.Tensor, c: torch.Tensor, radius: int):
-    """Best of the (2r+1)^2 cells around integer cells c (M x 2) of an (h*w) x d table, by dot with d_q."""
+def _argmax_window(table: torch.Tensor, h: int, w: int, d_q: torch.Tensor, c: torch.Tensor, radius: int,
+                   subpixel: bool = False):
+    """Best of the (2r+1)^2 cells around integer cells c (M x 2) of an (h*w) x d table, by dot with d_q.
+
+    With ``subpixel`` also returns a float M x 2 offset in [-0.5, 0.5] from a 1D parabola through the
+    best score and its two neighbours along u and along v (0 where the best is on the window's edge).
+    """
     cand = c[:, None, :] + _window_offsets(radius, 1, c.device)  # M x K x 2
     cu = cand[..., 0].clamp(0, w - 1)
     cv = cand[..., 1].clamp(0, h - 1)
     score = torch.einsum("mkd,md->mk", F.embedding(cv * w + cu, table), d_q)
     best = score.argmax(dim=1, keepdim=True)
-    return torch.cat([cu.gather(1, best), cv.gather(1, best)], dim=1)
+    out = torch.cat([cu.gather(1, best), cv.gather(1, best)], dim=1)
+    if not subpixel:
+        return out
+    n = 2 * radius + 1
+    S = score.view(-1, n, n)  # [m, dv, du]
+    bv, bu = torch.div(best[:, 0], n, rounding_mode="floor"), best[:, 0] % n
+    offs = []
+    for axis_pos, step in ((bu, 1), (bv, n)):
+        inner = (axis_pos > 0) & (axis_pos < n - 1)
+        k0 = best[:, 0]
+        km = (k0 - step).clamp(0, n * n - 1)
+        kp = (k0 + step).clamp(0, n * n - 1)
+        s0 = score.gather(1, k0[:, None])[:, 0]
+        sm = score.gather(1, km[:, None])[:, 0]
+        sp = score.gather(1, kp[:, None])[:, 0]
+        curv = sm - 2 * s0 + sp  # < 0 at a strict maximum
+        o = torch.where(inner & (curv < -1e-9), 0.5 * (sm - sp) / curv.clamp(max=-1e-9), torch.zeros_like(s0))
+        offs.append(o.clamp(-0.5, 0.5))
+    del S
+    return out, torch.stack(offs, dim=1)
 
 
 def _refine(D_i: torch.Tensor, D_j: torch.Tensor, x_j: torch.Tensor, p: torch.Tensor,
