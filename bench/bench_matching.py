@@ -26,19 +26,32 @@ def _np_unit(x):
     return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
 
 
-def _np_window_argmax(table, h, w, d_q, c, radius):
+def _np_window_argmax(table, h, w, d_q, c, radius, subpixel=False):
     r = np.arange(-radius, radius + 1)
-    best_s = np.full(len(c), -np.inf)
-    best = c.copy()
-    for dv in r:  # one candidate offset at a time: the naive loop
-        for du in r:
+    n = len(r)
+    S = np.empty((len(c), n, n))
+    for a, dv in enumerate(r):  # one candidate offset at a time: the naive loop
+        for b, du in enumerate(r):
             cu = np.clip(c[:, 0] + du, 0, w - 1)
             cv = np.clip(c[:, 1] + dv, 0, h - 1)
-            s = np.einsum("md,md->m", table[cv, cu], d_q)
-            better = s > best_s
-            best_s = np.where(better, s, best_s)
-            best[better] = np.stack([cu, cv], 1)[better]
-    return best
+            S[:, a, b] = np.einsum("md,md->m", table[cv, cu], d_q)
+    k = S.reshape(len(c), -1).argmax(1)
+    kv, ku = k // n, k % n
+    best = np.stack([np.clip(c[:, 0] + r[ku], 0, w - 1), np.clip(c[:, 1] + r[kv], 0, h - 1)], 1)
+    if not subpixel:
+        return best
+    m = np.arange(len(c))
+    offs = []
+    for pos, (dm, dp) in ((ku, ((0, -1), (0, 1))), (kv, ((-1, 0), (1, 0)))):
+        inner = (pos > 0) & (pos < n - 1)
+        s0 = S[m, kv, ku]
+        sm = S[m, np.clip(kv + dm[0], 0, n - 1), np.clip(ku + dm[1], 0, n - 1)]
+        sp = S[m, np.clip(kv + dp[0], 0, n - 1), np.clip(ku + dp[1], 0, n - 1)]
+        curv = sm - 2 * s0 + sp
+        with np.errstate(divide="ignore", invalid="ignore"):
+            o = np.where(inner & (curv < -1e-9), 0.5 * (sm - sp) / np.minimum(curv, -1e-9), 0.0)
+        offs.append(np.clip(o, -0.5, 0.5))
+    return best, np.stack(offs, 1)
 
 
 def _np_match_pair(pr, cfg: mt.MatchingConfig) -> Correspondences:
@@ -88,11 +101,16 @@ def _np_match_pair(pr, cfg: mt.MatchingConfig) -> Correspondences:
     pi = np.rint(p[n]).astype(int)
     pint = pi.copy()
     xj = np.stack([gu[n], gv[n]], 1)
-    for radius, f in cfg.refine_windows:
+    sub = np.zeros(pi.shape)
+    for k, (radius, f) in enumerate(cfg.refine_windows):
         lo_ = (f - 1) // 2
         if f == 1:
-            pi = _np_window_argmax(D_i, H, W, D_j[xj[:, 1], xj[:, 0]], pi, radius)
+            if cfg.subpixel_fit and all(ff > 1 for _, ff in cfg.refine_windows[k + 1:]):
+                pi, sub = _np_window_argmax(D_i, H, W, D_j[xj[:, 1], xj[:, 0]], pi, radius, subpixel=True)
+            else:
+                pi = _np_window_argmax(D_i, H, W, D_j[xj[:, 1], xj[:, 0]], pi, radius)
             continue
+        sub = np.zeros(pi.shape)
         h, w = H // f, W // f
         P = _np_unit(D_i[:h * f, :w * f].reshape(h, f, w, f, -1).mean(axis=(1, 3)))
         blk = [D_j[np.clip(xj[:, 1] + b_ - lo_, 0, H - 1), np.clip(xj[:, 0] + a_ - lo_, 0, W - 1)]
@@ -102,7 +120,7 @@ def _np_match_pair(pr, cfg: mt.MatchingConfig) -> Correspondences:
         pi = _np_window_argmax(P, h, w, d_q, cell, radius) * f + lo_
     if cfg.refine_windows:
         keep_sub = np.all(pi == pint, axis=1) if cfg.keep_subpixel else np.zeros(len(n), bool)
-        uv_i[n] = np.where(keep_sub[:, None], p[n], pi)
+        uv_i[n] = np.where(keep_sub[:, None], p[n], pi + sub)
         valid &= (uv_i[:, 0] >= bp) & (uv_i[:, 0] <= W - 1 - bp) & (uv_i[:, 1] >= bp) & (uv_i[:, 1] <= H - 1 - bp)
     ui = np.clip(np.rint(uv_i).astype(int), 0, [W - 1, H - 1])
     Q = np.sqrt(pr.Q_ii[ui[:, 1], ui[:, 0]].astype(np.float64) * pr.Q_ij[gv, gu])

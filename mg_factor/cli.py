@@ -132,6 +132,25 @@ def _cmd_compare_colmap(args) -> int:
     return 0
 
 
+def _cmd_mast3r_infer(args) -> int:
+    from mg_factor.datasets.base import LoaderConfig, open_capture
+    from mg_factor.datasets.sampling import choose_view_ids
+    from mg_factor.frontends.mast3r import MASt3RConfig, run_mast3r
+    from mg_factor.progress import Progress
+
+    progress = Progress(quiet=args.quiet)
+    # Native resolution: MASt3R's own resize + crop is applied (and recorded) by run_mast3r.
+    loader = open_capture(args.scene, args.format, args.camera, LoaderConfig(long_side_px=None, load_depth=False))
+    ids = None if args.view_ids is None else [int(x) for x in args.view_ids.split(",") if x.strip()]
+    scene = loader.load(choose_view_ids(loader, ids, args.views, args.seed))
+    cfg = MASt3RConfig(long_edge_px=args.long_edge, batch_size=args.batch_size)
+    pset = run_mast3r(scene, args.checkpoint, None, args.batch_size, args.device, progress, out_path=args.out,
+                      config=cfg)
+    print(json.dumps({"file": str(args.out), "views": list(pset.view_names), "pairs": len(pset),
+                      "orig_hw": list(pset.spec.orig_hw), "work_hw": list(pset.spec.work_hw)}, indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mg-factor", description=__doc__.splitlines()[0])
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -215,6 +234,24 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--no-export", action="store_true", help="do not write our depth as a COLMAP dense workspace")
     c.add_argument("--quiet", action="store_true", help="no progress lines")
     c.set_defaults(func=_cmd_compare_colmap)
+    m = sub.add_parser("mast3r-infer", help="run MASt3R (optional, installed separately) on all ordered view pairs "
+                       "of a capture and write the prediction file (docs/mast3r_format.md)")
+    m.add_argument("scene", help="GraspNet scene folder or RGB-D sequence folder (as for 'reconstruct')")
+    m.add_argument("--checkpoint", required=True, help="MASt3R checkpoint: local .pth or Hugging Face name, e.g. "
+                   "naver/MASt3R_ViTLarge_BaseDecoder_512_catmlpdpt_metric")
+    m.add_argument("--out", required=True, help="output .npz prediction file")
+    m.add_argument("--format", default="auto", choices=["auto", "graspnet", "rgbd-sequence"],
+                   help="capture layout (default: detect)")
+    m.add_argument("--camera", default="realsense", choices=["realsense", "kinect", "both"],
+                   help="GraspNet camera (default: %(default)s)")
+    m.add_argument("--view-ids", default=None, help="comma-separated view/frame ids (default: sample)")
+    m.add_argument("--views", type=int, default=5, help="coverage-sampled views without --view-ids (default: %(default)s)")
+    m.add_argument("--seed", type=int, default=0, help="view-sampling seed (default: %(default)s)")
+    m.add_argument("--batch-size", type=int, default=4, help="ordered pairs per forward pass (default: %(default)s)")
+    m.add_argument("--device", default="cuda", help="torch device (default: %(default)s)")
+    m.add_argument("--long-edge", type=int, default=512, help="working long edge px (default: %(default)s)")
+    m.add_argument("--quiet", action="store_true", help="no progress lines")
+    m.set_defaults(func=_cmd_mast3r_infer)
     return p
 
 

@@ -8,7 +8,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from mg_factor.aggregate import AggregateConfig
+from mg_factor.fuse import FuseConfig
+from mg_factor.refine import RefineConfig
 from mg_factor.scale import ScaleConfig
+from mg_factor.uncertainty import UncertaintyConfig
 
 
 @dataclass(frozen=True)
@@ -21,3 +24,13 @@ class PipelineConfig:
     """Triangulation-based scale recovery (``mg_factor.scale``)."""
     scale_source: str = "triangulation"
     """'triangulation' (paper, default) or 'pose_alignment' (the ablation baseline "without A")."""
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    """Two-stage GTSAM refinement (``mg_factor.refine``)."""
+    run_refinement: bool = True
+    """False skips refinement (ablation "without B"): the scaled depth is fused directly."""
+    uncertainty: UncertaintyConfig = field(default_factory=UncertaintyConfig)
+    """Marginal uncertainty from the refinement graph (``mg_factor.uncertainty``)."""
+    fuse: FuseConfig = field(default_factory=FuseConfig)
+    """Grasp-aware fusion and radius outlier filter (``mg_factor.fuse``)."""
+    fuse_unrefined: bool = True
+    """Also fuse the scaled, unrefined depth (for ``metrics.fused_unrefined``; costs one more fusion)."""

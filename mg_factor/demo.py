@@ -62,9 +62,18 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: Progress | None = None
 def write_demo_outputs(result: PipelineResult, out_dir: Path) -> None:
     """Write plots, then report.json (atomically, last, so its presence means the run completed)."""
     from mg_factor.evaluation.plots import plot_depth_errors
+    from mg_factor.io.outputs import write_depth_maps, write_fused
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    outputs = result.report.setdefault("outputs", {})
+    if result.cloud is not None:
+        paths = write_fused(out_dir, result.cloud)
+        outputs.update({k: str(v.relative_to(out_dir)) for k, v in paths.items()})
+    if result.depth_refined is not None:
+        scene = result.scene_refined or result.scene
+        paths = write_depth_maps(out_dir, scene, result.depth_refined, result.fusion_masks)
+        outputs["depth"] = [str(p.relative_to(out_dir)) for p in paths]
     stages = {"scaled": result.depth_scaled, **result.extras.get("depth_stages", {})}
     # Dense maps (all pixels with an estimate) read better than the sparse valid-match pixels.
     plot = plot_depth_errors(result.scene, stages, out_dir / "depth_errors.png")

@@ -12,13 +12,19 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from dataclasses import replace
+
 from mg_factor.aggregate import aggregate_depths, filter_correspondences
 from mg_factor.config import PipelineConfig
 from mg_factor.errors import DegenerateError
-from mg_factor.evaluation.metrics import depth_metrics, match_masks, true_scales
+from mg_factor.evaluation.cloud_metrics import evaluate_fused, sigma_calibration
+from mg_factor.evaluation.metrics import consistency_mm, depth_metrics, match_masks, true_scales
+from mg_factor.fuse import FusedCloud, fuse, valid_masks
 from mg_factor.progress import Progress
+from mg_factor.refine import refine_depths
 from mg_factor.scale import pose_alignment_scales, recover_scales
 from mg_factor.types import Correspondences, DepthMaps, PairPrediction, Scene
+from mg_factor.uncertainty import depth_sigmas
 
 
 @dataclass
@@ -30,6 +36,11 @@ class PipelineResult:
     depth_hat: DepthMaps               # aggregated, up to scale
     depth_scaled: DepthMaps            # Z_tilde = s_i * Z_hat
     scales: tuple
+    depth_stage1: Optional[DepthMaps] = None   # after Stage I (None when refinement is off)
+    depth_refined: Optional[DepthMaps] = None  # Z* with sigma (metres along the ray); = depth_scaled when off
+    scene_refined: Optional[Scene] = None      # the scene with refined poses (same as scene when poses fixed)
+    cloud: Optional[FusedCloud] = None         # fused, filtered cloud with per-point sigma
+    fusion_masks: Optional[list] = None        # V_i per view
     report: dict = field(default_factory=dict)
     extras: dict = field(default_factory=dict)
 
@@ -83,4 +94,49 @@ def run_pipeline(scene: Scene, predictions: Sequence[PairPrediction], matches: S
     m = _metrics(scene, depth_scaled, valid, masks)
     if m is not None:
         report["metrics"]["scaled"] = m
-    return PipelineResult(scene, valid, agg.depth, depth_scaled, tuple(scales), report, {"masks": masks, "scale": sres})
+    result = PipelineResult(scene, valid, agg.depth, depth_scaled, tuple(scales), report=report,
+                            extras={"masks": masks, "scale": sres, "depth_stages": {}})
+
+    scene_out, depth_out = scene, depth_scaled
+    if config.run_refinement:
+        with progress.stage("refinement", timings):
+            rres = refine_depths(scene, depth_scaled, valid, config.refine, progress)
+        timings["stage1"] = rres.stats["timings_s"]["stage1"]
+        timings["stage2"] = rres.stats["timings_s"]["stage2"]
+        with progress.stage("uncertainty", timings):
+            unc = depth_sigmas(rres, config.uncertainty)
+        depth_out = DepthMaps(rres.depth_refined.depth, depth_scaled.conf, tuple(unc.sigma_ray))
+        if config.refine.pose_sigma is not None:
+            views = tuple(replace(v, T_world_cam=T) for v, T in zip(scene.views, rres.T_world_cam_refined))
+            scene_out = replace(scene, views=views)
+        report["refinement"] = {k: rres.stats[k] for k in
+                                ("mode", "iterations", "final_cost", "n_variables", "n_components", "n_factors",
+                                 "n_correspondences", "before", "after_stage1", "after_stage2",
+                                 "n_reverted_inconsistent", "view_groups", "views_without_matches", "dropped")
+                                if k in rres.stats}
+        report["uncertainty"] = {"variances_s": unc.seconds, "variance_factor": unc.variance_factor, "dof": unc.dof}
+        result.depth_stage1 = rres.depth_stage1
+        result.extras["refine"] = rres
+        result.extras["uncertainty"] = unc
+        result.extras["depth_stages"] = {"stage1": rres.depth_stage1, "refined": depth_out}
+        for name, dm in (("stage1", rres.depth_stage1), ("refined", depth_out)):
+            m = _metrics(scene_out, dm, valid, masks)
+            if m is not None:
+                m["consistency_mm"] = consistency_mm(scene, dm, valid, [v.T_world_cam for v in scene_out.views])
+                report["metrics"][name] = m
+    result.depth_refined, result.scene_refined = depth_out, scene_out
+
+    with progress.stage("fusion", timings):
+        result.fusion_masks = valid_masks(scene_out, depth_out, valid, config.fuse)
+        result.cloud = fuse(scene_out, depth_out, valid, config.fuse)
+    progress.log(f"fused cloud: {len(result.cloud.points)} points")
+    fm = evaluate_fused(result.cloud, scene_out, config.fuse)
+    if fm is not None:
+        report["metrics"]["fused"] = fm
+        if config.fuse_unrefined and config.run_refinement:
+            cloud0 = fuse(scene, depth_scaled, valid, config.fuse)
+            report["metrics"]["fused_unrefined"] = evaluate_fused(cloud0, scene, config.fuse)
+        cal = sigma_calibration(result.cloud, scene_out) if config.run_refinement else None
+        if cal is not None:
+            report.setdefault("uncertainty", {}).update(cal)
+    return result

@@ -15,12 +15,14 @@ recursion is a batched triangular inverse.
 
 Calibration (variance factor). The Q weights fix only the *relative* noise of the correspondences; the
 absolute scale comes from the data as the a-posteriori variance factor of the weighted least-squares
-problem at the solution,
+problem at the solution, in a robust (median) form so that the outlier share does not inflate it:
+for inliers the whitened squared reprojection errors ``Q_k ||r_k||^2`` are ``s0^2 chi^2_2``, whose median
+is ``2 ln 2 s0^2``, so
 
-    s0^2 = sum_k w_k ||r_k||^2 / (m - n),
+    s0^2 = median_k(Q_k ||r_k||^2) / (2 ln 2) * m / (m - n),
 
-with ``w_k`` = Q x Huber weight of each half-residual, ``m`` the number of scalar residuals (2 per half,
-plus prior rows) and ``n`` the number of unknowns. Covariances are ``s0^2 H^-1``. A depth variable's sigma
+with ``m`` the number of scalar residuals (2 per half) and ``n`` the number of unknowns (the factor
+``m / (m - n)`` undoes the shrinking of residuals by the fit). Covariances are ``s0^2 H^-1``. A depth variable's sigma
 along z is ``sqrt(Sigma_zz)``; along the viewing ray it is ``||K^-1 (u, v, 1)|| sigma_z`` (the ray has unit
 z). With free poses the 3x3 world covariance of each pixel's point ``p = T (z d)`` is ``J Sigma J^T`` with
 ``J = [R d, -R [z d]x, R]`` over (z, pose of its view). Superpixel mode: sigma of the region's log-scale
@@ -88,17 +90,18 @@ def _information_graph(graph, theta, poses, min_information):
     system = linear.accumulate(_remap(terms, slot), layout)
     system = linear.damped(system, layout, np.zeros(n_slots), 0.0, min_diag=min_information)
     priors, _ = graph.pose_priors(poses)
-    # variance factor: weighted squared residuals over redundancy
-    wr2 = sum(float(np.sum(t.weight * np.sum(t.lin.r ** 2, axis=1))) for t in terms)
-    m = sum(int(np.count_nonzero(t.weight > 0)) * t.lin.r.shape[1] for t in terms)
-    n = V.n_vars
-    if graph.free_poses:
-        for f in priors:
-            b = f.getb()
-            wr2 += float(b @ b)
-        m += 6 * len(priors)
-        n += 6 * len(priors)
-    return linear.to_graph(system, layout, priors), layout, slot, wr2, m - n
+    # robust variance factor from the Stage II half-residuals (the first term): whitened squared norms
+    # Q ||r||^2 are s0^2 chi^2_2 for inliers, whose median is 2 ln 2 s0^2; m / (m - n) corrects for the fit
+    t = terms[0]
+    q = graph.obs.q
+    q2 = np.r_[q, q]
+    ok = t.weight > 0
+    wr2 = q2[ok] * np.sum(t.lin.r[ok] ** 2, axis=1)
+    m = 2 * int(ok.sum())
+    n = V.n_vars + (6 * len(priors) if graph.free_poses else 0)
+    dof = m - n
+    s02 = float(np.median(wr2) / (2 * np.log(2)) * m / dof) if dof > 0 and len(wr2) else 1.0
+    return linear.to_graph(system, layout, priors), layout, slot, s02, dof
 
 
 def _selected_inverse(bn: gtsam.GaussianBayesNet, layout: KeyLayout):
@@ -150,10 +153,10 @@ def depth_sigmas(result, config: UncertaintyConfig = UncertaintyConfig()) -> Dep
     t0 = time.perf_counter()
     poses = list(result.T_world_cam_refined)
     V = graph.vars
-    gfg, layout, slot, wr2, dof = _information_graph(graph, theta, poses, config.min_information)
+    gfg, layout, slot, s02_data, dof = _information_graph(graph, theta, poses, config.min_information)
     bn = linear.eliminate(gfg, layout, graph.describe_key)
     diag, cov, _ = _selected_inverse(bn, layout)
-    s02 = (wr2 / dof if dof > 0 else 1.0) if config.calibrate else 1.0
+    s02 = s02_data if config.calibrate else 1.0
     D = layout.dim
     var = np.einsum("kii->ki", diag).reshape(-1)[slot] * s02
     reverted = getattr(result, "reverted", None)

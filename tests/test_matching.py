@@ -78,7 +78,7 @@ def _prediction(scene, i=0, j=1, noise_px=0.0, Q=None):
                           _descriptors(transform(vi.T_world_cam, P_i)), _descriptors(transform(vj.T_world_cam, P_j)))
 
 
-EXACT = MatchingConfig(stride_px=2)
+EXACT = MatchingConfig(stride_px=2, keep_subpixel=True)
 
 
 # --------------------------------------------------------------------------- accuracy

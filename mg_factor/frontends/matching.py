@@ -48,7 +48,9 @@ class MatchingConfig:
             averaged over f x f blocks when f > 1 (anti-aliased); () disables. Default ((3, 2), (2, 1)):
             +-6 px in steps of 2, then +-2 px at full resolution (reach 8 px, 74 descriptor dots).
         keep_subpixel: when the descriptor argmax is the pixel nearest to the projective solution, keep the
-            sub-pixel projective location instead of the integer pixel. Default True.
+            sub-pixel projective location (exact when pointmaps are; carries their error otherwise). Default False.
+        subpixel_fit: otherwise refine the descriptor argmax to sub-pixel precision with a parabola through
+            its neighbours' scores (last full-resolution window). Default True.
         border_px: reject matches whose pixel in image i lies closer than this to the border, pixels. Default 1.
         pairs_per_batch: ordered pairs processed together (memory ~ 60 MB per pair at 512x288). Default 10.
         device: torch device, "cpu", "cuda" or "auto" (cuda when available). Default "cpu".
@@ -61,7 +63,8 @@ class MatchingConfig:
     max_ray_residual: float = 0.01
     max_dist_rel: float = 0.05
     refine_windows: tuple[tuple[int, int], ...] = ((3, 2), (2, 1))
-    keep_subpixel: bool = True
+    keep_subpixel: bool = False
+    subpixel_fit: bool = True
     border_px: int = 1
     pairs_per_batch: int = 10
     device: str = "cpu"
@@ -204,8 +207,8 @@ def _match_batch(preds: Sequence[PairPrediction], config: MatchingConfig, dev) -
                 continue
             D_ii = torch.from_numpy(pr.D_ii).to(dev)
             D_ij = torch.from_numpy(pr.D_ij).to(dev)
-            ref = _refine(D_ii, D_ij, grid[n], p_int[b, n], config.refine_windows)
-            pf = ref.to(p.dtype)
+            ref, sub = _refine(D_ii, D_ij, grid[n], p_int[b, n], config.refine_windows, config.subpixel_fit)
+            pf = ref.to(p.dtype) + sub
             if config.keep_subpixel:
                 same = (ref == p_int[b, n]).all(dim=-1)
                 pf = torch.where(same[:, None], p[b, n], pf)
@@ -259,8 +262,7 @@ def _argmax_window(table: torch.Tensor, h: int, w: int, d_q: torch.Tensor, c: to
     out = torch.cat([cu.gather(1, best), cv.gather(1, best)], dim=1)
     if not subpixel:
         return out
-    n = 2 * radius + 1
-    S = score.view(-1, n, n)  # [m, dv, du]
+    n = 2 * radius + 1  # score index k = dv_index * n + du_index
     bv, bu = torch.div(best[:, 0], n, rounding_mode="floor"), best[:, 0] % n
     offs = []
     for axis_pos, step in ((bu, 1), (bv, n)):
@@ -274,26 +276,31 @@ def _argmax_window(table: torch.Tensor, h: int, w: int, d_q: torch.Tensor, c: to
         curv = sm - 2 * s0 + sp  # < 0 at a strict maximum
         o = torch.where(inner & (curv < -1e-9), 0.5 * (sm - sp) / curv.clamp(max=-1e-9), torch.zeros_like(s0))
         offs.append(o.clamp(-0.5, 0.5))
-    del S
     return out, torch.stack(offs, dim=1)
 
 
 def _refine(D_i: torch.Tensor, D_j: torch.Tensor, x_j: torch.Tensor, p: torch.Tensor,
-            windows: Sequence[tuple[int, int]]) -> torch.Tensor:
+            windows: Sequence[tuple[int, int]], subpixel: bool):
     """Move integer pixels p (M x 2) of image i to the best descriptor match, window by window.
 
     ``D_i``, ``D_j``: H x W x d descriptors of images i and j; ``x_j``: M x 2 integer query pixels of j.
     A window (r, f) with f > 1 searches +-r cells of f x f pooled descriptors (a dilated window on
     anti-aliased descriptors, so the fine-scale descriptor content cannot alias into false peaks); the
     query descriptor is the mean over the same f x f block around x_j. f = 1 is a plain full-resolution
-    window.
+    window. Returns the integer pixels and, with ``subpixel``, a parabolic sub-pixel offset from the
+    last full-resolution window (zeros otherwise).
     """
     H, W, d = D_i.shape
-    for radius, f in windows:
+    offset = torch.zeros(p.shape, dtype=D_i.dtype, device=p.device)
+    for k, (radius, f) in enumerate(windows):
         lo = (f - 1) // 2  # block of x_j: [x_j - lo, x_j - lo + f - 1]
         if f == 1:
             d_q = D_j[x_j[:, 1], x_j[:, 0]]
-            p = _argmax_window(D_i.reshape(H * W, d), H, W, d_q, p, radius)
+            last = subpixel and all(ff > 1 for _, ff in windows[k + 1:])
+            if last:
+                p, offset = _argmax_window(D_i.reshape(H * W, d), H, W, d_q, p, radius, subpixel=True)
+            else:
+                p = _argmax_window(D_i.reshape(H * W, d), H, W, d_q, p, radius)
             continue
         o = torch.arange(f, device=p.device) - lo
         bu = (x_j[:, 0:1] + o.repeat(f)[None]).clamp(0, W - 1)
@@ -304,7 +311,8 @@ def _refine(D_i: torch.Tensor, D_j: torch.Tensor, x_j: torch.Tensor, p: torch.Te
         c = torch.div(p + lo, f, rounding_mode="floor")  # cell whose block [f c - lo, ...] holds p
         c = _argmax_window(P.reshape(h * w, d), h, w, d_q, c, radius)
         p = c * f + lo
-    return p
+        offset = torch.zeros(p.shape, dtype=D_i.dtype, device=p.device)
+    return p, offset
 
 
 def _check_preds(preds: Sequence[PairPrediction]) -> None:
