@@ -50,7 +50,7 @@ def make_plane_scene(n_views: int = 3, H: int = 72, W: int = 96, radius: float =
                      arc_deg: float = 60.0, seed: int = 0) -> Scene:
     """Exact scene: table + box top, ``n_views`` cameras on an arc of ``arc_deg`` degrees."""
     rng = np.random.default_rng(seed)
-    f = 0.9 * W
+    f = 1.6 * W
     K = np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1.0]])
     views = []
     for k, a in enumerate(np.deg2rad(np.linspace(-arc_deg / 2, arc_deg / 2, n_views))):

@@ -29,6 +29,10 @@ import numpy as np
 from mg_factor.errors import DegenerateError
 
 
+POSE_KEY_BASE = 1 << 40
+"""GTSAM key of view v's pose is POSE_KEY_BASE + v (depth keys are 0 .. n_keys - 1)."""
+
+
 @dataclass(frozen=True)
 class KeyLayout:
     """How scalar depth variables and 6-dof poses map to GTSAM keys.
@@ -50,7 +54,7 @@ class KeyLayout:
         return -(-self.n_vars // self.dim)
 
     def pose_key(self, v: int) -> int:
-        return self.n_keys + v
+        return POSE_KEY_BASE + v
 
 
 @dataclass
@@ -255,8 +259,10 @@ def ordering(graph: gtsam.GaussianFactorGraph, layout: KeyLayout) -> gtsam.Order
                 graph, [layout.pose_key(v) for v in range(layout.n_poses)])
         return gtsam.Ordering.ColamdGaussianFactorGraph(graph)
     o = gtsam.Ordering()
-    for k in range(layout.n_keys + layout.n_poses):
+    for k in range(layout.n_keys):
         o.push_back(k)
+    for v in range(layout.n_poses):
+        o.push_back(layout.pose_key(v))
     return o
 
 

@@ -214,8 +214,8 @@ class RefinementGraph:
         m = re.search(r"variable.*?(\d+)", msg)
         if m:
             k = int(m.group(1))
-            if k >= self.layout.n_keys:
-                return f"pose of view '{self.scene.views[k - self.layout.n_keys].name}'"
+            if k >= linear.POSE_KEY_BASE:
+                return f"pose of view '{self.scene.views[k - linear.POSE_KEY_BASE].name}'"
             return self.vars.describe(min(k * self.layout.dim, self.vars.n_vars - 1))
         return msg.splitlines()[0] if msg else "unknown variable"
 

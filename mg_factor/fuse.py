@@ -56,6 +56,11 @@ class FuseConfig:
     for any correlation; per-pixel sigmas are marginals of one joint posterior, so the views' errors are
     correlated and the independent formula would double count evidence. 'inverse_variance':
     1 / sqrt(sum_k 1 / sigma_k^2), exact for independent errors."""
+    filter_before_merge: bool = True
+    """Run the radius filter on the unmerged observations (default True), so ``n_min`` counts unprojected
+    pixels of all views as in the paper, independent of ``merge_voxel_m``; merging first would make a
+    well-aligned (refined) cloud sparser than a misaligned one -- its duplicates collapse into fewer voxels --
+    and the filter would then erode it more. False: merge, then filter the merged cloud."""
     match_dilate_px: int = 0
     """Dilate the correspondence mask M_i by this many pixels (square). Default 0, as the paper: only matched
     pixels, which are exactly the pixels that carry a refinement variable (refined depth Z* and a marginal
@@ -403,6 +408,9 @@ def fuse(scene: Scene, depth: DepthMaps, matches: Sequence[Correspondences],
         raise DegenerateError(f"scene '{scene.name}': no pixel passes the fusion mask V_i (matched, C_hat > "
                               f"tau_C = {config.tau_c}, segmentation '{resolve_segmentation(scene, config)}')")
     cloud = unproject_views(scene, depth, V)
+    if config.filter_before_merge:
+        cloud = radius_filter(cloud, config.radius_m, config.n_min)
+        return merge_duplicates(cloud, config.merge_voxel_m, config.sigma_merge)
     cloud = merge_duplicates(cloud, config.merge_voxel_m, config.sigma_merge)
     return radius_filter(cloud, config.radius_m, config.n_min)
 

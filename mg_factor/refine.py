@@ -226,7 +226,11 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
     settings1 = fsolver.LMSettings(config.n_3d, config.rel_cost_tol, config.rel_step_tol, config.lambda_initial)
     settings2 = fsolver.LMSettings(config.n_2d, config.rel_cost_tol, config.rel_step_tol, config.lambda_initial)
     stats["before"] = _reproj_stats(graph, theta, poses)
-    theta1, poses1, rep1 = fsolver.levenberg_marquardt(graph, 1, theta, poses, settings1, V.component, config.solver)
+    # Stage I always holds the poses fixed: with free poses a 3D-distance objective is minimised by
+    # shrinking the rig (a scale bias); poses are refined in Stage II, whose reprojection error is a BA.
+    graph1 = graph if not graph.free_poses else fsolver.RefinementGraph(
+        scene, graph.obs, V, config.delta_3d_m, config.delta_2d_px, None, config.log_scale_prior_sigma, config.key_dim)
+    theta1, poses1, rep1 = fsolver.levenberg_marquardt(graph1, 1, theta, poses, settings1, V.component, config.solver)
     stats["after_stage1"] = _reproj_stats(graph, theta1, poses1)
     progress.log(f"refine stage I: {rep1.iterations} iterations, cost {rep1.cost_initial:.4g} -> {rep1.cost_final:.4g}")
     theta2, poses2, rep2 = fsolver.levenberg_marquardt(graph, 2, theta1, poses1, settings2,

@@ -15,14 +15,13 @@ recursion is a batched triangular inverse.
 
 Calibration (variance factor). The Q weights fix only the *relative* noise of the correspondences; the
 absolute scale comes from the data as the a-posteriori variance factor of the weighted least-squares
-problem at the solution, in a robust (median) form so that the outlier share does not inflate it:
-for inliers the whitened squared reprojection errors ``Q_k ||r_k||^2`` are ``s0^2 chi^2_2``, whose median
-is ``2 ln 2 s0^2``, so
+problem at the solution, over the inliers of the Stage II Huber kernel (half-residuals with
+``||r_k|| <= delta_2d``; outliers would inflate it by orders of magnitude):
 
-    s0^2 = median_k(Q_k ||r_k||^2) / (2 ln 2) * m / (m - n),
+    s0^2 = sum_inliers Q_k ||r_k||^2 / (m - n),
 
-with ``m`` the number of scalar residuals (2 per half) and ``n`` the number of unknowns (the factor
-``m / (m - n)`` undoes the shrinking of residuals by the fit). Covariances are ``s0^2 H^-1``. A depth variable's sigma
+with ``m`` the number of inlier scalar residuals (2 per half) and ``n`` the number of unknowns.
+Covariances are ``s0^2 H^-1``. A depth variable's sigma
 along z is ``sqrt(Sigma_zz)``; along the viewing ray it is ``||K^-1 (u, v, 1)|| sigma_z`` (the ray has unit
 z). With free poses the 3x3 world covariance of each pixel's point ``p = T (z d)`` is ``J Sigma J^T`` with
 ``J = [R d, -R [z d]x, R]`` over (z, pose of its view). Superpixel mode: sigma of the region's log-scale
@@ -95,12 +94,13 @@ def _information_graph(graph, theta, poses, min_information):
     t = terms[0]
     q = graph.obs.q
     q2 = np.r_[q, q]
-    ok = t.weight > 0
-    wr2 = q2[ok] * np.sum(t.lin.r[ok] ** 2, axis=1)
+    r2 = np.sum(t.lin.r ** 2, axis=1)
+    ok = (t.weight > 0) & (r2 <= graph.delta_2d ** 2)          # inliers of the Huber kernel
+    wr2 = q2[ok] * r2[ok]
     m = 2 * int(ok.sum())
     n = V.n_vars + (6 * len(priors) if graph.free_poses else 0)
     dof = m - n
-    s02 = float(np.median(wr2) / (2 * np.log(2)) * m / dof) if dof > 0 and len(wr2) else 1.0
+    s02 = float(np.sum(wr2) / dof) if dof > 0 and len(wr2) else 1.0
     return linear.to_graph(system, layout, priors), layout, slot, s02, dof
 
 

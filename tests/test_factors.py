@@ -102,11 +102,11 @@ def test_bulk_matches_customfactor_residuals_and_jacobians():
     for k in range(5):
         a, b = Endpoint(da[k]), Endpoint(db[k])
         f1 = make_stage1_factor(0, 1, a, b, 1.0, 1.0, (2, 3))
-        f2 = make_stage2_factors(0, 1, a, b, K, K, uva[k], uvb[k], 1.0, 3.0, (2, 3))[0]
+        f2 = make_stage2_factors(0, 1, a, b, K, K, uva[k], uvb[k], 1.0, 1e6, (2, 3))[0]
         vals = _values(za[k], zb[k], Ta, Tb)
         assert np.allclose(f1.unwhitenedError(vals), lin1.r[k])
         assert np.allclose(f2.unwhitenedError(vals), lin2.r[k])
-        jf = f2.linearize(vals)          # unit-like whitening: q=1 and small error, so A == J
+        jf = f2.linearize(vals)          # q = 1 and Huber inactive: whitened A == J
         A = jf.jacobian()[0]
         assert np.allclose(A[:, 0], lin2.J_theta[k, :, 0], rtol=1e-6, atol=1e-8)
         assert np.allclose(A[:, 1:7], lin2.J_pose[k, :, 0], rtol=1e-6, atol=1e-6)

@@ -133,8 +133,16 @@ def test_scene_check_passes_for_matching_scene(written):
     views = [View(n, np.zeros((H, W, 3), np.uint8), pset.K_orig[k], np.eye(4)) for k, n in enumerate(pset.view_names)]
     assert len(load_predictions(path, Scene("s", tuple(views)))) == 6
     bad = [View(n, np.zeros((H + 2, W, 3), np.uint8), pset.K_orig[k], np.eye(4)) for k, n in enumerate(pset.view_names)]
-    with pytest.raises(InputError, match=r"scene\.npz: key 'orig_hw' is \(40, 60\) but the scene's images are"):
+    with pytest.raises(InputError, match=r"scene\.npz: key 'orig_hw' is \(40, 60\) \(working \(16, 24\)\) but "
+                                         r"the scene's images are \(42, 60\)"):
         load_predictions(path, Scene("s", tuple(bad)))
+    # A scene already at the working resolution is checked against K_work.
+    work = [View(n, np.zeros((16, 24, 3), np.uint8), pset.K_work[k], np.eye(4)) for k, n in enumerate(pset.view_names)]
+    assert len(load_predictions(path, Scene("s", tuple(work)))) == 6
+    wrongK = [View(n, np.zeros((16, 24, 3), np.uint8), pset.K_work[k] * [[1.1], [1], [1]], np.eye(4))
+              for k, n in enumerate(pset.view_names)]
+    with pytest.raises(InputError, match=r"key 'K_work\[0\]' .* does not match view 'v0' K"):
+        load_predictions(path, Scene("s", tuple(wrongK)))
 
 
 def test_writer_is_atomic(tmp_path, monkeypatch):
@@ -321,3 +329,41 @@ def test_missing_mast3r_gives_install_instructions(monkeypatch):
         run_mast3r(_image_scene(n=2), checkpoint="ckpt/MASt3R.pth")
     with pytest.raises(InputError, match="no MASt3R checkpoint given"):
         run_mast3r(_image_scene(n=2))
+
+
+# --------------------------------------------------------------------------- CLI
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+@pytest.mark.realdata
+@pytest.mark.skipif(not (DATA / "tabletop_box").is_dir(), reason="../shared/data/tabletop_box not present")
+def test_cli_mast3r_infer_with_stand_in(tmp_path, monkeypatch, capsys):
+    from mg_factor import cli
+    model = StandInMASt3R()
+    monkeypatch.setattr(m3, "load_mast3r_model", lambda checkpoint, device: model)
+    out = tmp_path / "pred.npz"
+    rc = cli.main(["mast3r-infer", str(DATA / "tabletop_box"), "--checkpoint", "ckpt.pth", "--out", str(out),
+                   "--view-ids", "15,45,113", "--device", "cpu", "--long-edge", "128", "--batch-size", "5", "--quiet"])
+    assert rc == 0 and len(model.calls) == 2
+    pset = load_predictions(out)
+    assert pset.spec.orig_hw == (480, 640) and pset.spec.work_hw == (96, 128) and len(pset) == 6
+    assert pset.view_names == ("000015", "000045", "000113")
+    assert '"pairs": 6' in capsys.readouterr().out
+
+
+def test_cli_mast3r_infer_without_mast3r_fails_cleanly(tmp_path, capsys):
+    pytest.importorskip("cv2")
+    try:
+        import mast3r  # noqa: F401
+        pytest.skip("mast3r is installed here")
+    except ImportError:
+        pass
+    from mg_factor import cli
+    scene_dir = DATA / "tabletop_box"
+    if not scene_dir.is_dir():
+        pytest.skip("../shared/data/tabletop_box not present")
+    rc = cli.main(["mast3r-infer", str(scene_dir), "--checkpoint", "ckpt.pth", "--out", str(tmp_path / "p.npz"),
+                   "--view-ids", "15,45", "--device", "cpu", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "cannot import mast3r" in err and "git clone --recursive" in err
+    assert not (tmp_path / "p.npz").exists()

@@ -187,3 +187,19 @@ def test_cuda_matches_cpu():
     b = match_pair(pred, MatchingConfig(device="cuda"))
     assert abs(len(a) - len(b)) <= 0.002 * len(a)
     assert mt.matching_accuracy([b], scene)["within_2px"] > 0.97
+
+
+# --------------------------------------------------------------------------- synthetic tabletop + simulator
+def test_synthetic_tabletop_at_512x288_meets_the_2px_bar():
+    from dataclasses import replace
+
+    from mg_factor.datasets.synthetic import SyntheticSceneConfig, make_tabletop_scene
+    from mg_factor.frontends.simulator import all_ordered_pairs, simulate_predictions
+
+    scene = make_tabletop_scene(1, replace(SyntheticSceneConfig(), n_views=3)).scene
+    assert scene.hw == (288, 512)
+    preds = simulate_predictions(scene, all_ordered_pairs(3), seed=1)
+    acc = mt.matching_accuracy(match_predictions(preds), scene)
+    proj = mt.matching_accuracy(match_predictions(preds, MatchingConfig(refine_windows=())), scene)
+    assert acc["within_2px"] >= 0.9 and acc["n_matches"] > 6 * 2000 and acc["median_error_px"] < 0.6
+    assert proj["within_2px"] < acc["within_2px"] - 0.3  # the simulator's pointmap error needs the descriptors

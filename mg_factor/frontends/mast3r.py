@@ -321,14 +321,20 @@ def _check_header(f: _File, scene: Optional[Scene]):
 
 
 def _check_against_scene(f: _File, scene: Scene, names, spec: ResizeSpec, K_orig) -> None:
+    """The scene may be at the original resolution (compare K_orig) or at the working one (K_work)."""
     snames = tuple(v.name for v in scene.views)
     if snames != names:
         raise f.err("view_names", f"{list(names)} do not match the scene's views {list(snames)}")
-    if tuple(scene.hw) != tuple(spec.orig_hw):
-        raise f.err("orig_hw", f"is {spec.orig_hw} but the scene's images are {scene.hw}")
+    if tuple(scene.hw) == tuple(spec.orig_hw):
+        key, Ks = "K_orig", K_orig
+    elif tuple(scene.hw) == tuple(spec.work_hw):
+        key, Ks = "K_work", [spec.K_to_work(K) for K in K_orig]
+    else:
+        raise f.err("orig_hw", f"is {spec.orig_hw} (working {spec.work_hw}) but the scene's images are {scene.hw}")
     for k, v in enumerate(scene.views):
-        if not np.allclose(v.K, K_orig[k], rtol=1e-5, atol=1e-3):
-            raise f.err("K_orig", f"[{k}] does not match view '{v.name}' K {v.K.round(3).tolist()}")
+        if not np.allclose(v.K, Ks[k], rtol=1e-4, atol=1e-2):
+            raise f.err(f"{key}[{k}]", f"{np.round(Ks[k], 3).tolist()} does not match view '{v.name}' K "
+                                       f"{v.K.round(3).tolist()} at {scene.hw[1]}x{scene.hw[0]}")
 
 
 def _read_pairs(f: _File, N: int, work_hw) -> list[PairPrediction]:

@@ -20,7 +20,7 @@ Query pixels of image j are taken on a grid with step ``stride_px``.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import Sequence
 
 import numpy as np
 import torch
