@@ -4,7 +4,10 @@ Times ``mg_factor.frontends.matching.match_predictions`` (torch, float32, vector
 against a naive float64 numpy implementation of the same algorithm, measured in the same run, and scores
 both against ground-truth correspondences (exact depth + poses).
 
-    /work/venv/bin/python bench/bench_matching.py [--seed 0] [--runs 7] [--threads 2] [--device cpu]
+    /work/venv/bin/python bench/bench_matching.py [--seed 0] [--runs 7] [--threads 1] [--device cpu]
+
+``--threads`` is ``MatchingConfig.num_threads`` (default 1, the library default); the run also times 2
+threads for comparison. Both are medians of ``--runs`` runs in this process after a warm-up run.
 """
 from __future__ import annotations
 
@@ -30,14 +33,13 @@ def _np_window_argmax(table, h, w, d_q, c, radius, subpixel=False):
     r = np.arange(-radius, radius + 1)
     n = len(r)
     S = np.empty((len(c), n, n))
+    c = np.stack([np.clip(c[:, 0], radius, w - 1 - radius), np.clip(c[:, 1], radius, h - 1 - radius)], 1)
     for a, dv in enumerate(r):  # one candidate offset at a time: the naive loop
         for b, du in enumerate(r):
-            cu = np.clip(c[:, 0] + du, 0, w - 1)
-            cv = np.clip(c[:, 1] + dv, 0, h - 1)
-            S[:, a, b] = np.einsum("md,md->m", table[cv, cu], d_q)
+            S[:, a, b] = np.einsum("md,md->m", table[c[:, 1] + dv, c[:, 0] + du], d_q)
     k = S.reshape(len(c), -1).argmax(1)
     kv, ku = k // n, k % n
-    best = np.stack([np.clip(c[:, 0] + r[ku], 0, w - 1), np.clip(c[:, 1] + r[kv], 0, h - 1)], 1)
+    best = np.stack([c[:, 0] + r[ku], c[:, 1] + r[kv]], 1)
     if not subpixel:
         return best
     m = np.arange(len(c))
@@ -102,10 +104,11 @@ def _np_match_pair(pr, cfg: mt.MatchingConfig) -> Correspondences:
     pint = pi.copy()
     xj = np.stack([gu[n], gv[n]], 1)
     sub = np.zeros(pi.shape)
-    for k, (radius, f) in enumerate(cfg.refine_windows):
+    windows = mt.refine_windows(cfg, (H, W))
+    for k, (radius, f) in enumerate(windows):
         lo_ = (f - 1) // 2
         if f == 1:
-            if cfg.subpixel_fit and all(ff > 1 for _, ff in cfg.refine_windows[k + 1:]):
+            if cfg.subpixel_fit and all(ff > 1 for _, ff in windows[k + 1:]):
                 pi, sub = _np_window_argmax(D_i, H, W, D_j[xj[:, 1], xj[:, 0]], pi, radius, subpixel=True)
             else:
                 pi = _np_window_argmax(D_i, H, W, D_j[xj[:, 1], xj[:, 0]], pi, radius)
@@ -118,7 +121,7 @@ def _np_match_pair(pr, cfg: mt.MatchingConfig) -> Correspondences:
         d_q = _np_unit(np.mean(blk, axis=0))
         cell = np.floor_divide(pi + lo_, f)
         pi = _np_window_argmax(P, h, w, d_q, cell, radius) * f + lo_
-    if cfg.refine_windows:
+    if windows:
         keep_sub = np.all(pi == pint, axis=1) if cfg.keep_subpixel else np.zeros(len(n), bool)
         uv_i[n] = np.where(keep_sub[:, None], p[n], pi + sub)
         valid &= (uv_i[:, 0] >= bp) & (uv_i[:, 0] <= W - 1 - bp) & (uv_i[:, 1] >= bp) & (uv_i[:, 1] <= H - 1 - bp)
@@ -143,22 +146,24 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--runs", type=int, default=7, help="timed runs of the torch matcher (median reported)")
     ap.add_argument("--baseline-runs", type=int, default=1)
-    ap.add_argument("--threads", type=int, default=2, help="torch.set_num_threads (the target CPU has 2 cores)")
+    ap.add_argument("--threads", type=int, default=1, help="MatchingConfig.num_threads (default: %(default)s)")
     ap.add_argument("--device", default="cpu")
     args = ap.parse_args(argv)
-    torch.set_num_threads(args.threads)
 
     scene = make_tabletop_scene(args.seed).scene
     preds = simulate_predictions(scene, all_ordered_pairs(len(scene)), seed=args.seed)
-    cfg = mt.MatchingConfig(device=args.device)
+    cfg = mt.MatchingConfig(device=args.device, num_threads=args.threads)
     mt.match_predictions(preds, cfg)  # warm-up (allocator, lazy init, CUDA context)
 
-    def run_torch():
-        out = mt.match_predictions(preds, cfg)
+    def run_torch(c=cfg):
+        out = mt.match_predictions(preds, c)
         if args.device.startswith("cuda"):
             torch.cuda.synchronize()
         return out
     t_torch, ts, corrs = _timed(run_torch, args.runs)
+    t2 = None
+    if args.device == "cpu" and args.threads != 2:
+        t2, _, _ = _timed(lambda: run_torch(mt.MatchingConfig(num_threads=2)), args.runs)
     t_np, _, corrs_np = _timed(lambda: [_np_match_pair(p, cfg) for p in preds], args.baseline_runs)
 
     acc = mt.matching_accuracy(corrs, scene)
@@ -174,6 +179,7 @@ def main(argv=None):
         "scene": scene.name, "views": len(scene), "pairs": len(preds), "resolution": f"{scene.hw[1]}x{scene.hw[0]}",
         "device": args.device, "threads": args.threads,
         "torch_median_s": round(t_torch, 4), "torch_runs_s": [round(t, 4) for t in ts],
+        "torch_2_threads_median_s": None if t2 is None else round(t2, 4),
         "numpy_float64_s": round(t_np, 4), "speedup_vs_numpy": round(t_np / t_torch, 2),
         "matching": {k: round(v, 4) for k, v in acc.items()},
         "matching_numpy": {k: round(v, 4) for k, v in acc_np.items()},

@@ -45,8 +45,9 @@ class FuseConfig:
     """Radius r of the outlier filter, metres (paper: 0.03)."""
     n_min: int = 60
     """Minimum number of *other* points within ``radius_m`` for a point to survive (paper: 60). Counted on
-    the merged cloud: with the default 2 mm merge voxel a flat patch has ~700 neighbours in 3 cm (~350 at an
-    edge), so 60 removes only isolated clusters, as on the paper's dense cloud."""
+    the unmerged observations of all views (``filter_before_merge``), like the paper's concatenated cloud.
+    At 512x288 a surface 0.5 m away imaged per pixel gives ~2000 observations per view in a 3 cm disc, and
+    even the 4 px matching grid ~150, so 60 removes isolated clusters and thin slivers only."""
     merge_voxel_m: float = 0.002
     """Edge of the voxel grid on which duplicate observations of one surface are merged, metres (default
     0.002, about two pixel footprints at 512x288 and 0.5 m). 0 disables merging (plain concatenation)."""
@@ -415,13 +416,19 @@ def fuse(scene: Scene, depth: DepthMaps, matches: Sequence[Correspondences],
     return radius_filter(cloud, config.radius_m, config.n_min)
 
 
+GT_VOXEL_M = 0.002
+"""Voxel on which ``gt_cloud`` merges the reference points (fixed, so metrics compare across fusion settings)."""
+
+
 def gt_cloud(scene: Scene, config: FuseConfig = FuseConfig(), seg: Optional[Sequence[np.ndarray]] = None,
-             require_exact: bool = False) -> np.ndarray:
-    """Reference cloud (N x 3, world): every view's reference depth under the same S_i, merged on the same voxel.
+             require_exact: bool = False, voxel_m: float = GT_VOXEL_M) -> np.ndarray:
+    """Reference cloud (N x 3, world): every view's reference depth under the same S_i, merged on a voxel.
 
     Uses ``View.depth`` (exact on synthetic scenes; sensor depth elsewhere unless ``require_exact``).
     No correspondence/confidence mask and no radius filter: the reference is the whole segmented surface
-    seen by the views, so completeness measures what the fusion recovered of it.
+    seen by the views, so completeness measures what the fusion recovered of it. Merging on ``voxel_m``
+    (default 2 mm, independent of the fusion's own voxel) makes the reference uniform per surface area
+    rather than per pixel, so close, densely imaged surfaces do not dominate the metrics.
     """
     _check_config(config)
     missing = [v.name for v in scene.views if v.depth is None or (require_exact and not v.depth_is_exact)]
@@ -430,4 +437,4 @@ def gt_cloud(scene: Scene, config: FuseConfig = FuseConfig(), seg: Optional[Sequ
     S = segmentation_masks(scene, config, seg)
     ref = DepthMaps(tuple(v.depth for v in scene.views), tuple(np.ones(v.hw, np.float32) for v in scene.views))
     cloud = unproject_views(scene, ref, [S[k] & (v.depth > config.min_depth_m) for k, v in enumerate(scene.views)])
-    return merge_duplicates(cloud, config.merge_voxel_m).points
+    return merge_duplicates(cloud, voxel_m).points

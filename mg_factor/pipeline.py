@@ -130,13 +130,14 @@ def run_pipeline(scene: Scene, predictions: Sequence[PairPrediction], matches: S
         result.fusion_masks = valid_masks(scene_out, depth_out, valid, config.fuse)
         result.cloud = fuse(scene_out, depth_out, valid, config.fuse)
     progress.log(f"fused cloud: {len(result.cloud.points)} points")
-    fm = evaluate_fused(result.cloud, scene_out, config.fuse)
+    # Reference clouds always come from the input scene: with free poses the refined poses are estimates.
+    fm = evaluate_fused(result.cloud, scene, config.fuse)
     if fm is not None:
         report["metrics"]["fused"] = fm
         if config.fuse_unrefined and config.run_refinement:
             cloud0 = fuse(scene, depth_scaled, valid, config.fuse)
             report["metrics"]["fused_unrefined"] = evaluate_fused(cloud0, scene, config.fuse)
-        cal = sigma_calibration(result.cloud, scene_out) if config.run_refinement else None
+        cal = sigma_calibration(result.cloud, scene) if config.run_refinement else None
         if cal is not None:
             report.setdefault("uncertainty", {}).update(cal)
     return result

@@ -257,7 +257,8 @@ def test_radius_filter_removes_flying_pixels(scene, matches):
     assert far(unfiltered).sum() >= 15
     assert far(filtered).sum() == 0
     clean = fuse(scene, exact_depth(scene), matches, FuseConfig())
-    assert abs(len(filtered) - len(clean)) <= 5                              # the box itself survives
+    # The box itself survives: at most the displaced pixels' own surface samples are missing.
+    assert len(clean) - len(rows[sel]) <= len(filtered) <= len(clean)
 
 
 def test_metrics_rank_a_biased_cloud_below_the_exact_one(scene, matches):
@@ -373,3 +374,13 @@ def test_sigma_calibration_of_fused_points(scene, matches):
     iv = sigma_calibration(fuse(scene, depth, matches, FuseConfig(merge_voxel_m=0.005, n_min=0,
                                                                   sigma_merge="inverse_variance")), scene)
     assert bound["coverage_2sigma"] > 0.93 and iv["coverage_2sigma"] < bound["coverage_2sigma"] - 0.03
+
+
+def test_radius_filter_counts_observations_before_merging(scene, matches):
+    """n_min counts unprojected observations (paper), so merging duplicates cannot erode a surface."""
+    depth = exact_depth(scene)
+    raw_first = fuse(scene, depth, matches, FuseConfig(merge_voxel_m=0.01, n_min=40))
+    merged_first = fuse(scene, depth, matches, FuseConfig(merge_voxel_m=0.01, n_min=40, filter_before_merge=False))
+    unfiltered = fuse(scene, depth, matches, FuseConfig(merge_voxel_m=0.01, n_min=0))
+    # ~4 observations per 1 cm voxel here: merged-first leaves ~1/4 of the support and wipes the box out.
+    assert len(raw_first) > 0.9 * len(unfiltered) and len(merged_first) < 0.2 * len(unfiltered)

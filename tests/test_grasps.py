@@ -158,3 +158,30 @@ def test_cli_filter_grasps(tmp_path):
     rc = main(["filter-grasps", "--cloud", str(tmp_path / "fused.npz"), "--grasps", str(tmp_path / "bad.npy"),
                "--out", str(tmp_path / "out2.npy")])
     assert rc == 2 and not (tmp_path / "out2.npy").exists()
+
+
+def test_cli_grasps_in_a_view_frame(tmp_path):
+    """--grasp-frame VIEW reads T_world_cam from DIR/depth/VIEW.npz next to the cloud."""
+    from mg_factor.cli import main
+    from mg_factor.io.outputs import write_depth_maps
+    from mg_factor.types import DepthMaps, Scene, View
+
+    T_world_cam = np.eye(4)
+    T_world_cam[:3, :3] = [[1, 0, 0], [0, -1, 0], [0, 0, -1]]              # looking down from 0.5 m
+    T_world_cam[:3, 3] = [0.0, 0.0, 0.5]
+    views = tuple(View(n, np.zeros((4, 6, 3), np.uint8), np.array([[5.0, 0, 2.5], [0, 5.0, 1.5], [0, 0, 1]]),
+                       T_world_cam) for n in ("top", "other"))
+    write_depth_maps(tmp_path, Scene("s", views), DepthMaps((np.ones((4, 6)),) * 2, (np.ones((4, 6)),) * 2))
+    write_fused(tmp_path, cube_cloud())
+    g_world = np.stack([top_grasp(x=0.0011, y=0.0007, z=CUBE + 0.0013), top_grasp(x=0.3)])
+    g_cam = g_world.copy()
+    R = T_world_cam[:3, :3]
+    g_cam[:, 4:13] = np.einsum("ij,njk->nik", R.T, g_world[:, 4:13].reshape(-1, 3, 3)).reshape(-1, 9)
+    g_cam[:, 13:16] = (g_world[:, 13:16] - T_world_cam[:3, 3]) @ R
+    np.save(tmp_path / "cam.npy", g_cam)
+    args = ["filter-grasps", "--cloud", str(tmp_path / "fused.npz"), "--grasps", str(tmp_path / "cam.npy")]
+    assert main(args + ["--out", str(tmp_path / "a.npy"), "--grasp-frame", "top"]) == 0
+    np.testing.assert_array_equal(np.load(tmp_path / "a.npy"), g_cam[:1])
+    assert main(args + ["--out", str(tmp_path / "b.npy")]) == 0                # wrongly read as world: nothing kept
+    assert np.load(tmp_path / "b.npy").shape == (0, 17)
+    assert main(args + ["--out", str(tmp_path / "c.npy"), "--grasp-frame", "nope"]) == 2

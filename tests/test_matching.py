@@ -91,11 +91,12 @@ def test_exact_pointmaps_give_subpixel_matches():
     assert np.median(err) < 0.01 and np.mean(err <= 0.75) > 0.99 and np.all(err <= 2.0)
 
 
-def test_descriptor_refinement_corrects_pointmap_error():
+@pytest.mark.parametrize("windows", [None, ((3, 2), (2, 1))])  # auto at 128x96 = ((3, 1),); pooled coarse + fine
+def test_descriptor_refinement_corrects_pointmap_error(windows):
     scene = _scene()
     pred = _prediction(scene, noise_px=3.0)
     proj_only = match_errors_px(match_pair(pred, MatchingConfig(stride_px=2, refine_windows=())), scene)
-    refined = match_errors_px(match_pair(pred, EXACT), scene)
+    refined = match_errors_px(match_pair(pred, MatchingConfig(stride_px=2, refine_windows=windows)), scene)
     assert np.mean(proj_only <= 2.0) < 0.7 and np.median(proj_only) > 1.5
     assert np.mean(refined <= 2.0) > 0.98 and np.median(refined) < 0.6
 
@@ -203,3 +204,23 @@ def test_synthetic_tabletop_at_512x288_meets_the_2px_bar():
     proj = mt.matching_accuracy(match_predictions(preds, MatchingConfig(refine_windows=())), scene)
     assert acc["within_2px"] >= 0.9 and acc["n_matches"] > 6 * 2000 and acc["median_error_px"] < 0.6
     assert proj["within_2px"] < acc["within_2px"] - 0.3  # the simulator's pointmap error needs the descriptors
+
+
+def test_matching_from_a_prediction_file_with_float16_descriptors(tmp_path):
+    from mg_factor.frontends.mast3r import PredictionSet, ResizeSpec, load_predictions, write_predictions
+
+    scene = _scene(occluder=True)
+    preds = (_prediction(scene, 0, 1, noise_px=2.0), _prediction(scene, 1, 0, noise_px=2.0))
+    K = np.stack([v.K for v in scene.views])
+    spec = ResizeSpec(scene.hw, scene.hw, (1.0, 1.0), (0.0, 0.0))
+    path = write_predictions(tmp_path / "p.npz", PredictionSet(preds, spec, K, K, ("0", "1")))
+    loaded = load_predictions(path, scene).predictions
+    a = mt.matching_accuracy(match_predictions(preds), scene)
+    b = mt.matching_accuracy(match_predictions(loaded), scene)
+    assert b["within_2px"] > 0.97 and abs(a["n_matches"] - b["n_matches"]) <= 0.01 * a["n_matches"]
+
+
+def test_thread_setting_is_restored():
+    before = torch.get_num_threads()
+    match_pair(_prediction(_scene(H=48, W=64)), MatchingConfig(num_threads=1))
+    assert torch.get_num_threads() == before

@@ -10,8 +10,8 @@ For an ordered pair (i, j) both pointmaps live in camera i's frame, so every pix
 2. **3D validity.** Keep p only if ``|X_ii(p) - X_ij(x_j)| <= max_dist_rel * z_ij``: rejects occluded and
    out-of-overlap pixels, whose ray hits another surface in image i.
 3. **Descriptor refinement.** Move p to the argmax of ``D_ij(x_j) . D_ii(q)`` over a (2r+1)^2 window
-   around it, coarse to fine: windows of shrinking dilation (default +-6 px in steps of 2 on 2x2-averaged
-   descriptors, then +-2 px at full resolution).
+   around it, coarse to fine: windows of shrinking dilation (at 512x288: +-6 px in steps of 2 on 2x2-averaged
+   descriptors, then +-2 px at full resolution with a parabolic sub-pixel fit of the peak).
 4. **Confidence.** ``Q = sqrt(Q_ii(x_i) Q_ij(x_j))`` (paper eq. 3); keep ``Q > tau_Q``.
 
 Everything is vectorised over all query pixels and over several pairs at once in torch (CPU or CUDA).
@@ -20,7 +20,7 @@ Query pixels of image j are taken on a grid with step ``stride_px``.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 import torch
@@ -45,8 +45,10 @@ class MatchingConfig:
         max_dist_rel: 3D validity check: reject when |X_ii(p) - X_ij(x_j)| > max_dist_rel * z_ij. Default 0.05.
         refine_windows: descriptor refinement, coarse to fine: (radius r, dilation f) per step, each a
             (2r+1)^2 window with f pixels between samples around the current match, on descriptors
-            averaged over f x f blocks when f > 1 (anti-aliased); () disables. Default ((3, 2), (2, 1)):
-            +-6 px in steps of 2, then +-2 px at full resolution (reach 8 px, 74 descriptor dots).
+            averaged over f x f blocks when f > 1 (anti-aliased); () disables; None = by resolution:
+            ((3, 2), (2, 1)) when the long image side is >= 384 px (+-6 px in steps of 2, then +-2 px at
+            full resolution: reach 8 px, 74 descriptor dots), else ((3, 1),) (+-3 px). The reach must cover
+            the projective step's error, which scales with resolution. Default None.
         keep_subpixel: when the descriptor argmax is the pixel nearest to the projective solution, keep the
             sub-pixel projective location (exact when pointmaps are; carries their error otherwise). Default False.
         subpixel_fit: otherwise refine the descriptor argmax to sub-pixel precision with a parabola through
@@ -54,6 +56,9 @@ class MatchingConfig:
         border_px: reject matches whose pixel in image i lies closer than this to the border, pixels. Default 1.
         pairs_per_batch: ordered pairs processed together (memory ~ 60 MB per pair at 512x288). Default 10.
         device: torch device, "cpu", "cuda" or "auto" (cuda when available). Default "cpu".
+        num_threads: torch CPU threads while matching (restored afterwards; 0 = leave torch's setting).
+            The work is memory-bound: on the 2-core target 1 thread is about as fast as 2 and, unlike 2,
+            does not slow down 5-10x when other processes compete for the cores. Default 1.
     """
 
     tau_Q: float = 3.0
@@ -62,12 +67,20 @@ class MatchingConfig:
     lm_lambda: float = 1e-3
     max_ray_residual: float = 0.01
     max_dist_rel: float = 0.05
-    refine_windows: tuple[tuple[int, int], ...] = ((3, 2), (2, 1))
+    refine_windows: Optional[tuple[tuple[int, int], ...]] = None
     keep_subpixel: bool = False
     subpixel_fit: bool = True
     border_px: int = 1
     pairs_per_batch: int = 10
     device: str = "cpu"
+    num_threads: int = 1
+
+
+def refine_windows(config: MatchingConfig, hw: tuple[int, int]) -> tuple[tuple[int, int], ...]:
+    """The descriptor-refinement windows used at image size ``hw`` (resolves ``refine_windows=None``)."""
+    if config.refine_windows is not None:
+        return tuple(config.refine_windows)
+    return ((3, 2), (2, 1)) if max(hw) >= 384 else ((3, 1),)
 
 
 def _device(name: str) -> torch.device:
@@ -198,7 +211,8 @@ def _match_batch(preds: Sequence[PairPrediction], config: MatchingConfig, dev) -
 
     # 3. descriptor refinement (only where valid, to save work), pair by pair to avoid stacking D maps.
     uv_i = p
-    if config.refine_windows and preds[0].D_ii is not None:
+    windows = refine_windows(config, (H, W))
+    if windows and preds[0].D_ii is not None:
         uv_i = p.clone()
         p_int = p.round().long()
         for b, pr in enumerate(preds):
@@ -207,7 +221,7 @@ def _match_batch(preds: Sequence[PairPrediction], config: MatchingConfig, dev) -
                 continue
             D_ii = torch.from_numpy(pr.D_ii).to(dev)
             D_ij = torch.from_numpy(pr.D_ij).to(dev)
-            ref, sub = _refine(D_ii, D_ij, grid[n], p_int[b, n], config.refine_windows, config.subpixel_fit)
+            ref, sub = _refine(D_ii, D_ij, grid[n], p_int[b, n], windows, config.subpixel_fit)
             pf = ref.to(p.dtype) + sub
             if config.keep_subpixel:
                 same = (ref == p_int[b, n]).all(dim=-1)
@@ -241,42 +255,53 @@ def _window_offsets(radius: int, dilation: int, device) -> torch.Tensor:
 
 def _pooled(D: torch.Tensor, f: int) -> torch.Tensor:
     """H x W x d descriptors -> (H // f) x (W // f) x d means over f x f blocks, re-normalised."""
-    H, W, _ = D.shape
+    H, W, d = D.shape
     h, w = H // f, W // f
-    P = sum(D[a:h * f:f, b:w * f:f] for a in range(f) for b in range(f))  # strided sums: fast on CPU
+    x = D[:h * f, :w * f].reshape(h, f, w * f * d)  # sums over contiguous runs: fast on CPU
+    rows = x[:, 0].clone()
+    for a in range(1, f):
+        rows += x[:, a]
+    x = rows.reshape(h, w, f * d)
+    P = x[..., :d].clone()
+    for b in range(1, f):
+        P += x[..., b * d:(b + 1) * d]
     return _unit(P)
+
+
+_CHUNK = 512  # queries per descriptor gather in the refinement
 
 
 def _argmax_window(table: torch.Tensor, h: int, w: int, d_q: torch.Tensor, c: torch.Tensor, radius: int,
                    subpixel: bool = False):
     """Best of the (2r+1)^2 cells around integer cells c (M x 2) of an (h*w) x d table, by dot with d_q.
 
-    With ``subpixel`` also returns a float M x 2 offset in [-0.5, 0.5] from a 1D parabola through the
-    best score and its two neighbours along u and along v (0 where the best is on the window's edge).
+    Windows are shifted (not cut) to stay inside the image. With ``subpixel`` also returns a float M x 2
+    offset in [-0.5, 0.5] from a 1D parabola through the best score and its two neighbours along u and
+    along v (0 where the best is on the window's edge).
     """
-    cand = c[:, None, :] + _window_offsets(radius, 1, c.device)  # M x K x 2
-    cu = cand[..., 0].clamp(0, w - 1)
-    cv = cand[..., 1].clamp(0, h - 1)
-    score = torch.einsum("mkd,md->mk", F.embedding(cv * w + cu, table), d_q)
-    best = score.argmax(dim=1, keepdim=True)
-    out = torch.cat([cu.gather(1, best), cv.gather(1, best)], dim=1)
+    n = 2 * radius + 1  # score index k = dv_index * n + du_index
+    offs = _window_offsets(radius, 1, c.device)  # K x 2
+    cc = torch.stack([c[:, 0].clamp(radius, w - 1 - radius), c[:, 1].clamp(radius, h - 1 - radius)], dim=1)
+    idx = (cc[:, 1] * w + cc[:, 0])[:, None] + (offs[:, 1] * w + offs[:, 0])[None]
+    score = torch.empty(idx.shape, dtype=table.dtype, device=table.device)
+    for a in range(0, len(idx), _CHUNK):  # chunks keep the gathered descriptors in cache (1.6x on CPU)
+        torch.matmul(F.embedding(idx[a:a + _CHUNK], table), d_q[a:a + _CHUNK, :, None],
+                     out=score[a:a + _CHUNK, :, None])
+    best = score.argmax(dim=1)
+    out = cc + offs[best]
     if not subpixel:
         return out
-    n = 2 * radius + 1  # score index k = dv_index * n + du_index
-    bv, bu = torch.div(best[:, 0], n, rounding_mode="floor"), best[:, 0] % n
-    offs = []
+    bv, bu = torch.div(best, n, rounding_mode="floor"), best % n
+    sub = []
+    s0 = score.gather(1, best[:, None])[:, 0]
     for axis_pos, step in ((bu, 1), (bv, n)):
         inner = (axis_pos > 0) & (axis_pos < n - 1)
-        k0 = best[:, 0]
-        km = (k0 - step).clamp(0, n * n - 1)
-        kp = (k0 + step).clamp(0, n * n - 1)
-        s0 = score.gather(1, k0[:, None])[:, 0]
-        sm = score.gather(1, km[:, None])[:, 0]
-        sp = score.gather(1, kp[:, None])[:, 0]
+        sm = score.gather(1, (best - step).clamp(0, n * n - 1)[:, None])[:, 0]
+        sp = score.gather(1, (best + step).clamp(0, n * n - 1)[:, None])[:, 0]
         curv = sm - 2 * s0 + sp  # < 0 at a strict maximum
         o = torch.where(inner & (curv < -1e-9), 0.5 * (sm - sp) / curv.clamp(max=-1e-9), torch.zeros_like(s0))
-        offs.append(o.clamp(-0.5, 0.5))
-    return out, torch.stack(offs, dim=1)
+        sub.append(o.clamp(-0.5, 0.5))
+    return out, torch.stack(sub, dim=1)
 
 
 def _refine(D_i: torch.Tensor, D_j: torch.Tensor, x_j: torch.Tensor, p: torch.Tensor,
@@ -339,8 +364,14 @@ def match_predictions(preds: Sequence[PairPrediction], config: MatchingConfig = 
     dev = _device(config.device)
     out: list[Correspondences] = []
     n = max(1, config.pairs_per_batch)
-    for k in range(0, len(preds), n):
-        out.extend(_match_batch(preds[k:k + n], config, dev))
+    threads = torch.get_num_threads()
+    if config.num_threads > 0 and dev.type == "cpu":
+        torch.set_num_threads(config.num_threads)
+    try:
+        for k in range(0, len(preds), n):
+            out.extend(_match_batch(preds[k:k + n], config, dev))
+    finally:
+        torch.set_num_threads(threads)
     return out
 
 

@@ -48,6 +48,9 @@ from mg_factor.types import Correspondences, PairPrediction, Scene, View, backpr
 
 log = logging.getLogger(__name__)
 
+_DIS_PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+                "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+
 
 @dataclass(frozen=True)
 class StereoConfig:
@@ -100,8 +103,44 @@ class StereoConfig:
     """Drop pixels within this distance of a disparity jump (> edge_jump_px), pixels (default 0 = off)."""
     edge_jump_px: float = 3.0
     """Disparity difference that counts as a depth edge for ``edge_band_px``, pixels (default 3)."""
-    match_stride_px: int = 1
-    """Stride of the dense correspondence grid, pixels (default 1: every valid pixel)."""
+    matcher: str = "flow"
+    """Where the correspondences come from. 'flow' (default): dense DIS optical flow (OpenCV) on the rectified
+    pair, both directions, forward-backward and epipolar checked -- a matcher independent of the SGBM depth,
+    so triangulating its matches is new evidence the refinement can use. 'disparity': the SGBM depth itself
+    reprojected into the other view (triangulation then returns that depth: s = 1 and refinement only
+    enforces consistency between pairs)."""
+    match_stride_px: int = 4
+    """Stride of the correspondence grid in image i, pixels (default 4, the simulator's density: ~10-25k
+    matches per ordered pair at 512 px, which per-pixel refinement solves in about a second)."""
+    max_matches_per_pair: int = 20000
+    """Correspondence budget per ordered pair: a seeded random subset when the grid yields more (default
+    20000; 0 = no cap)."""
+    flow_preset: str = "medium"
+    """DIS optical flow preset: 'ultrafast', 'fast' or 'medium' (default 'medium')."""
+    flow_fb_max_px: float = 1.0
+    """'flow' matcher: largest forward-backward error |f(x) + b(x + f(x))| of a kept match, pixels (default 1)."""
+    flow_epipolar_max_px: float = 1.0
+    """'flow' matcher: largest vertical (off-epipolar-line) flow on the rectified pair, pixels (default 1)."""
+    wide_pair_matches: bool = True
+    """For pairs dropped by the geometry gates (too wide / distorting for rectified stereo) still match SIFT
+    features (ratio test, mutual, known-pose epipolar check, depth range); they give correspondences but
+    no depth prediction (default True)."""
+    sift_features: int = 4000
+    """SIFT keypoints per image for wide pairs (default 4000)."""
+    sift_ratio: float = 0.8
+    """Lowe ratio test threshold for wide-pair SIFT matches (default 0.8)."""
+    sift_epipolar_max_px: float = 1.5
+    """Wide-pair SIFT matches farther than this from the known epipolar line (in both images) are dropped,
+    pixels (default 1.5)."""
+
+    def __post_init__(self):
+        if self.matcher not in ("flow", "disparity"):
+            raise InputError(f"StereoConfig: field 'matcher' is {self.matcher!r}, expected 'flow' or 'disparity'")
+        if self.flow_preset not in _DIS_PRESETS:
+            raise InputError(f"StereoConfig: field 'flow_preset' is {self.flow_preset!r}, expected one of "
+                             f"{sorted(_DIS_PRESETS)}")
+        if self.match_stride_px < 1 or self.max_matches_per_pair < 0:
+            raise InputError("StereoConfig: 'match_stride_px' must be >= 1 and 'max_matches_per_pair' >= 0")
 
 
 @dataclass(frozen=True)
