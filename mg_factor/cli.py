@@ -20,7 +20,7 @@ def _cmd_demo(args) -> int:
     from mg_factor.demo import DemoConfig, run_demo, write_demo_outputs
     from mg_factor.progress import Progress
 
-    cfg = DemoConfig(seed=args.seed, n_views=args.views, preset=args.preset)
+    cfg = DemoConfig(seed=args.seed, n_views=args.views, preset=args.preset, matcher=args.matcher)
     if args.scale_estimator:
         cfg = replace(cfg, pipeline=replace(cfg.pipeline, scale=replace(cfg.pipeline.scale, estimator=args.scale_estimator)))
     progress = Progress(quiet=args.quiet)
@@ -162,6 +162,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--views", type=int, default=5, help="number of views (default: %(default)s)")
     d.add_argument("--preset", default="smooth", choices=["smooth", "pixel_noise"],
                    help="simulator error preset (default: %(default)s)")
+    d.add_argument("--matcher", default="dense", choices=["dense", "ground_truth"],
+                   help="correspondences: dense matching of the simulated predictions (default) or the "
+                        "simulator's ground-truth reprojections plus noise")
     d.add_argument("--scale-estimator", choices=["median", "ratio_of_sums"], default=None,
                    help="per-view scale estimator (default: median)")
     d.add_argument("--quiet", action="store_true", help="no progress lines")

@@ -7,6 +7,8 @@ from pathlib import Path
 
 from mg_factor.config import PipelineConfig
 from mg_factor.datasets.synthetic import SyntheticSceneConfig, make_tabletop_scene
+from mg_factor.errors import InputError
+from mg_factor.frontends.matching import MatchingConfig, match_predictions, matching_accuracy
 from mg_factor.frontends.simulator import SimulatorConfig, all_ordered_pairs, simulate_correspondences, \
     simulate_predictions
 from mg_factor.io.atomic import write_json
@@ -24,6 +26,9 @@ class DemoConfig:
     """Number of views (paper: N = 5 on GraspNet)."""
     preset: str = "smooth"
     """Simulator preset: 'smooth' (smooth-error dominated, default) or 'pixel_noise'."""
+    matcher: str = "dense"
+    """'dense' (default): MASt3R-SLAM-style dense matching of the simulated pointmaps and descriptors
+    (``mg_factor.frontends.matching``); 'ground_truth': the simulator's reprojection-based correspondences."""
     scene: SyntheticSceneConfig = field(default_factory=SyntheticSceneConfig)
     """Synthetic scene generator settings (n_views is overridden by ``n_views``)."""
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
@@ -49,11 +54,19 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: Progress | None = None
     pairs = all_ordered_pairs(len(scene))
     with progress.stage("simulate_predictions", timings):
         preds = simulate_predictions(scene, pairs, sim, config.seed)
+    if config.matcher == "dense":
+        with progress.stage("matching", timings):
+            matches = match_predictions(preds, MatchingConfig(tau_Q=config.pipeline.aggregate.tau_q))
+    elif config.matcher == "ground_truth":
         matches = simulate_correspondences(scene, pairs, sim, config.seed)
+    else:
+        raise InputError(f"DemoConfig: field 'matcher' is {config.matcher!r}, expected 'dense' or 'ground_truth'")
     result = run_pipeline(scene, preds, matches, config.pipeline, progress)
+    # Matching accuracy against the exact correspondence of every retained match (after tau_Q).
+    result.report["matching"] = {"matcher": config.matcher, **matching_accuracy(result.matches, scene)}
     result.report["timings_s"] = {**timings, **result.report["timings_s"]}
     result.report["demo"] = {"seed": config.seed, "n_views": config.n_views, "preset": config.preset,
-                             "correspondences_from": "ground-truth reprojection + simulated noise/outliers"}
+                             "matcher": config.matcher}
     result.report["timings_s"]["total"] = time.perf_counter() - t0
     result.extras["synthetic"] = syn
     return result

@@ -22,7 +22,7 @@ from mg_factor.evaluation.metrics import consistency_mm, depth_metrics, match_ma
 from mg_factor.fuse import FusedCloud, fuse, valid_masks
 from mg_factor.progress import Progress
 from mg_factor.refine import refine_depths
-from mg_factor.scale import pose_alignment_scales, recover_scales
+from mg_factor.scale import pose_alignment_scales, recover_scales, typical_depth
 from mg_factor.types import Correspondences, DepthMaps, PairPrediction, Scene
 from mg_factor.uncertainty import depth_sigmas
 
@@ -68,8 +68,15 @@ def run_pipeline(scene: Scene, predictions: Sequence[PairPrediction], matches: S
     report["correspondences"] = {"n_raw": n_raw, "n_valid": n_valid, "tau_q": config.aggregate.tau_q}
     progress.log(f"{n_valid}/{n_raw} correspondences pass tau_Q = {config.aggregate.tau_q}")
 
+    scale_cfg = config.scale
+    if config.refine.pose_sigma is not None:
+        # Poses declared uncertain: a match only reprojects as well as the poses allow, so widen the gate to
+        # 3 sigma of the pose prior's image-space effect (rotation, plus translation over the typical depth).
+        rot, trans = config.refine.pose_sigma
+        gate = 3 * scene.views[0].K[0, 0] * (rot + trans / typical_depth(scene))
+        scale_cfg = replace(scale_cfg, max_reprojection_error_px=max(scale_cfg.max_reprojection_error_px, gate))
     with progress.stage("scale_recovery", timings):
-        sres = recover_scales(scene, agg.depth, valid, config.scale)
+        sres = recover_scales(scene, agg.depth, valid, scale_cfg)
     t = time.perf_counter()
     baseline = pose_alignment_scales(scene, predictions, agg.pair_log_offset)
     timings["pose_alignment_baseline"] = time.perf_counter() - t

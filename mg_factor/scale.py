@@ -102,7 +102,7 @@ def baseline_problem(scene: Scene, i: int, j: int, config: ScaleConfig) -> str:
     """Empty string if the pair's baseline is usable, else the reason."""
     vi, vj = scene.views[i], scene.views[j]
     b = float(np.linalg.norm(vi.center_world - vj.center_world))
-    depth_ref = _typical_depth(scene)
+    depth_ref = typical_depth(scene)
     if b < config.min_baseline_ratio * depth_ref:
         return (f"baseline {b * 1000:.1f} mm between '{vi.name}' and '{vj.name}' is below "
                 f"{config.min_baseline_ratio:.0%} of the typical depth {depth_ref:.2f} m (near pure rotation): "
@@ -110,7 +110,8 @@ def baseline_problem(scene: Scene, i: int, j: int, config: ScaleConfig) -> str:
     return ""
 
 
-def _typical_depth(scene: Scene) -> float:
+def typical_depth(scene: Scene) -> float:
+    """Median camera distance to the point nearest all optical axes, metres (no depth map needed)."""
     # Distance from the cameras to the point closest to all optical axes: a depth scale without any depth map.
     A, b = np.zeros((3, 3)), np.zeros(3)
     for v in scene.views:

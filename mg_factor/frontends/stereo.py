@@ -44,7 +44,7 @@ from scipy import ndimage
 
 from mg_factor.errors import DegenerateError, InputError
 from mg_factor.types import Correspondences, PairPrediction, Scene, View, backproject, pixel_grid, project, \
-    transform
+    sample_bilinear, transform
 
 log = logging.getLogger(__name__)
 
@@ -121,10 +121,12 @@ class StereoConfig:
     """'flow' matcher: largest forward-backward error |f(x) + b(x + f(x))| of a kept match, pixels (default 1)."""
     flow_epipolar_max_px: float = 1.0
     """'flow' matcher: largest vertical (off-epipolar-line) flow on the rectified pair, pixels (default 1)."""
-    wide_pair_matches: bool = True
+    wide_pair_matches: bool = False
     """For pairs dropped by the geometry gates (too wide / distorting for rectified stereo) still match SIFT
-    features (ratio test, mutual, known-pose epipolar check, depth range); they give correspondences but
-    no depth prediction (default True)."""
+    features guided by the known epipolar geometry; they give correspondences but no depth prediction.
+    Default False: measured on the GraspNet sample's 57-degree pairs (views 16/135, 512 px) it finds only
+    37-68 matches per pair, of which 26-58 % are within 1 cm of the sensor depth, too few and too wrong to
+    help refinement (the 8 cm RealSense/Kinect pairs of one view id reach 70 %)."""
     sift_features: int = 4000
     """SIFT keypoints per image for wide pairs (default 4000)."""
     sift_ratio: float = 0.8
@@ -181,7 +183,8 @@ class StereoResult:
 
     predictions: PairPrediction per ordered pair of every kept unordered pair.
     correspondences: Correspondences per ordered pair (pixels of i with a consistent disparity).
-    dropped: [(i, j, reason)] unordered pairs (i < j) that were not used.
+    dropped: [(i, j, reason)] unordered pairs (i < j) without a stereo depth prediction; with
+        ``wide_pair_matches`` their SIFT correspondences are still in ``correspondences``.
     diagnostics: {(i, j): dict} per kept pair (valid fractions, disparity range, canvas, seconds).
     """
 
@@ -189,6 +192,8 @@ class StereoResult:
     correspondences: list = field(default_factory=list)
     dropped: list = field(default_factory=list)
     diagnostics: dict = field(default_factory=dict)
+    wide_pairs: dict = field(default_factory=dict)
+    """{(i, j): {'n_matches', 'seconds'} or {'reason'}}: SIFT matching of the dropped pairs (wide_pair_matches)."""
 
     def views_without_pairs(self, n_views: int) -> list[int]:
         have = {p.i for p in self.predictions}
@@ -328,20 +333,26 @@ def _sgbm(config: StereoConfig, disp_min: int, num: int):
                                  speckleRange=config.speckle_range, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
 
 
-def rectified_disparities(scene: Scene, g: PairGeometry, config: StereoConfig):
-    """SGBM both ways on the rectified pair.
-
-    Returns {view: (disparity on its rectified grid, NaN = none, |d_L - d_R| there)}; disparity is
-    always d = x_L - x_R (positive), for the left image at x_L and for the right image at x_R.
-    """
+def rectify_images(scene: Scene, g: PairGeometry):
+    """({view: rectified RGB on the canvas}, {view: canvas pixels that come from inside the image})."""
     Hr, Wr = g.canvas_hw
     rect, valid = {}, {}
     for k in (g.left, g.right):
         v = scene.views[k]
         m1, m2 = cv2.initUndistortRectifyMap(v.K, None, g.R_rect_cam[k], g.P[k], (Wr, Hr), cv2.CV_32FC1)
         rect[k] = cv2.remap(v.rgb, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-        inside = (m1 >= 0) & (m1 <= v.hw[1] - 1) & (m2 >= 0) & (m2 <= v.hw[0] - 1)
-        valid[k] = inside
+        valid[k] = (m1 >= 0) & (m1 <= v.hw[1] - 1) & (m2 >= 0) & (m2 <= v.hw[0] - 1)
+    return rect, valid
+
+
+def rectified_disparities(scene: Scene, g: PairGeometry, config: StereoConfig, rectified=None):
+    """SGBM both ways on the rectified pair (``rectified``: the output of :func:`rectify_images`, or None).
+
+    Returns {view: (disparity on its rectified grid, NaN = none, |d_L - d_R| there)}; disparity is
+    always d = x_L - x_R (positive), for the left image at x_L and for the right image at x_R.
+    """
+    Hr, Wr = g.canvas_hw
+    rect, valid = rectify_images(scene, g) if rectified is None else rectified
     sgbm = _sgbm(config, g.disp_min, g.num_disp)
     dL = sgbm.compute(rect[g.left], rect[g.right]).astype(np.float32) / 16.0
     dR = sgbm.compute(rect[g.right][:, ::-1].copy(), rect[g.left][:, ::-1].copy())[:, ::-1].astype(np.float32) / 16.0
@@ -424,33 +435,180 @@ def _fill_holes(z: np.ndarray) -> np.ndarray:
     return z[ri, ci]
 
 
-# --------------------------------------------------------------------------- records
-def _matches(scene: Scene, i: int, j: int, z_i: np.ndarray, Q_i: np.ndarray, Q_j: np.ndarray,
-             valid_i: np.ndarray, stride: int) -> Correspondences:
+# --------------------------------------------------------------------------- correspondences
+def _budget(uv_i: np.ndarray, uv_j: np.ndarray, conf: np.ndarray, i: int, j: int, cap: int):
+    """At most ``cap`` matches (0 = all): a random subset seeded by the pair, in grid order."""
+    if cap <= 0 or len(conf) <= cap:
+        return uv_i, uv_j, conf
+    keep = np.sort(np.random.default_rng([i, j]).choice(len(conf), cap, replace=False))
+    return uv_i[keep], uv_j[keep], conf[keep]
+
+
+def _grid(hw: tuple[int, int], stride: int) -> np.ndarray:
+    v, u = np.mgrid[0:hw[0]:stride, 0:hw[1]:stride]
+    return np.stack([u.ravel(), v.ravel()], -1).astype(np.float64)
+
+
+def _nearest_value(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    H, W = img.shape[:2]
+    return img[np.clip(np.rint(uv[:, 1]).astype(int), 0, H - 1), np.clip(np.rint(uv[:, 0]).astype(int), 0, W - 1)]
+
+
+def _disparity_matches(scene: Scene, i: int, j: int, z_i: np.ndarray, Q_i: np.ndarray, Q_j: np.ndarray,
+                       valid_i: np.ndarray, config: StereoConfig) -> Correspondences:
+    """matcher='disparity': grid pixels of i reprojected into j through the SGBM depth of i."""
     vi, vj = scene.views[i], scene.views[j]
-    H, W = vi.hw
-    sel = np.zeros_like(valid_i)
-    sel[::stride, ::stride] = True
-    vv, uu = np.nonzero(valid_i & sel)
-    uv_i = np.stack([uu, vv], -1).astype(np.float64)
+    uv_i = _grid(vi.hw, config.match_stride_px)
+    uv_i = uv_i[_nearest_value(valid_i, uv_i)]
+    vv, uu = uv_i[:, 1].astype(int), uv_i[:, 0].astype(int)
     p_j = transform(vj.T_cam_world @ vi.T_world_cam, backproject(uv_i, z_i[vv, uu].astype(np.float64), vi.K))
     uv_j, zj = project(p_j, vj.K)
     Hj, Wj = vj.hw
     ok = (zj > 0) & (uv_j[:, 0] >= 0) & (uv_j[:, 0] <= Wj - 1) & (uv_j[:, 1] >= 0) & (uv_j[:, 1] <= Hj - 1)
-    uv_i, uv_j = uv_i[ok], uv_j[ok]
-    qj = Q_j[np.rint(uv_j[:, 1]).astype(int), np.rint(uv_j[:, 0]).astype(int)]
-    conf = np.sqrt(Q_i[vv[ok], uu[ok]] * qj)
-    return Correspondences(i, j, uv_i, uv_j, conf)
+    uv_i, uv_j, vv, uu = uv_i[ok], uv_j[ok], vv[ok], uu[ok]
+    conf = np.sqrt(Q_i[vv, uu] * _nearest_value(Q_j, uv_j))
+    return Correspondences(i, j, *_budget(uv_i, uv_j, conf, i, j, config.max_matches_per_pair))
 
 
+def rectified_flow(rect: dict, g: PairGeometry, config: StereoConfig) -> dict:
+    """{view k: DIS optical flow (Hr x Wr x 2, canvas pixels) from k's rectified image to the other's}."""
+    dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[config.flow_preset])
+    gl, gr = _grey(rect[g.left]), _grey(rect[g.right])
+    return {g.left: dis.calc(gl, gr, None), g.right: dis.calc(gr, gl, None)}
+
+
+def _rect_to_pixels(view: View, k: int, g: PairGeometry, xy: np.ndarray):
+    """Rectified canvas pixels (N x 2) of view k -> (its original pixels N x 2, in front of the camera)."""
+    P = g.P[k]
+    ray = np.stack([(xy[:, 0] - P[0, 2]) / P[0, 0], (xy[:, 1] - P[1, 2]) / P[1, 1], np.ones(len(xy))], -1)
+    uv, z = project(ray @ g.R_rect_cam[k], view.K)  # R^T ray: camera frame
+    return uv, z > 0
+
+
+def _flow_matches(scene: Scene, i: int, j: int, g: PairGeometry, flow: dict, valid: dict, tex: dict,
+                  config: StereoConfig) -> Correspondences:
+    """matcher='flow': grid pixels of i, moved by the rectified flow i -> j, snapped onto the epipolar line
+    (the rectified row of i). Kept when forward-backward consistent, nearly on the epipolar line, inside
+    both images, and with a disparity in the searched depth range. Q = 1 + (conf_max - 1) * q with
+    q = (1 - fb / flow_fb_max_px) * sqrt(texture_i * texture_j), the SGBM confidences' scale."""
+    vi, vj = scene.views[i], scene.views[j]
+    Hr, Wr = g.canvas_hw
+    uv_i = _grid(vi.hw, config.match_stride_px)
+    xy_i = cv2.undistortPoints(uv_i.reshape(-1, 1, 2), vi.K, None, R=g.R_rect_cam[i], P=g.P[i]).reshape(-1, 2)
+    inside = (xy_i[:, 0] >= 0) & (xy_i[:, 0] <= Wr - 1) & (xy_i[:, 1] >= 0) & (xy_i[:, 1] <= Hr - 1)
+    uv_i, xy_i = uv_i[inside], xy_i[inside]
+    f = sample_bilinear(flow[i], xy_i)
+    xy_j = xy_i + f
+    b = sample_bilinear(flow[j], xy_j)
+    fb = np.linalg.norm(f + b, axis=1)
+    d = (xy_i[:, 0] - xy_j[:, 0]) if i == g.left else (xy_j[:, 0] - xy_i[:, 0])  # d = x_L - x_R
+    xy_j = np.stack([xy_j[:, 0], xy_i[:, 1]], -1)  # on the epipolar line
+    ok = ((fb <= config.flow_fb_max_px) & (np.abs(f[:, 1]) <= config.flow_epipolar_max_px)
+          & (d >= g.disp_min) & (d <= g.disp_min + g.num_disp)
+          & (xy_j[:, 0] >= 0) & (xy_j[:, 0] <= Wr - 1))
+    ok[ok] &= _nearest_value(valid[i], xy_i[ok]) & _nearest_value(valid[j], xy_j[ok])
+    uv_j, front = _rect_to_pixels(vj, j, g, xy_j)
+    Hj, Wj = vj.hw
+    ok &= front & (uv_j[:, 0] >= 0) & (uv_j[:, 0] <= Wj - 1) & (uv_j[:, 1] >= 0) & (uv_j[:, 1] <= Hj - 1)
+    uv_i, uv_j, fb = uv_i[ok], uv_j[ok], fb[ok]
+    q = (1.0 - fb / config.flow_fb_max_px) * np.sqrt(_nearest_value(tex[i], uv_i) * _nearest_value(tex[j], uv_j))
+    conf = 1.0 + (config.conf_max - 1.0) * np.clip(q, 0.0, 1.0)
+    return Correspondences(i, j, *_budget(uv_i, uv_j, conf, i, j, config.max_matches_per_pair))
+
+
+def _texture_term(view: View, config: StereoConfig) -> np.ndarray:
+    return np.clip(texture_strength(view.rgb, config.texture_window_px) / config.texture_ref, 0.0, 1.0)
+
+
+# --------------------------------------------------------------------------- wide pairs (no stereo)
+def _sift(view: View, config: StereoConfig, cache: dict):
+    if view.name not in cache:
+        sift = cv2.SIFT_create(nfeatures=config.sift_features)
+        kp, desc = sift.detectAndCompute(_grey(view.rgb), None)
+        pts = np.array([k.pt for k in kp], np.float64).reshape(-1, 2)
+        cache[view.name] = (pts, desc if desc is not None else np.zeros((0, 128), np.float32))
+    return cache[view.name]
+
+
+def _triangulated_depths(va: View, vb: View, uv_a: np.ndarray, uv_b: np.ndarray):
+    """Midpoint triangulation with the known poses: z-depth of each match in camera a and camera b."""
+    ra = backproject(uv_a, np.ones(len(uv_a)), va.K) @ va.T_world_cam[:3, :3].T  # world directions, z_cam = 1
+    rb = backproject(uv_b, np.ones(len(uv_b)), vb.K) @ vb.T_world_cam[:3, :3].T
+    ca, cb = va.center_world, vb.center_world
+    # Solve [ra, -rb] [sa, sb]^T ~ cb - ca per match (rays scaled to z = 1, so s is the z-depth).
+    A = np.stack([ra, -rb], -1)  # N x 3 x 2
+    AtA = np.einsum("nki,nkj->nij", A, A)
+    Atb = np.einsum("nki,k->ni", A, cb - ca)
+    det = AtA[:, 0, 0] * AtA[:, 1, 1] - AtA[:, 0, 1] ** 2
+    det = np.where(np.abs(det) < 1e-12, np.nan, det)
+    sa = (AtA[:, 1, 1] * Atb[:, 0] - AtA[:, 0, 1] * Atb[:, 1]) / det
+    sb = (AtA[:, 0, 0] * Atb[:, 1] - AtA[:, 0, 1] * Atb[:, 0]) / det
+    return sa, sb
+
+
+def _fundamental(va: View, vb: View) -> np.ndarray:
+    """F with x_b^T F x_a = 0 from the known poses (pixels, OpenCV convention)."""
+    T_b_a = vb.T_cam_world @ va.T_world_cam
+    t = T_b_a[:3, 3]
+    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    return np.linalg.inv(vb.K).T @ tx @ T_b_a[:3, :3] @ np.linalg.inv(va.K)
+
+
+def wide_pair_matches(scene: Scene, a: int, b: int, config: StereoConfig = StereoConfig(),
+                      cache: Optional[dict] = None):
+    """Guided SIFT matches of a pair too wide for rectified stereo.
+
+    Every feature of a is matched only against the features of b within ``sift_epipolar_max_px`` of its
+    known epipolar line (and vice versa; mutual best), with Lowe's ratio test among those candidates, and
+    kept when it triangulates inside ``depth_range_m`` in both cameras.
+    Q = 1 + (conf_max - 1) * (1 - (ratio / sift_ratio)^2). Returns Correspondences or a reason (str)."""
+    cache = {} if cache is None else cache
+    va, vb = scene.views[a], scene.views[b]
+    pa, da = _sift(va, config, cache)
+    pb, db = _sift(vb, config, cache)
+    if len(pa) < 2 or len(pb) < 2:
+        return f"too few SIFT features ({len(pa)}, {len(pb)})"
+    F = _fundamental(va, vb)
+    la = np.c_[pa, np.ones(len(pa))] @ F.T  # epipolar lines in b of a's features
+    lb = np.c_[pb, np.ones(len(pb))] @ F    # epipolar lines in a of b's features
+    xa, xb = np.c_[pa, np.ones(len(pa))], np.c_[pb, np.ones(len(pb))]
+    e_in_b = np.abs(la @ xb.T) / np.linalg.norm(la[:, :2], axis=1)[:, None]
+    e_in_a = np.abs(xa @ lb.T) / np.linalg.norm(lb[:, :2], axis=1)[None, :]
+    allowed = (e_in_b <= config.sift_epipolar_max_px) & (e_in_a <= config.sift_epipolar_max_px)
+    da64, db64 = da.astype(np.float64), db.astype(np.float64)
+    D2 = (da64 ** 2).sum(1)[:, None] + (db64 ** 2).sum(1)[None, :] - 2.0 * da64 @ db64.T
+    D = np.where(allowed, np.sqrt(np.maximum(D2, 0.0)), np.inf)
+    best_b = np.argmin(D, 1)
+    best_a = np.argmin(D, 0)
+    part = np.partition(D, 1, axis=1)[:, :2] if D.shape[1] >= 2 else np.c_[D, np.full(len(D), np.inf)]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = part[:, 0] / part[:, 1]
+    ia = np.flatnonzero(np.isfinite(part[:, 0]) & (np.nan_to_num(ratio, nan=1.0) < config.sift_ratio)
+                        & (best_a[best_b] == np.arange(len(pa))))
+    if not len(ia):
+        return f"no SIFT match of {len(pa)} x {len(pb)} features passes the epipolar, ratio and mutual tests"
+    ib = best_b[ia]
+    uv_a, uv_b, ratio = pa[ia], pb[ib], ratio[ia]
+    za, zb = _triangulated_depths(va, vb, uv_a, uv_b)
+    lo, hi = config.depth_range_m
+    with np.errstate(invalid="ignore"):
+        ok = (za >= lo) & (za <= hi) & (zb >= lo) & (zb <= hi)
+    if not ok.any():
+        return f"none of {len(ia)} SIFT matches triangulates inside depth_range_m {config.depth_range_m}"
+    conf = 1.0 + (config.conf_max - 1.0) * (1.0 - (ratio[ok] / config.sift_ratio) ** 2)
+    return Correspondences(a, b, *_budget(uv_a[ok], uv_b[ok], conf, a, b, config.max_matches_per_pair))
+
+
+# --------------------------------------------------------------------------- records
 def stereo_pair(scene: Scene, a: int, b: int, config: StereoConfig = StereoConfig()):
     """Both ordered predictions and correspondences of one unordered pair, or a drop reason (str)."""
     t0 = time.perf_counter()
     g = rectify_pair(scene, a, b, config)
     if isinstance(g, str):
         return g
-    disp = rectified_disparities(scene, g, config)
-    depth, C, valid = {}, {}, {}
+    rectified = rectify_images(scene, g)
+    disp = rectified_disparities(scene, g, config, rectified)
+    depth, C, valid, tex = {}, {}, {}, {}
     for k in (a, b):
         v = scene.views[k]
         z, e = depth_on_original_grid(v, k, g, *disp[k])
@@ -459,9 +617,10 @@ def stereo_pair(scene: Scene, a: int, b: int, config: StereoConfig = StereoConfi
             return (f"only {ok.mean():.1%} of view {k}'s pixels have a left-right consistent disparity "
                     f"(< min_valid_fraction {config.min_valid_fraction:g})")
         lr_term = np.clip(1.0 - np.where(ok, e, np.inf) / config.lr_max_diff_px, 0.0, 1.0)
-        tex = np.clip(texture_strength(v.rgb, config.texture_window_px) / config.texture_ref, 0.0, 1.0)
-        C[k] = np.where(ok, 1.0 + (config.conf_max - 1.0) * lr_term * tex, 0.0).astype(np.float32)
+        tex[k] = _texture_term(v, config)
+        C[k] = np.where(ok, 1.0 + (config.conf_max - 1.0) * lr_term * tex[k], 0.0).astype(np.float32)
         depth[k], valid[k] = _fill_holes(z), ok
+    flow = rectified_flow(rectified[0], g, config) if config.matcher == "flow" else None
     preds, corrs = [], []
     for i, j in ((a, b), (b, a)):
         vi, vj = scene.views[i], scene.views[j]
@@ -469,8 +628,12 @@ def stereo_pair(scene: Scene, a: int, b: int, config: StereoConfig = StereoConfi
         X_ij = transform(vi.T_cam_world @ vj.T_world_cam, backproject(pixel_grid(*vj.hw), depth[j].astype(np.float64), vj.K))
         C_ij = np.where(X_ij[..., 2] > 0, C[j], 0.0)  # points of j behind camera i carry no information
         preds.append(PairPrediction(i, j, X_ii, X_ij, C[i], C_ij, C[i], C_ij))
-        corrs.append(_matches(scene, i, j, depth[i], C[i], C[j], valid[i], config.match_stride_px))
-    diag = {"valid_fraction": {int(k): float(valid[k].mean()) for k in (a, b)},
+        if flow is None:
+            corrs.append(_disparity_matches(scene, i, j, depth[i], C[i], C[j], valid[i], config))
+        else:
+            corrs.append(_flow_matches(scene, i, j, g, flow, rectified[1], tex, config))
+    diag = {"valid_fraction": {int(k): float(valid[k].mean()) for k in (a, b)}, "matcher": config.matcher,
+            "n_matches": [len(c) for c in corrs],
             "baseline_m": g.baseline_m, "view_angle_deg": g.view_angle_deg, "nominal_depth_m": g.nominal_depth_m,
             "canvas_hw": list(g.canvas_hw), "disparity_range": [g.disp_min, g.disp_min + g.num_disp],
             "seconds": time.perf_counter() - t0}
@@ -486,13 +649,26 @@ def stereo_predictions(scene: Scene, pairs: Optional[Sequence[tuple[int, int]]] 
         if not (0 <= a < n and 0 <= b < n) or a == b:
             raise InputError(f"stereo front end: pair ({a}, {b}) is not a pair of distinct views of {n}")
     res = StereoResult()
+    sift_cache: dict = {}
     items = progress.iterate(pairs, "stereo pair") if progress is not None else pairs
     for a, b in items:
         out = stereo_pair(scene, a, b, config)
         if isinstance(out, str):
             na, nb = scene.views[a].name, scene.views[b].name
-            log.warning("stereo: dropped pair (%s, %s): %s", na, nb, out)
             res.dropped.append((a, b, out))
+            if not config.wide_pair_matches:
+                log.warning("stereo: dropped pair (%s, %s): %s", na, nb, out)
+                continue
+            t0 = time.perf_counter()
+            m = wide_pair_matches(scene, a, b, config, sift_cache)
+            if isinstance(m, str):
+                res.wide_pairs[(a, b)] = {"reason": m}
+                log.warning("stereo: dropped pair (%s, %s): %s; no SIFT matches either: %s", na, nb, out, m)
+            else:
+                res.correspondences.append(m)
+                res.wide_pairs[(a, b)] = {"n_matches": len(m), "seconds": time.perf_counter() - t0}
+                log.warning("stereo: no depth prediction for pair (%s, %s): %s; using %d SIFT matches", na, nb,
+                            out, len(m))
             continue
         preds, corrs, diag, _ = out
         res.predictions.extend(preds)
@@ -533,4 +709,7 @@ def stereo_report(scene: Scene, res: StereoResult) -> dict:
             "pairs": [{"views": [name(a), name(b)], **{k: v for k, v in d.items() if k != "valid_fraction"},
                        "valid_fraction": [d["valid_fraction"][a], d["valid_fraction"][b]]}
                       for (a, b), d in res.diagnostics.items()],
-            "dropped_pairs": [{"views": [name(a), name(b)], "reason": r} for a, b, r in res.dropped]}
+            "matcher": res.diagnostics and next(iter(res.diagnostics.values())).get("matcher"),
+            "n_correspondences": int(sum(len(c) for c in res.correspondences)),
+            "dropped_pairs": [{"views": [name(a), name(b)], "reason": r, **res.wide_pairs.get((a, b), {})}
+                              for a, b, r in res.dropped]}
