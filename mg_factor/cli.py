@@ -31,6 +31,17 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _cmd_bench(args) -> int:
+    import runpy
+
+    script = Path(__file__).resolve().parents[1] / "bench" / "run.py"
+    if not script.is_file():
+        raise MGFactorError(f"benchmarks live in the source checkout (bench/run.py); not found at {script}")
+    sys.argv = [str(script), "--out", args.out, "--reps", str(args.reps)] + (["--quick"] if args.quick else [])
+    runpy.run_path(str(script), run_name="__main__")
+    return 0
+
+
 def _summary(report: dict) -> dict:
     out = {"metrics": report.get("metrics", {}), "timings_s": report.get("timings_s", {})}
     if "per_view_rel_error" in report.get("scale", {}):
@@ -169,6 +180,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="per-view scale estimator (default: median)")
     d.add_argument("--quiet", action="store_true", help="no progress lines")
     d.set_defaults(func=_cmd_demo)
+
+    b = sub.add_parser("bench", help="benchmarks (refinement, variances, matching, per-stage runtime) with ratios "
+                                     "against baselines timed in the same run; writes DIR/bench.json")
+    b.add_argument("--out", required=True, help="output folder")
+    b.add_argument("--reps", type=int, default=5, help="repetitions per timing (default: %(default)s)")
+    b.add_argument("--quick", action="store_true", help="smoke run")
+    b.set_defaults(func=_cmd_bench)
     # Further subcommands register below (one function each).
     from mg_factor.grasps import GraspFilterConfig
 
