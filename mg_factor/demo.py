@@ -42,6 +42,27 @@ def simulator_preset(name: str) -> SimulatorConfig:
     return presets[name]()
 
 
+def synthetic_frontend(scene, sim: SimulatorConfig, seed: int, matcher: str = "dense", tau_q: float = 3.0,
+                       progress: Progress | None = None, timings: dict | None = None):
+    """Simulated MASt3R predictions for all ordered pairs, and their correspondences.
+
+    ``matcher``: 'dense' runs the dense matcher on the simulated pointmaps/descriptors; 'ground_truth' takes
+    the simulator's reprojection-based correspondences (sub-pixel noise + outliers).
+    """
+    progress = progress or Progress(quiet=True)
+    pairs = all_ordered_pairs(len(scene))
+    with progress.stage("simulate_predictions", timings):
+        preds = simulate_predictions(scene, pairs, sim, seed)
+    if matcher == "dense":
+        with progress.stage("matching", timings):
+            matches = match_predictions(preds, MatchingConfig(tau_Q=tau_q))
+    elif matcher == "ground_truth":
+        matches = simulate_correspondences(scene, pairs, sim, seed)
+    else:
+        raise InputError(f"matcher is {matcher!r}, expected 'dense' or 'ground_truth'")
+    return preds, matches
+
+
 def run_demo(config: DemoConfig = DemoConfig(), progress: Progress | None = None) -> PipelineResult:
     """Generate a scene, simulate MASt3R-like predictions, run the pipeline."""
     progress = progress or Progress(quiet=True)
@@ -51,16 +72,8 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: Progress | None = None
         syn = make_tabletop_scene(config.seed, replace(config.scene, n_views=config.n_views))
     scene = syn.scene
     sim = simulator_preset(config.preset)
-    pairs = all_ordered_pairs(len(scene))
-    with progress.stage("simulate_predictions", timings):
-        preds = simulate_predictions(scene, pairs, sim, config.seed)
-    if config.matcher == "dense":
-        with progress.stage("matching", timings):
-            matches = match_predictions(preds, MatchingConfig(tau_Q=config.pipeline.aggregate.tau_q))
-    elif config.matcher == "ground_truth":
-        matches = simulate_correspondences(scene, pairs, sim, config.seed)
-    else:
-        raise InputError(f"DemoConfig: field 'matcher' is {config.matcher!r}, expected 'dense' or 'ground_truth'")
+    preds, matches = synthetic_frontend(scene, sim, config.seed, config.matcher, config.pipeline.aggregate.tau_q,
+                                        progress, timings)
     result = run_pipeline(scene, preds, matches, config.pipeline, progress)
     # Matching accuracy against the exact correspondence of every retained match (after tau_Q).
     result.report["matching"] = {"matcher": config.matcher, **matching_accuracy(result.matches, scene)}

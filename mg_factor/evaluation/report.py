@@ -117,11 +117,9 @@ def _fused_points(scene: Scene, depth: DepthMaps, matches, pipeline: PipelineCon
 
 
 def _simulate(scene: Scene, preset: str, seed: int):
-    from mg_factor.demo import simulator_preset
-    from mg_factor.frontends.simulator import all_ordered_pairs, simulate_correspondences, simulate_predictions
-    sim = simulator_preset(preset)
-    pairs = all_ordered_pairs(len(scene))
-    return simulate_predictions(scene, pairs, sim, seed), simulate_correspondences(scene, pairs, sim, seed)
+    from mg_factor.demo import simulator_preset, synthetic_frontend
+    # The same front end as ``mg-factor demo``: simulated predictions + the dense matcher.
+    return synthetic_frontend(scene, simulator_preset(preset), seed)
 
 
 def _stereo(scene: Scene, progress: Progress):

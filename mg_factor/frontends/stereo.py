@@ -117,6 +117,11 @@ class StereoConfig:
     20000; 0 = no cap)."""
     flow_preset: str = "medium"
     """DIS optical flow preset: 'ultrafast', 'fast' or 'medium' (default 'medium')."""
+    flow_finest_scale: int = 0
+    """DIS finest pyramid level (0 = full resolution; the 'medium' preset's own is 1). Default 0: measured on
+    tabletop_box, 2-view depth of the flow matches 4.8 mm median vs 5.1 mm at level 1, for ~2x the time."""
+    flow_refine_iterations: int = 10
+    """DIS variational refinement iterations per level (preset 'medium' uses 5; default 10)."""
     flow_fb_max_px: float = 1.0
     """'flow' matcher: largest forward-backward error |f(x) + b(x + f(x))| of a kept match, pixels (default 1)."""
     flow_epipolar_max_px: float = 1.0
@@ -473,6 +478,8 @@ def _disparity_matches(scene: Scene, i: int, j: int, z_i: np.ndarray, Q_i: np.nd
 def rectified_flow(rect: dict, g: PairGeometry, config: StereoConfig) -> dict:
     """{view k: DIS optical flow (Hr x Wr x 2, canvas pixels) from k's rectified image to the other's}."""
     dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[config.flow_preset])
+    dis.setFinestScale(config.flow_finest_scale)
+    dis.setVariationalRefinementIterations(config.flow_refine_iterations)
     gl, gr = _grey(rect[g.left]), _grey(rect[g.right])
     return {g.left: dis.calc(gl, gr, None), g.right: dis.calc(gr, gl, None)}
 
