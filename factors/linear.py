@@ -286,6 +286,126 @@ def solve(system: BlockSystem, layout: KeyLayout, extra=(), describe_key=None):
     return x, dp, bn
 
 
+@dataclass
+class PoseSchurSystem:
+    """Gauss-Newton system whose depth block is diagonal (every residual block sees one depth variable, e.g.
+    Stage II), kept in the form that eliminates the depths onto the poses in closed form.
+
+    h (n,) diagonal of H_dd; g (n,) = -grad_d; Bt (6N, n) = H_pd (row 6 v + k: tangent coordinate k of pose
+    v, column: depth variable); H_pp (6N, 6N); g_p (6N,) = -grad_p; f = r^T W r.
+    """
+
+    h: np.ndarray
+    g: np.ndarray
+    Bt: np.ndarray
+    H_pp: np.ndarray
+    g_p: np.ndarray
+    f: float
+
+
+def _row_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """sum_m a[n, m] * b[n, m, ...] for a small m (faster than einsum for m = 2, 3)."""
+    out = a[:, 0, None] * b[:, 0] if b.ndim == 3 else a[:, 0] * b[:, 0]
+    for k in range(1, a.shape[1]):
+        out = out + (a[:, k, None] * b[:, k] if b.ndim == 3 else a[:, k] * b[:, k])
+    return out
+
+
+def accumulate_pose_schur(terms: Sequence[ResidualTerm], n_vars: int, n_poses: int) -> PoseSchurSystem:
+    """Sum J^T W J and J^T W r of terms with one depth column each (``var`` (n, 1)) and optional poses.
+
+    Linear in the number of residual blocks: per-block products only for the (depth, pose) coupling, and the
+    pose block as one BLAS product per distinct tuple of poses (a view pair and direction).
+    """
+    N, P = n_poses, 6 * n_poses
+    h = np.zeros(n_vars); g = np.zeros(n_vars)
+    Bt = np.zeros(P * n_vars); H_pp = np.zeros((P, P)); g_p = np.zeros(P)
+    f = 0.0
+    for t in terms:
+        n = len(t.weight)
+        if n == 0:
+            continue
+        if t.var.shape[1] != 1:
+            raise ValueError("accumulate_pose_schur: every residual block must see exactly one depth variable")
+        w, r = t.weight, t.lin.r
+        Jt = t.lin.J_theta[:, :, 0]                          # (n, m)
+        wJt, wr = Jt * w[:, None], r * w[:, None]
+        f += float(np.sum(wr * r))
+        v = t.var[:, 0]
+        ok = v >= 0
+        vo = v[ok]
+        h += np.bincount(vo, _row_dot(wJt, Jt)[ok], minlength=n_vars)
+        g -= np.bincount(vo, _row_dot(wJt, r)[ok], minlength=n_vars)
+        if t.pose is None or not N:
+            continue
+        _, m, npo, _ = t.lin.J_pose.shape
+        Jp = t.lin.J_pose.reshape(n, m, npo * 6)
+        col = (t.pose[:, :, None] * 6 + np.arange(6)).reshape(n, npo * 6)    # pose tangent coordinate
+        g_p -= np.bincount(col.ravel(), _row_dot(wr, Jp).ravel(), minlength=P)
+        Bt += np.bincount((col[ok] * n_vars + vo[:, None]).ravel(), _row_dot(wJt, Jp)[ok].ravel(),
+                          minlength=P * n_vars)
+        code = t.pose @ (N ** np.arange(npo))
+        order = np.argsort(code, kind="stable")
+        starts = np.flatnonzero(np.r_[True, np.diff(code[order]) != 0])
+        for s0, s1 in zip(starts, np.r_[starts[1:], n]):
+            rows = order[s0:s1]
+            sl = slice(rows[0], rows[-1] + 1) if rows[-1] - rows[0] == s1 - s0 - 1 else rows
+            A = Jp[sl].reshape(-1, npo * 6)                                       # (rows * m, npo * 6)
+            Aw = (Jp[sl] * w[sl, None, None]).reshape(-1, npo * 6)
+            H_pp[np.ix_(col[rows[0]], col[rows[0]])] += A.T @ Aw
+    return PoseSchurSystem(h, g, Bt.reshape(P, n_vars), H_pp, g_p, f)
+
+
+def solve_pose_schur(system: PoseSchurSystem, layout: KeyLayout, lam_var, lam_pose: float = 0.0, extra=(),
+                     describe_key=None, min_diag: float = 1e-12):
+    """Levenberg-Marquardt step of a :class:`PoseSchurSystem`: eliminate the depths in closed form (Schur
+    complement onto the 6N pose block), let GTSAM eliminate the reduced pose system together with the pose
+    priors ``extra`` (linearised ``PriorFactorPose3``), back-substitute the depths.
+
+    Damping as :func:`damped`: H_kk += lam (H_kk + min_diag) (+ min_diag on depths). Variables no residual
+    touches solve to 0. Returns (delta_theta (n_vars,), delta_pose (N, 6)).
+    """
+    N = layout.n_poses
+    h = system.h + np.asarray(lam_var) * (system.h + min_diag) + min_diag
+    h = np.where(system.h > 0, h, 1.0)
+    Bi = system.Bt / h
+    S = system.H_pp - Bi @ system.Bt.T
+    S = 0.5 * (S + S.T)
+    import os
+    _m = os.environ.get("SCHUR_DAMP", "full")
+    if _m == "full":
+        S[np.diag_indices_from(S)] += lam_pose * (np.diag(system.H_pp) + min_diag)
+    elif _m == "reduced":
+        S[np.diag_indices_from(S)] += lam_pose * (np.diag(S) + min_diag)
+    elif _m == "prior":
+        S[np.diag_indices_from(S)] += lam_pose * np.tile([1 / 0.017 ** 2] * 3 + [1e4] * 3, N)
+    rhs = system.g_p - Bi @ system.g
+    graph = gtsam.GaussianFactorGraph()
+    z6 = np.zeros(6)
+    for v in range(N):
+        sv = slice(6 * v, 6 * v + 6)
+        graph.add(gtsam.HessianFactor(layout.pose_key(v), S[sv, sv], rhs[sv], 0.0))
+        for w in range(v + 1, N):
+            sw_ = slice(6 * w, 6 * w + 6)
+            if np.any(S[sv, sw_]):
+                graph.add(gtsam.HessianFactor(layout.pose_key(v), layout.pose_key(w), np.zeros((6, 6)), S[sv, sw_],
+                                              z6, np.zeros((6, 6)), z6, 0.0))
+    for fct in extra:
+        graph.add(fct)
+    o = gtsam.Ordering()
+    for v in range(N):
+        o.push_back(layout.pose_key(v))
+    try:
+        vv = graph.eliminateSequential(o).optimize()
+    except RuntimeError as exc:
+        msg = str(exc)
+        raise DegenerateError("refinement: the linear system is singular (a variable is unconstrained: "
+                              f"{describe_key(msg) if describe_key else msg.splitlines()[0]})") from exc
+    dp = np.array([vv.at(layout.pose_key(v)) for v in range(N)]).reshape(N, 6)
+    dx = (system.g - dp.ravel() @ system.Bt) / h
+    return dx, dp
+
+
 def solve_scipy(system: BlockSystem, layout: KeyLayout):
     """The same system assembled as a scipy.sparse matrix and solved with SuperLU (benchmark reference)."""
     import scipy.sparse as sp

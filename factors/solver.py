@@ -16,6 +16,7 @@ move on, and converged groups stop changing. With free poses there is one group.
 """
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field
 from typing import Optional, Sequence
@@ -204,6 +205,62 @@ class RefinementGraph:
         cost = sum(f.error(vals) for f in facs)
         return [f.linearize(vals) for f in facs], float(cost)
 
+    def _prior_residuals(self, poses) -> np.ndarray:
+        """Whitened PriorFactorPose3 errors Log(T0^-1 T) / sigma, (N, 6)."""
+        sig = np.array([self.pose_sigma[0]] * 3 + [self.pose_sigma[1]] * 3, float)
+        return np.array([gtsam.Pose3(T0).localCoordinates(gtsam.Pose3(T)) / sig
+                         for T0, T in zip(self.poses0, poses)])
+
+    def align_gauge(self, theta, poses, stage: int, iterations: int = 5):
+        """Move (theta, poses) along the data term's gauge orbit to the point the pose priors prefer.
+
+        Stage II's reprojection errors do not change when the world is moved rigidly (z-depths are in the
+        camera frame) nor, in per-pixel mode, when the depths and the camera positions are scaled together
+        (``z = theta (1 + off)`` scales with theta). Only the pose priors see these 7 (6 in superpixel mode,
+        whose log-scale prior pins the scale) directions, which Levenberg-Marquardt resolves slowly: their
+        curvature is the priors' alone and the damping on the data's much larger curvature swamps it. This
+        solves the small prior-only problem for the similarity (omega, t, log s) exactly (Gauss-Newton on 7
+        parameters); the Stage II cost is unchanged and the prior cost can only drop.
+        Returns (theta, poses, prior cost after).
+        """
+        if not self.free_poses or stage != 2:
+            return theta, poses, None
+        with_scale = not self.vars.log_scale
+        k = 7 if with_scale else 6
+
+        def apply(x, P):
+            R = gtsam.Rot3.Expmap(x[:3]).matrix()
+            sc = float(np.exp(x[6])) if with_scale else 1.0
+            out = []
+            for T in P:
+                T2 = np.eye(4)
+                T2[:3, :3] = R @ T[:3, :3]
+                T2[:3, 3] = sc * (R @ T[:3, 3]) + x[3:6]
+                out.append(T2)
+            return out, sc
+
+        base = [np.asarray(T, float) for T in poses]
+        x = np.zeros(7)
+        r0 = self._prior_residuals(base).ravel()
+        cost0 = 0.5 * float(r0 @ r0)
+        r = r0
+        for _ in range(iterations):
+            J = np.empty((len(r), k))
+            eps = 1e-7
+            for c in range(k):
+                dx = np.zeros(7); dx[c] = eps
+                J[:, c] = (self._prior_residuals(apply(x + dx, base)[0]).ravel() - r) / eps
+            step = np.linalg.lstsq(J, -r, rcond=None)[0]
+            x[:k] += step
+            r = self._prior_residuals(apply(x, base)[0]).ravel()
+            if np.abs(step).max() < 1e-10:
+                break
+        cost = 0.5 * float(r @ r)
+        if not cost < cost0:
+            return theta, poses, cost0
+        new_poses, sc = apply(x, base)
+        return (theta * sc if with_scale else theta), new_poses, cost
+
     def retract_poses(self, poses, dp):
         if not self.free_poses:
             return poses
@@ -266,6 +323,32 @@ def _remap(terms, slot_of_var):
     return out
 
 
+def _block_step(graph, terms, act_var, pack_comp, lam, groups, priors, solver, rep):
+    """LM step of the active variables through the block-sparse system (GTSAM elimination or SciPy)."""
+    n = len(act_var)
+    avars = np.flatnonzero(act_var)
+    slot_local, n_slots = linear.pack(pack_comp[avars], graph.layout.dim)
+    slot_of_var = np.full(n, -1, np.int64)
+    slot_of_var[avars] = slot_local
+    layout = KeyLayout(n_slots, graph.layout.dim, graph.layout.n_poses,
+                       graph.layout.colamd or (not graph.vars.log_scale and n_slots and
+                                               np.bincount(pack_comp[avars]).max() > graph.layout.dim))
+    system = linear.accumulate(_remap(terms, slot_of_var), layout)
+    lam_slot = np.zeros(n_slots)
+    lam_slot[slot_local] = lam[groups[avars]]
+    dsys = linear.damped(system, layout, lam_slot, float(lam[0]) if graph.free_poses else 0.0)
+    ts = time.perf_counter()
+    if solver == "gtsam":
+        dxs, dp, _ = linear.solve(dsys, layout, priors, graph.describe_key)
+    else:
+        dxs, dp = linear.solve_scipy(dsys, layout)
+    rep.seconds_linear_solve += time.perf_counter() - ts
+    rep.n_factors_gtsam = max(rep.n_factors_gtsam, layout.n_keys)
+    dx = np.zeros(n)
+    dx[avars] = dxs[slot_local]
+    return dx, dp
+
+
 def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, poses: list,
                         settings: LMSettings, groups: Optional[np.ndarray], solver: str = "gtsam",
                         log=None):
@@ -296,31 +379,23 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
     active = np.ones(G, bool)
     it = 0
     prev_total = gcost.sum()
+    schur = graph.free_poses and stage == 2 and solver == "gtsam"
     for it in range(1, settings.max_iterations + 1):
         act_var = active[groups]
         rows = active[groups[owner_blocks]]
         prior_rows = act_var if graph.prior_sigma is not None else None
         terms, _, own = _terms_and_costs(graph, stage, theta, poses, True, rows, prior_rows)
-        avars = np.flatnonzero(act_var)
-        slot_local, n_slots = linear.pack(pack_comp[avars], graph.layout.dim)
-        slot_of_var = np.full(n, -1, np.int64)
-        slot_of_var[avars] = slot_local
-        layout = KeyLayout(n_slots, graph.layout.dim, graph.layout.n_poses,
-                           graph.layout.colamd or (not V.log_scale and n_slots and
-                                                   np.bincount(pack_comp[avars]).max() > graph.layout.dim))
-        system = linear.accumulate(_remap(terms, slot_of_var), layout)
-        lam_slot = np.zeros(n_slots)
-        lam_slot[slot_local] = lam[groups[avars]]
-        dsys = linear.damped(system, layout, lam_slot, float(lam[0]) if graph.free_poses else 0.0)
-        ts = time.perf_counter()
-        if solver == "gtsam":
-            dxs, dp, _ = linear.solve(dsys, layout, priors, graph.describe_key)
+        if schur:
+            # Free poses, every block sees one depth (Stage II): eliminate the depths onto the poses in
+            # closed form; GTSAM solves the 6N pose system with the priors (linear.solve_pose_schur).
+            ts = time.perf_counter()
+            system = linear.accumulate_pose_schur(terms, n, graph.layout.n_poses)
+            dx, dp = linear.solve_pose_schur(system, graph.layout, lam[groups], float(lam[0]), priors,
+                                             graph.describe_key)
+            rep.seconds_linear_solve += time.perf_counter() - ts
+            rep.n_factors_gtsam = max(rep.n_factors_gtsam, len(priors) * (len(priors) + 3) // 2)
         else:
-            dxs, dp = linear.solve_scipy(dsys, layout)
-        rep.seconds_linear_solve += time.perf_counter() - ts
-        rep.n_factors_gtsam = max(rep.n_factors_gtsam, layout.n_keys)
-        dx = np.zeros(n)
-        dx[avars] = dxs[slot_local]
+            dx, dp = _block_step(graph, terms, act_var, pack_comp, lam, groups, priors, solver, rep)
         new_theta = theta + dx
         new_poses = graph.retract_poses(poses, dp)
         _, ncost, nown = _terms_and_costs(graph, stage, new_theta, new_poses, False, rows, prior_rows)
@@ -338,6 +413,13 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
         theta[acc_v] = new_theta[acc_v]
         if graph.free_poses and accept[0]:
             poses, priors = new_poses, npriors
+            if os.environ.get("GAUGE", "1") == "1":
+                theta, poses, pc_new = graph.align_gauge(theta, poses, stage)
+                if pc_new is not None:
+                    ngcost[0] += pc_new - npcost
+                    priors, _ = graph.pose_priors(poses)
+            if os.environ.get("DBG_POSE"):
+                print(f"iter {it} lam {lam[0]:.1e} pose step rot {np.abs(dp[:, :3]).max():.2e} trans {np.abs(dp[:, 3:]).max():.2e} cost {ngcost[0]:.8g}")
         gcost = np.where(accept, ngcost, gcost)
         done = accept & ((rel_dec < settings.rel_cost_tol) | (step < settings.rel_step_tol))
         lam = np.where(accept, np.maximum(lam / 10.0, 1e-12), lam * 10.0)

@@ -126,10 +126,11 @@ def build_observations(scene: Scene, depth: Sequence[np.ndarray], matches: Seque
 
 # --------------------------------------------------------------------------- per-pixel
 MAX_SUBPIXEL_OFFSET_REL = 0.01
-"""Sub-pixel depth offsets larger than this share of the depth (depth edges) are set to 0."""
+"""Relative sub-pixel depth offsets larger than this (depth edges) are set to 0."""
 
 
 def _subpixel_offsets(depth, view, uv, pix, hw, cache: dict) -> np.ndarray:
+    """Relative offsets ``grad(Z_tilde) . ((u, v) - pixel) / Z_tilde(pixel)`` (unitless), one per endpoint."""
     import cv2
     H, W = hw
     off = np.zeros(len(view))
@@ -146,7 +147,8 @@ def _subpixel_offsets(depth, view, uv, pix, hw, cache: dict) -> np.ndarray:
         gv, gu = cache[v]
         o = gu.reshape(-1)[pix[s]] * du[s] + gv.reshape(-1)[pix[s]] * dv[s]
         z = depth[v].reshape(-1)[pix[s]]
-        o[np.abs(o) > MAX_SUBPIXEL_OFFSET_REL * z] = 0.0
+        o = o / np.maximum(z, 1e-12)
+        o[np.abs(o) > MAX_SUBPIXEL_OFFSET_REL] = 0.0
         off[s] = o
     return off
 
@@ -189,7 +191,10 @@ class PixelVariables:
         self.z0_a = self.z0_b = None
         self.max_component = int(np.bincount(self.component).max()) if nv else 0
         # Sub-pixel offsets: the variable is the depth at the pixel centre; an endpoint at float (u, v)
-        # sees theta + grad(Z_tilde) . ((u, v) - pixel), the local plane of the (smoothed) initial depth.
+        # sees theta (1 + off), off = grad(Z_tilde) . ((u, v) - pixel) / Z_tilde(pixel), the local plane of
+        # the (smoothed) initial depth. Relative, not additive in metres: z then scales with theta, so a
+        # global scaling of depths and translations leaves Stage II unchanged (an exact gauge); an additive
+        # metric offset breaks that symmetry and, with free poses, drags the whole reconstruction's scale.
         grads = {}
         self.off_a = _subpixel_offsets(self.init_depth, obs.view_a, obs.uv_a, obs.pix_a, self.hw, grads)
         self.off_b = _subpixel_offsets(self.init_depth, obs.view_b, obs.uv_b, obs.pix_b, self.hw, grads)
@@ -202,8 +207,12 @@ class PixelVariables:
         return out
 
     def depth(self, theta: np.ndarray, var: np.ndarray, off: np.ndarray = None):
-        z = theta[var] if off is None else theta[var] + off
-        return z, np.ones_like(z)
+        """Endpoint depths z = theta[var] (1 + off) and dz/dtheta = 1 + off (off: relative sub-pixel offsets)."""
+        if off is None:
+            z = theta[var]
+            return z, np.ones_like(z)
+        g = 1.0 + off
+        return theta[var] * g, g
 
     def depth_maps(self, theta: np.ndarray) -> list[np.ndarray]:
         out = [d.copy() for d in self.init_depth]

@@ -82,6 +82,7 @@ def _cmd_reconstruct(args) -> int:
     from mg_factor.datasets.base import LoaderConfig, open_capture
     from mg_factor.datasets.sampling import choose_view_ids
     from mg_factor.demo import write_demo_outputs
+    from mg_factor.config import PipelineConfig
     from mg_factor.frontends.stereo import StereoConfig, run_stereo_frontend, stereo_report
     from mg_factor.pipeline import run_pipeline
     from mg_factor.progress import Progress
@@ -95,17 +96,60 @@ def _cmd_reconstruct(args) -> int:
     progress.log(f"loaded {len(scene)} views of {scene.name} at {scene.hw[1]}x{scene.hw[0]}: "
                  f"{', '.join(v.name for v in scene.views)}")
     timings = {}
+    scfg = StereoConfig(max_view_angle_deg=args.max_view_angle, matcher=args.matcher,
+                        match_stride_px=args.match_stride, max_matches_per_pair=args.max_matches_per_pair,
+                        wide_pair_matches=args.wide_pair_matches)
     with progress.stage("stereo_frontend", timings):
-        fr = run_stereo_frontend(scene, StereoConfig(max_view_angle_deg=args.max_view_angle), progress)
-    result = run_pipeline(scene, fr.predictions, fr.correspondences, progress=progress)
+        fr = run_stereo_frontend(scene, scfg, progress)
+    pcfg = PipelineConfig()
+    result = run_pipeline(scene, fr.predictions, fr.correspondences, pcfg, progress=progress)
+    table_world = type(loader).__name__ == "GraspNetLoader"  # GraspNet's world is the table frame
+    _real_capture_metrics(result, pcfg, table_world)
     result.report["timings_s"] = {**timings, **result.report["timings_s"], "total": time.perf_counter() - t0}
     result.report["capture"] = {"path": str(loader.root), "format": type(loader).__name__, "camera": args.camera,
-                                "view_ids": [str(i) for i in ids], "depth_reference": "sensor depth (not exact)"}
+                                "view_ids": [str(i) for i in ids], "depth_reference": "sensor depth (not exact)",
+                                "world_frame": "table (z up, table top at z = 0)" if table_world else "capture"}
     result.report["frontend"] = stereo_report(scene, fr)
     write_demo_outputs(result, Path(args.out))
     progress.log(f"wrote {Path(args.out) / 'report.json'}")
     print(json.dumps(_summary(result.report), indent=2))
     return 0
+
+
+def _real_capture_metrics(result, config, table_world: bool) -> None:
+    """Add to ``report['metrics']`` what sensor depth and labels allow beyond the pipeline's metrics:
+
+    * ``confident_pixels``: depth metrics of the scaled / Stage I / refined depth on the matched pixels whose
+      aggregated stereo confidence passes tau_C (the fusion pixels before segmentation); the default metrics
+      use every matched pixel, including ones where the stereo depth is only a hole-filled placeholder.
+    * ``table_plane`` (labelled captures with the table as world frame, i.e. GraspNet): distance to z = 0 of
+      the refined depth's points on table pixels of the fusion mask with segmentation 'all' (fusion's default
+      keeps objects only); see ``table_plane_residual``. ``table_plane_scaled``: the same before refinement.
+    """
+    from dataclasses import replace
+
+    from mg_factor.evaluation.metrics import depth_metrics, table_plane_residual
+    from mg_factor.fuse import valid_masks
+
+    scene, metrics = result.scene, result.report["metrics"]
+    if all(v.depth is None for v in scene.views):
+        return
+    masks = result.extras["masks"]
+    conf_masks = [m & (c > config.fuse.tau_c) for m, c in zip(masks, result.depth_scaled.conf)]
+    stages = {"scaled": result.depth_scaled, "stage1": result.depth_stage1, "refined": result.depth_refined}
+    metrics["confident_pixels"] = {k: depth_metrics(scene, d, result.matches, conf_masks)
+                                   for k, d in stages.items() if d is not None}
+    metrics["confident_pixels"]["pixels"] = f"matched and C_hat > tau_C = {config.fuse.tau_c:g}"
+    labelled = all(v.instance_ids is not None for v in scene.views)
+    if labelled and table_world:
+        fmask = valid_masks(result.scene_refined, result.depth_refined, result.matches,
+                            replace(config.fuse, segmentation="all"))
+        poses = [v.T_world_cam for v in result.scene_refined.views]
+        metrics["table_plane"] = table_plane_residual(scene, result.depth_refined, fmask, T_world_cam=poses)
+        metrics["table_plane_scaled"] = table_plane_residual(scene, result.depth_scaled, fmask)
+        if metrics["table_plane"] is not None:
+            metrics["table_plane"]["pixels"] = ("label 0 with sensor point within 3 cm of z = 0, in the fusion mask "
+                                                "with segmentation 'all'; refined depth")
 
 
 def _cmd_evaluate(args) -> int:
@@ -225,6 +269,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="two-view front end: 'stereo' = rectified SGBM, no learned weights (default)")
     r.add_argument("--max-view-angle", type=float, default=50.0,
                    help="stereo: drop pairs whose viewing directions differ by more, degrees (default: %(default)s)")
+    r.add_argument("--matcher", default="flow", choices=["flow", "disparity"],
+                   help="stereo correspondences: 'flow' = DIS optical flow on the rectified pair, independent of "
+                        "the SGBM depth (default); 'disparity' = read off the SGBM depth itself")
+    r.add_argument("--match-stride", type=int, default=2,
+                   help="stereo: correspondence grid stride in each image, px (default: %(default)s)")
+    r.add_argument("--max-matches-per-pair", type=int, default=20000,
+                   help="stereo: correspondence budget per ordered pair, 0 = no cap (default: %(default)s)")
+    r.add_argument("--wide-pair-matches", action="store_true",
+                   help="stereo: guided SIFT matches for pairs too wide for rectified stereo (off by default)")
     r.add_argument("--long-side", type=int, default=512, help="working resolution, long side px (default: %(default)s)")
     r.add_argument("--quiet", action="store_true", help="no progress lines")
     r.set_defaults(func=_cmd_reconstruct)

@@ -74,6 +74,18 @@ class RefineConfig:
     revert_inconsistent: bool = True
     """Per-pixel mode: after Stage II, a pixel none of whose reprojection errors is below delta_2d_px
     (all its matches violate the epipolar geometry) keeps its initial depth (default True)."""
+    propagate_px: int = 2
+    """Per-pixel mode: pixels without a variable within this many pixels (square window) of consistent
+    variables of their view get the variables' log correction log(Z*/Z_tilde), averaged with edge-aware
+    weights (:func:`neighbour_average`), so Z* is dense around a strided matcher's grid (default 2 = half
+    the 4 px stride; 0 = off: such pixels keep Z_tilde). The correction is smooth within a surface (it
+    removes the network's smooth distortion), so this carries the refinement to the pixels in between."""
+    propagate_sigma_px: float = 1.5
+    """Spatial Gaussian sigma of the propagation weights, pixels (default 1.5)."""
+    propagate_edge_rel: float = 0.02
+    """Edge-awareness of the propagation: a variable's weight at a pixel falls as
+    exp(-(log Z_tilde(pixel) - log Z_tilde(variable))^2 / (2 x this^2)) (unitless, default 0.02 = 2 %
+    depth difference), so corrections do not cross depth discontinuities."""
     superpixel_method: str = "slic"
     """'slic' (skimage SLIC on the RGB image) or 'grid' (square cells), default 'slic'."""
     n_superpixels: int = 600
@@ -102,6 +114,9 @@ class RefineConfig:
             if len(self.pose_sigma) != 2 or not all(s > 0 for s in self.pose_sigma):
                 raise InputError(f"RefineConfig: field 'pose_sigma' must be (rot_rad > 0, trans_m > 0), "
                                  f"got {self.pose_sigma}")
+        if self.propagate_px < 0 or not self.propagate_sigma_px > 0 or not self.propagate_edge_rel > 0:
+            raise InputError("RefineConfig: 'propagate_px' must be >= 0, 'propagate_sigma_px' and "
+                             "'propagate_edge_rel' > 0")
         if self.solver not in ("gtsam", "scipy"):
             raise InputError(f"RefineConfig: field 'solver' is {self.solver!r}, expected 'gtsam' or 'scipy'")
 
@@ -119,6 +134,8 @@ class RefineResult:
         graph: the final refinement graph (for ``mg_factor.uncertainty.depth_sigmas``).
         theta: final variable values (depth in m, or log-scale).
         reverted: (n_vars,) bool, per-pixel variables reset to Z_tilde as inconsistent (None otherwise).
+        propagation: ``Propagation``: pixels without a variable that received a propagated correction
+            (``RefineConfig.propagate_*``); None when off. ``mg_factor.uncertainty`` gives them a sigma.
     """
 
     depth_stage1: DepthMaps
@@ -128,6 +145,94 @@ class RefineResult:
     graph: object = field(default=None, repr=False, compare=False)
     theta: Optional[np.ndarray] = field(default=None, repr=False, compare=False)
     reverted: Optional[np.ndarray] = field(default=None, repr=False, compare=False)
+    propagation: Optional["Propagation"] = field(default=None, repr=False, compare=False)
+
+
+@dataclass(frozen=True)
+class Propagation:
+    """Where ``refine_depths`` propagated corrections to pixels without a variable (``RefineConfig.propagate_*``).
+
+    Attributes:
+        radius_px, sigma_px, edge_rel: the settings used.
+        mask: per view H x W bool, pixels whose Z* is ``Z_tilde exp(c_bar)`` with ``c_bar`` the weighted
+            mean log correction of nearby consistent variables.
+        concentration: per view H x W float32, ``sum w^2 / (sum w)^2`` of those weights (1 = one variable
+            decides, 1/n for n equal weights; 0 outside ``mask``): the variance share of the weighted mean.
+    """
+
+    radius_px: int
+    sigma_px: float
+    edge_rel: float
+    mask: tuple
+    concentration: tuple
+
+
+def neighbour_average(V, values: np.ndarray, keep: np.ndarray, radius_px: int, sigma_px: float,
+                      edge_rel: float) -> list:
+    """Edge-aware normalised convolution of per-variable ``values`` (n_vars, k) onto nearby pixels.
+
+    Every kept per-pixel variable spreads to the pixels of its view within ``radius_px`` (square window)
+    with weight ``exp(-|offset|^2 / (2 sigma_px^2) - (log Z_tilde(pixel) - log Z_tilde(var))^2 / (2 edge_rel^2))``.
+    Returns per view (sum of weights (H*W,), weighted mean of each value (H*W, k), sum of squared weights
+    (H*W,)); the means are 0 where no weight arrives. Scatter over variables x offsets in a padded image
+    (no bounds tests), one ``np.bincount`` per output.
+    """
+    H, W = V.hw
+    R = int(radius_px)
+    Hp, Wp = H + 2 * R, W + 2 * R
+    values = np.asarray(values, np.float64).reshape(V.n_vars, -1)
+    k = values.shape[1]
+    dy, dx = np.mgrid[-R:R + 1, -R:R + 1]
+    off = (dy * Wp + dx).ravel()
+    spatial = (-(dx * dx + dy * dy) / (2.0 * sigma_px ** 2)).ravel()
+    a_edge = 1.0 / (2.0 * edge_rel ** 2)
+    out = []
+    for v, Z in enumerate(V.init_depth):
+        Lp = np.zeros((Hp, Wp), np.float32)
+        Lp[R:R + H, R:R + W] = np.log(np.maximum(Z, 1e-12))
+        Lp = Lp.reshape(-1)
+        s = np.flatnonzero((V.view_of_var == v) & keep)
+        px = V.pix_of_var[s]
+        src = (px // W + R) * Wp + px % W + R
+        t = (src[:, None] + off[None, :])                              # (n, offsets)
+        w = np.exp(spatial[None, :] - (Lp[t] - Lp[src][:, None]) ** 2 * a_edge).ravel()
+        t = t.ravel()
+        wsum = np.bincount(t, w, minlength=Hp * Wp)
+        w2 = np.bincount(t, w * w, minlength=Hp * Wp)
+        means = np.zeros((Hp * Wp, k))
+        nz = wsum > 0
+        for c in range(k):
+            means[nz, c] = np.bincount(t, w * np.repeat(values[s, c], len(off)), minlength=Hp * Wp)[nz] / wsum[nz]
+        crop = lambda a: a.reshape(Hp, Wp, *a.shape[1:])[R:R + H, R:R + W].reshape(H * W, *a.shape[1:])
+        out.append((crop(wsum), crop(means), crop(w2)))
+    return out
+
+
+MIN_PROPAGATION_WEIGHT = 0.05
+"""A pixel takes a propagated correction only when the weights reaching it sum to at least this."""
+
+
+def propagated_depth(V, theta: np.ndarray, reverted: Optional[np.ndarray], radius_px: int, sigma_px: float,
+                     edge_rel: float):
+    """Z* maps with the log correction of consistent variables propagated to pixels without a variable.
+
+    Returns (depth maps, ``Propagation``)."""
+    keep = np.ones(V.n_vars, bool) if reverted is None else ~np.asarray(reverted, bool)
+    corr = np.log(np.maximum(theta, 1e-12) / np.maximum(V.theta0, 1e-12))
+    maps = V.depth_maps(theta)
+    masks, conc = [], []
+    for v, (wsum, means, w2) in enumerate(neighbour_average(V, corr, keep, radius_px, sigma_px, edge_rel)):
+        has_var = np.zeros(wsum.shape, bool)
+        has_var[V.pix_of_var[V.view_of_var == v]] = True
+        z0 = V.init_depth[v].reshape(-1)
+        m = (wsum >= MIN_PROPAGATION_WEIGHT) & ~has_var & (z0 > 0)
+        d = maps[v].reshape(-1)
+        d[m] = z0[m] * np.exp(means[m, 0])
+        cc = np.zeros(wsum.shape, np.float32)
+        cc[m] = w2[m] / wsum[m] ** 2
+        masks.append(m.reshape(V.hw))
+        conc.append(cc.reshape(V.hw))
+    return maps, Propagation(int(radius_px), float(sigma_px), float(edge_rel), tuple(masks), tuple(conc))
 
 
 def _view_groups(n: int, obs) -> list[list[int]]:
@@ -255,5 +360,14 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
     stats["timings_s"] = timings
     conf = depth.conf
     d1 = DepthMaps(tuple(np.maximum(d, 0) for d in V.depth_maps(theta1)), conf)
-    d2 = DepthMaps(tuple(np.maximum(d, 0) for d in V.depth_maps(theta2)), conf)
-    return RefineResult(d1, d2, tuple(np.asarray(T) for T in poses2), stats, graph, theta2, reverted)
+    propagation = None
+    if config.mode == "pixel" and config.propagate_px > 0:
+        t = time.perf_counter()
+        maps2, propagation = propagated_depth(V, theta2, reverted, config.propagate_px, config.propagate_sigma_px,
+                                              config.propagate_edge_rel)
+        stats["n_propagated"] = int(sum(int(m.sum()) for m in propagation.mask))
+        timings["propagation"] = time.perf_counter() - t
+    else:
+        maps2 = V.depth_maps(theta2)
+    d2 = DepthMaps(tuple(np.maximum(d, 0) for d in maps2), conf)
+    return RefineResult(d1, d2, tuple(np.asarray(T) for T in poses2), stats, graph, theta2, reverted, propagation)

@@ -73,9 +73,10 @@ LAYOUTS = {
 
 
 @pytest.mark.parametrize("layout", sorted(LAYOUTS))
-def test_plane_depth_pointmaps_and_matches_are_metric(layout, texture):
+@pytest.mark.parametrize("matcher", ["flow", "disparity"])
+def test_plane_depth_pointmaps_and_matches_are_metric(layout, matcher, texture):
     scene = scene_of(LAYOUTS[layout], texture)
-    res = stereo_predictions(scene)
+    res = stereo_predictions(scene, config=StereoConfig(matcher=matcher, match_stride_px=4))
     assert res.dropped == [] and len(res.predictions) == 2 and len(res.correspondences) == 2
     for p in res.predictions:
         vi, vj = scene.views[p.i], scene.views[p.j]
@@ -92,9 +93,35 @@ def test_plane_depth_pointmaps_and_matches_are_metric(layout, texture):
         vi, vj = scene.views[m.i], scene.views[m.j]
         z = vi.depth[m.uv_i[:, 1].astype(int), m.uv_i[:, 0].astype(int)].astype(float)
         uv_true, _ = project(transform(vj.T_cam_world @ vi.T_world_cam, backproject(m.uv_i, z, K)), K)
-        assert len(m) > 0.5 * HW[0] * HW[1]
-        assert np.median(np.linalg.norm(uv_true - m.uv_j, axis=1)) < 0.25  # pixels
+        # Default 4 px grid in image i. Share of the grid pixels that view j sees which get a match, measured:
+        # SGBM-derived ~0.7-0.9, DIS flow ~0.55 (fewer, but independent of the SGBM depth).
+        g = pixel_grid(*HW)[::4, ::4].reshape(-1, 2)
+        zg = vi.depth[g[:, 1].astype(int), g[:, 0].astype(int)].astype(float)
+        uvg, _ = project(transform(vj.T_cam_world @ vi.T_world_cam, backproject(g, zg, K)), K)
+        seen = np.sum((uvg[:, 0] >= 0) & (uvg[:, 0] <= HW[1] - 1) & (uvg[:, 1] >= 0) & (uvg[:, 1] <= HW[0] - 1))
+        assert (0.45 if matcher == 'flow' else 0.6) * seen < len(m) <= seen, (len(m), seen)
+        assert np.all(m.uv_i % 4 == 0)
+        err = np.linalg.norm(uv_true - m.uv_j, axis=1)
+        assert np.median(err) < 0.25 and np.mean(err < 1.0) > 0.95, (layout, matcher, np.median(err))  # pixels
         assert np.mean(m.conf > 3.0) > 0.8
+
+
+def test_flow_matches_are_independent_of_the_sgbm_depth(texture):
+    """Changing only the SGBM settings changes the depth prediction and the 'disparity' matches, but not the
+    'flow' matches (they come from another matcher); the budget caps every ordered pair."""
+    scene = scene_of(LAYOUTS["horizontal"], texture)
+    runs = {(m, bs): stereo_predictions(scene, config=StereoConfig(matcher=m, block_size=bs))
+            for m in ("flow", "disparity") for bs in (5, 9)}
+    z5, z9 = (runs[("flow", bs)].predictions[0].X_ii[..., 2] for bs in (5, 9))
+    assert np.abs(z5 - z9).max() > 1e-3
+    for a, b in zip(runs[("flow", 5)].correspondences, runs[("flow", 9)].correspondences):
+        assert np.array_equal(a.uv_i, b.uv_i) and np.array_equal(a.uv_j, b.uv_j) and np.array_equal(a.conf, b.conf)
+    d5, d9 = (runs[("disparity", bs)].correspondences[0] for bs in (5, 9))
+    assert len(d5) != len(d9) or not np.array_equal(d5.uv_j, d9.uv_j)
+    capped = stereo_predictions(scene, config=StereoConfig(max_matches_per_pair=500, match_stride_px=2))
+    full = stereo_predictions(scene, config=StereoConfig(max_matches_per_pair=0, match_stride_px=2))
+    for c, f in zip(capped.correspondences, full.correspondences):
+        assert len(c) == 500 < len(f) and np.isin(c.uv_i[:, 0] * 1e4 + c.uv_i[:, 1], f.uv_i[:, 0] * 1e4 + f.uv_i[:, 1]).all()
 
 
 def test_pair_geometry_rectifies_rows(texture):

@@ -94,3 +94,37 @@ def true_scales(scene: Scene, zhat: DepthMaps) -> Optional[list[float]]:
         ok = (v.depth > 0) & (zhat.depth[k] > 0)
         out.append(float(np.exp(np.median(np.log(v.depth[ok] / zhat.depth[k][ok])))))
     return out
+
+
+
+def table_plane_residual(scene: Scene, depth: DepthMaps, masks: Sequence[np.ndarray], select_band_m: float = 0.03,
+                         T_world_cam: Optional[Sequence[np.ndarray]] = None) -> Optional[dict]:
+    """Distance to the world plane z = 0 of the points of ``depth`` on table pixels, for captures whose world
+    frame is the table (GraspNet: z up, table top at z = 0, exact partial ground truth).
+
+    Table pixels: inside ``masks``, label 0 (``instance_ids == 0``, "not an object") and, because label 0 also
+    covers the robot rig and the floor beyond the table, with the *sensor* depth's point within
+    ``select_band_m`` of the plane (selected by the reference, so the estimate's own errors do not decide
+    which pixels count). Returns None when a view lacks labels or sensor depth; else n_points,
+    median_abs_mm, median_z_mm (signed, + = above the table), rms_mm, and sensor_median_abs_mm (the
+    sensor depth's own residual on the same pixels).
+    """
+    if any(v.instance_ids is None or v.depth is None for v in scene.views):
+        return None
+    poses = T_world_cam if T_world_cam is not None else [v.T_world_cam for v in scene.views]
+    z, zs = [], []
+    for k, v in enumerate(scene.views):
+        ok = masks[k] & (v.instance_ids == 0) & (depth.depth[k] > 0) & (v.depth > 0)
+        vv, uu = np.nonzero(ok)
+        uv = np.stack([uu, vv], -1).astype(np.float64)
+        z_sensor = transform(v.T_world_cam, backproject(uv, v.depth[ok].astype(np.float64), v.K))[:, 2]
+        on_table = np.abs(z_sensor) < select_band_m
+        z.append(transform(poses[k], backproject(uv[on_table], depth.depth[k][ok][on_table].astype(np.float64),
+                                                 v.K))[:, 2])
+        zs.append(z_sensor[on_table])
+    z, zs = np.concatenate(z), np.concatenate(zs)
+    if not len(z):
+        return {"n_points": 0}
+    return {"n_points": int(len(z)), "median_abs_mm": float(np.median(np.abs(z)) * 1e3),
+            "median_z_mm": float(np.median(z) * 1e3), "rms_mm": float(np.sqrt(np.mean(z ** 2)) * 1e3),
+            "sensor_median_abs_mm": float(np.median(np.abs(zs)) * 1e3), "select_band_mm": select_band_m * 1e3}

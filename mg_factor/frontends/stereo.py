@@ -20,6 +20,12 @@ unchanged on real captures without learned weights. Per unordered pair (a, b):
    are valid and agree, else nearest, so nothing is interpolated across a depth edge), and the depth is
    the z of the ray at the triangulated rectified depth ``Z = f B / (d - (cx_L - cx_R))``.
 
+5. Correspondences (``StereoConfig.matcher``), on a ``match_stride_px`` grid of each image with a per-pair
+   budget: by default from DIS optical flow on the rectified pair (forward-backward and epipolar checked),
+   i.e. from a matcher independent of the SGBM depth, so the refinement's triangulation is new evidence
+   (matches derived from the SGBM depth would triangulate to that depth: s = 1 and nothing to refine).
+   Dropped (too wide) pairs can optionally still contribute guided SIFT matches (``wide_pair_matches``).
+
 Pixel conventions: OpenCV throughout (pixel centres at integers), as in :mod:`mg_factor.types`; the
 maps of ``initUndistortRectifyMap``/``remap`` and the SGBM disparities use the same convention.
 
@@ -109,9 +115,10 @@ class StereoConfig:
     so triangulating its matches is new evidence the refinement can use. 'disparity': the SGBM depth itself
     reprojected into the other view (triangulation then returns that depth: s = 1 and refinement only
     enforces consistency between pairs)."""
-    match_stride_px: int = 4
-    """Stride of the correspondence grid in image i, pixels (default 4, the simulator's density: ~10-25k
-    matches per ordered pair at 512 px, which per-pixel refinement solves in about a second)."""
+    match_stride_px: int = 2
+    """Stride of the correspondence grid in image i, pixels (default 2). Measured on tabletop_box, 5 views at
+    512x384: 124k flow matches (a 1 px grid of SGBM-derived matches gave ~1M and 160 s of refinement), refined
+    in ~1 s; a 4 px grid (the simulator's) gives 31k but a 4x sparser fused cloud."""
     max_matches_per_pair: int = 20000
     """Correspondence budget per ordered pair: a seeded random subset when the grid yields more (default
     20000; 0 = no cap)."""
@@ -475,13 +482,33 @@ def _disparity_matches(scene: Scene, i: int, j: int, z_i: np.ndarray, Q_i: np.nd
     return Correspondences(i, j, *_budget(uv_i, uv_j, conf, i, j, config.max_matches_per_pair))
 
 
+def _shift_x(img: np.ndarray, dx: float) -> np.ndarray:
+    """out(x, y) = img(x + dx, y) (linear, zero outside)."""
+    M = np.array([[1.0, 0.0, dx], [0.0, 1.0, 0.0]])  # with WARP_INVERSE_MAP: source = M @ destination
+    return cv2.warpAffine(img, M, (img.shape[1], img.shape[0]), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_CONSTANT)
+
+
 def rectified_flow(rect: dict, g: PairGeometry, config: StereoConfig) -> dict:
-    """{view k: DIS optical flow (Hr x Wr x 2, canvas pixels) from k's rectified image to the other's}."""
+    """{view k: DIS optical flow (Hr x Wr x 2, canvas pixels) from k's rectified image to the other's}.
+
+    DIS is coarse to fine and loses displacements beyond a few pyramid levels' reach, so the right image is
+    first shifted by the dominant horizontal displacement between the two rectified images (phase
+    correlation of the images themselves, not the SGBM result) and the shift is added back to the flow."""
     dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[config.flow_preset])
     dis.setFinestScale(config.flow_finest_scale)
     dis.setVariationalRefinementIterations(config.flow_refine_iterations)
     gl, gr = _grey(rect[g.left]), _grey(rect[g.right])
-    return {g.left: dis.calc(gl, gr, None), g.right: dis.calc(gr, gl, None)}
+    win = cv2.createHanningWindow((gl.shape[1], gl.shape[0]), cv2.CV_32F)
+    (dx, _), _ = cv2.phaseCorrelate(gl.astype(np.float32), gr.astype(np.float32), win)
+    dx = float(np.clip(dx, -0.5 * gl.shape[1], 0.5 * gl.shape[1]))
+    gr_s = _shift_x(gr, dx)  # gr_s(x) = gr(x + dx): a point at x_R sits at x_R - dx
+    f_lr = dis.calc(gl, gr_s, None)
+    f_lr[..., 0] += dx
+    f_rl_s = dis.calc(gr_s, gl, None)  # on gr_s's grid: x_L = (x_R - dx) + f(x_R - dx)
+    f_rl = _shift_x(f_rl_s, -dx)  # value at x_R of f_rl_s(x_R - dx)
+    f_rl[..., 0] -= dx
+    return {g.left: f_lr, g.right: f_rl}
 
 
 def _rect_to_pixels(view: View, k: int, g: PairGeometry, xy: np.ndarray):
