@@ -16,7 +16,6 @@ move on, and converged groups stop changing. With free poses there is one group.
 """
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import dataclass, field
 from typing import Optional, Sequence
@@ -205,9 +204,19 @@ class RefinementGraph:
         cost = sum(f.error(vals) for f in facs)
         return [f.linearize(vals) for f in facs], float(cost)
 
+    @property
+    def pose_sigma_vector(self) -> np.ndarray:
+        """(6,) prior sigmas in GTSAM's Pose3 tangent order (omega, v): rad x 3, m x 3."""
+        return np.array([self.pose_sigma[0]] * 3 + [self.pose_sigma[1]] * 3, float)
+
+    def with_fixed_poses(self) -> "RefinementGraph":
+        """The same correspondences and variables with the poses held (no pose keys, no priors)."""
+        return RefinementGraph(self.scene, self.obs, self.vars, self.delta_3d, self.delta_2d, None,
+                               self.prior_sigma, self.layout.dim)
+
     def _prior_residuals(self, poses) -> np.ndarray:
         """Whitened PriorFactorPose3 errors Log(T0^-1 T) / sigma, (N, 6)."""
-        sig = np.array([self.pose_sigma[0]] * 3 + [self.pose_sigma[1]] * 3, float)
+        sig = self.pose_sigma_vector
         return np.array([gtsam.Pose3(T0).localCoordinates(gtsam.Pose3(T)) / sig
                          for T0, T in zip(self.poses0, poses)])
 
@@ -287,6 +296,9 @@ class LMSettings:
     lambda_initial: float = 1e-4
     lambda_max: float = 1e8
     global_rel_tol: float = 1e-4
+    pose_freeze_tol: float = 1e-3
+    """Free poses, Stage II: once an accepted pose step is below this many prior sigmas (every tangent
+    coordinate), the poses are held and the remaining depth iterations run per variable (fixed-pose path)."""
 
 
 def _terms_and_costs(graph: RefinementGraph, stage: int, theta, poses, jac=True, rows=None, prior_rows=None):
@@ -363,6 +375,7 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
     V = graph.vars
     theta = theta.copy()
     n = len(theta)
+    groups_in = groups
     if groups is None or graph.free_poses:
         groups = np.zeros(n, np.int64)
     G = int(groups.max()) + 1 if n else 1
@@ -413,13 +426,11 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
         theta[acc_v] = new_theta[acc_v]
         if graph.free_poses and accept[0]:
             poses, priors = new_poses, npriors
-            if os.environ.get("GAUGE", "1") == "1":
-                theta, poses, pc_new = graph.align_gauge(theta, poses, stage)
-                if pc_new is not None:
-                    ngcost[0] += pc_new - npcost
-                    priors, _ = graph.pose_priors(poses)
-            if os.environ.get("DBG_POSE"):
-                print(f"iter {it} lam {lam[0]:.1e} pose step rot {np.abs(dp[:, :3]).max():.2e} trans {np.abs(dp[:, 3:]).max():.2e} cost {ngcost[0]:.8g}")
+            theta, poses, pc_new = graph.align_gauge(theta, poses, stage)
+            if pc_new is not None:
+                ngcost[0] += pc_new - npcost
+                priors, _ = graph.pose_priors(poses)
+            pose_step = float(np.max(np.abs(dp) / graph.pose_sigma_vector)) if len(dp) else 0.0
         gcost = np.where(accept, ngcost, gcost)
         done = accept & ((rel_dec < settings.rel_cost_tol) | (step < settings.rel_step_tol))
         lam = np.where(accept, np.maximum(lam / 10.0, 1e-12), lam * 10.0)
@@ -432,6 +443,20 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
         if not active.any() or (prev_total - total) < settings.global_rel_tol * max(total, 1e-300):
             break
         prev_total = total
+        if schur and accept[0] and pose_step < settings.pose_freeze_tol and it < settings.max_iterations:
+            # Poses have converged; what is left is the depths' Huber tail, which is separable per variable
+            # with the poses fixed: finish it on the fixed-pose graph, whose groups stop one by one.
+            rest = LMSettings(settings.max_iterations - it, settings.rel_cost_tol, settings.rel_step_tol,
+                              float(lam[0]), settings.lambda_max, settings.global_rel_tol)
+            theta, _, rep2 = levenberg_marquardt(graph.with_fixed_poses(), stage, theta, poses, rest,
+                                                 groups_in if groups_in is not None else np.arange(n), solver, log)
+            rep.iterations = it + rep2.iterations
+            rep.cost_final = float(rep2.cost_final + graph.pose_priors(poses)[1])
+            rep.converged_share = rep2.converged_share
+            rep.seconds_linear_solve += rep2.seconds_linear_solve
+            rep.n_factors_gtsam = max(rep.n_factors_gtsam, rep2.n_factors_gtsam)
+            rep.seconds = time.perf_counter() - t0
+            return theta, poses, rep
     rep.iterations = it
     rep.cost_final = float(gcost.sum())
     rep.converged_share = float(1.0 - active.mean())

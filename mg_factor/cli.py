@@ -99,21 +99,43 @@ def _cmd_reconstruct(args) -> int:
     scfg = StereoConfig(max_view_angle_deg=args.max_view_angle, matcher=args.matcher,
                         match_stride_px=args.match_stride, max_matches_per_pair=args.max_matches_per_pair,
                         wide_pair_matches=args.wide_pair_matches)
-    with progress.stage("stereo_frontend", timings):
-        fr = run_stereo_frontend(scene, scfg, progress)
     pcfg = PipelineConfig()
-    result = run_pipeline(scene, fr.predictions, fr.correspondences, pcfg, progress=progress)
+    if args.frontend == "mast3r":
+        preds, matches, frontend_report = _mast3r_frontend(args, scene, pcfg, progress, timings)
+    else:
+        with progress.stage("stereo_frontend", timings):
+            fr = run_stereo_frontend(scene, scfg, progress)
+        preds, matches, frontend_report = fr.predictions, fr.correspondences, stereo_report(scene, fr)
+    result = run_pipeline(scene, preds, matches, pcfg, progress=progress)
     table_world = type(loader).__name__ == "GraspNetLoader"  # GraspNet's world is the table frame
     _real_capture_metrics(result, pcfg, table_world)
     result.report["timings_s"] = {**timings, **result.report["timings_s"], "total": time.perf_counter() - t0}
     result.report["capture"] = {"path": str(loader.root), "format": type(loader).__name__, "camera": args.camera,
                                 "view_ids": [str(i) for i in ids], "depth_reference": "sensor depth (not exact)",
                                 "world_frame": "table (z up, table top at z = 0)" if table_world else "capture"}
-    result.report["frontend"] = stereo_report(scene, fr)
+    result.report["frontend"] = frontend_report
     write_demo_outputs(result, Path(args.out))
     progress.log(f"wrote {Path(args.out) / 'report.json'}")
     print(json.dumps(_summary(result.report), indent=2))
     return 0
+
+
+def _mast3r_frontend(args, scene, pcfg, progress, timings):
+    """Predictions from a MASt3R prediction file (docs/mast3r_format.md), matched by the dense matcher."""
+    from mg_factor.errors import InputError
+    from mg_factor.frontends.mast3r import load_predictions
+    from mg_factor.frontends.matching import MatchingConfig, match_predictions
+
+    if not args.predictions:
+        raise InputError("--frontend mast3r needs --predictions FILE (written by 'mg-factor mast3r-infer')")
+    pset = load_predictions(args.predictions, scene)
+    if tuple(pset.spec.work_hw) != tuple(scene.hw):
+        raise InputError(f"{args.predictions}: predictions are at {pset.spec.work_hw[1]}x{pset.spec.work_hw[0]} but "
+                         f"the views were loaded at {scene.hw[1]}x{scene.hw[0]}; pass --long-side to match")
+    with progress.stage("matching", timings):
+        matches = match_predictions(pset.predictions, MatchingConfig(tau_Q=pcfg.aggregate.tau_q))
+    return list(pset.predictions), matches, {"frontend": "mast3r", "predictions": str(args.predictions),
+                                              "n_pairs": len(pset.predictions)}
 
 
 def _real_capture_metrics(result, config, table_world: bool) -> None:
@@ -265,8 +287,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--views", type=int, default=5,
                    help="number of coverage-sampled views when --view-ids is not given (default: %(default)s)")
     r.add_argument("--seed", type=int, default=0, help="view-sampling seed (default: %(default)s)")
-    r.add_argument("--frontend", default="stereo", choices=["stereo"],
-                   help="two-view front end: 'stereo' = rectified SGBM, no learned weights (default)")
+    r.add_argument("--frontend", default="stereo", choices=["stereo", "mast3r"],
+                   help="two-view front end: 'stereo' = rectified SGBM, no learned weights (default); "
+                        "'mast3r' = a prediction file given by --predictions, matched densely")
+    r.add_argument("--predictions", default=None,
+                   help="MASt3R prediction file or folder for --frontend mast3r (docs/mast3r_format.md)")
     r.add_argument("--max-view-angle", type=float, default=50.0,
                    help="stereo: drop pairs whose viewing directions differ by more, degrees (default: %(default)s)")
     r.add_argument("--matcher", default="flow", choices=["flow", "disparity"],

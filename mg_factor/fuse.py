@@ -62,11 +62,15 @@ class FuseConfig:
     pixels of all views as in the paper, independent of ``merge_voxel_m``; merging first would make a
     well-aligned (refined) cloud sparser than a misaligned one -- its duplicates collapse into fewer voxels --
     and the filter would then erode it more. False: merge, then filter the merged cloud."""
-    match_dilate_px: int = 0
-    """Dilate the correspondence mask M_i by this many pixels (square). Default 0, as the paper: only matched
-    pixels, which are exactly the pixels that carry a refinement variable (refined depth Z* and a marginal
-    sigma). With a strided matcher (4 px grid by default) a dilation of stride // 2 gives a denser cloud, but
-    the added pixels keep the unrefined depth and have unknown sigma."""
+    match_dilate_px: int = 2
+    """Dilate the correspondence mask M_i by this many pixels (square). Default 2 = half the matcher's 4 px
+    stride, so the strided grid covers its cells. The added pixels carry no refinement variable: the
+    refinement propagates its (smooth) correction to them (``RefineConfig.propagate_px``, same default) and
+    ``mg_factor.uncertainty`` gives them a sigma; when the depth has sigma maps, an added pixel without an
+    estimate (sigma 0: no consistent variable nearby, e.g. across a depth edge) is left out. Depth without
+    sigma maps (the unrefined cloud) keeps all added pixels. 0: only matched pixels (the paper's M_i).
+    Measured on the demo (seeds 0-4, both presets): without it the refined cloud, whose views agree, covers
+    no more of the surface than its 4 px grid and loses F-score to the misaligned unrefined cloud on seed 2."""
     segmentation: str = "auto"
     """S_i: 'auto' (default: 'objects' when every view has instance_ids, else 'all'), 'objects'
     (instance_ids > 0; the table is background), 'all' (no segmentation), 'masks' (user masks, see
@@ -266,10 +270,15 @@ def segmentation_masks(scene: Scene, config: FuseConfig = FuseConfig(),
 
 def valid_masks(scene: Scene, depth: DepthMaps, matches: Sequence[Correspondences],
                 config: FuseConfig = FuseConfig(), seg: Optional[Sequence[np.ndarray]] = None) -> list[np.ndarray]:
-    """V_i = M_i & (C_hat_i > tau_C) & S_i & (depth > 0), per view (paper eq. 14)."""
+    """V_i = M_i & (C_hat_i > tau_C) & S_i & (depth > 0), per view (paper eq. 14).
+
+    With ``match_dilate_px`` > 0 and sigma maps, dilated pixels need sigma > 0 (see ``FuseConfig``)."""
     _check_config(config)
     _check_inputs(scene, depth)
     M = correspondence_masks(matches, len(scene), scene.hw, config.match_dilate_px)
+    if config.match_dilate_px > 0 and depth.sigma is not None:
+        M0 = correspondence_masks(matches, len(scene), scene.hw, 0)
+        M = [m0 | (m & (np.asarray(depth.sigma[k]) > 0)) for k, (m0, m) in enumerate(zip(M0, M))]
     S = segmentation_masks(scene, config, seg)
     return [M[k] & (depth.conf[k] > config.tau_c) & S[k] & (depth.depth[k] > config.min_depth_m)
             for k in range(len(scene))]

@@ -95,9 +95,6 @@ class UncertaintyConfig:
     1.0 disables the test)."""
     reverted_window_px: float = 8.0
     """Gaussian window (sigma, pixels) of the local unrefined-error estimate for reverted pixels (default 8)."""
-    propagation_pool_px: float = 4.0
-    """Gaussian window (sigma, pixels) over which the spread of the refinement's corrections is pooled for
-    the sigma of pixels that received a propagated correction (default 4)."""
     min_information: float = 1e-12
     """Added to every diagonal of H before elimination so an unobserved direction stays finite (default 1e-12)."""
 
@@ -105,7 +102,7 @@ class UncertaintyConfig:
         for name in ("variance_rejection_level", "outlier_test_level"):
             if not 0.5 < getattr(self, name) <= 1.0:
                 raise InputError(f"UncertaintyConfig: field '{name}' must be in (0.5, 1], got {getattr(self, name)}")
-        for name in ("reverted_window_px", "propagation_pool_px"):
+        for name in ("reverted_window_px",):
             if not getattr(self, name) > 0:
                 raise InputError(f"UncertaintyConfig: field '{name}' must be > 0, got {getattr(self, name)}")
 
@@ -375,15 +372,17 @@ def _reverted_sigma(V, theta, reverted, window_px: float) -> np.ndarray:
     return out
 
 
-def _propagated_sigma(V, theta, sd, reverted, propagation, depth_maps, pool_px: float, sig_z) -> None:
+def _propagated_sigma(V, theta, sd, reverted, propagation, depth_maps, sig_z) -> None:
     """Sigma of pixels that received a propagated correction (``refine.Propagation``), in place.
 
     Such a pixel's depth is ``Z_tilde(p) exp(c_bar)``, ``c_bar`` the weighted mean log correction ``c`` of its
     neighbours. Its relative variance is the neighbours' relative variance plus the prediction variance of
-    a weighted mean, ``var(c) (1 + sum w^2 / (sum w)^2)``; ``var(c)`` is pooled over the consistent variables
-    in a Gaussian window of ``pool_px`` (it carries the per-pixel noise of ``Z_tilde`` that the correction
-    cannot remove, and grows where the window mixes surfaces).
+    a weighted mean, ``var(c) (1 + sum w^2 / (sum w)^2)``; ``var(c)`` (and the neighbours' variance) is
+    pooled over the consistent variables in a Gaussian window of sigma = the propagation radius, i.e. the
+    neighbourhood the correction came from. It carries the per-pixel noise of ``Z_tilde``, which a smooth
+    correction cannot remove, and grows where the window mixes surfaces (depth edges).
     """
+    pool_px = float(max(propagation.radius_px, 1))
     keep = ~reverted
     c = np.log(np.maximum(theta, 1e-12) / np.maximum(V.theta0, 1e-12))
     rel2 = (sd / np.maximum(theta, 1e-12)) ** 2
@@ -476,8 +475,7 @@ def depth_sigmas(result, config: UncertaintyConfig = UncertaintyConfig()) -> Dep
         sig_z = V.var_maps(sd, 0.0)
         propagation = getattr(result, "propagation", None)
         if propagation is not None:
-            _propagated_sigma(V, theta, sd, reverted, propagation, result.depth_refined.depth,
-                              config.propagation_pool_px, sig_z)
+            _propagated_sigma(V, theta, sd, reverted, propagation, result.depth_refined.depth, sig_z)
     H, W = V.hw
     norms: dict = {}
     sig_r = []
