@@ -17,6 +17,12 @@ Factors emitted: one ``HessianFactor`` per depth key (its diagonal block), one p
 off-diagonal block; zero diagonal blocks), one per (depth key, pose) and per pose (pair). The factors are
 individually indefinite but sum to the PSD Gauss-Newton Hessian, which is what GTSAM's Cholesky elimination
 (``EliminatePreferCholesky``, which first sums all factors on a variable) factors.
+
+Free poses in Stage II (:class:`PoseSchurSystem`). Every Stage II half-residual sees one depth, so the depth
+block of the Hessian is diagonal and the depths eliminate onto the 6N pose block in closed form (the Schur
+complement, what GTSAM's elimination with the poses ordered last computes, without ~10^5 Python factor
+objects); GTSAM then eliminates the reduced pose system with the linearised ``PriorFactorPose3``s, and the
+depths are back-substituted. ``tests/test_pose_refine.py`` checks the step equals the full elimination's.
 """
 from __future__ import annotations
 
@@ -128,12 +134,21 @@ def pack(component: np.ndarray, dim: int) -> tuple[np.ndarray, int]:
     return np.repeat(comp_slot, size) + local, key * dim
 
 
+def _row_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """sum_m a[n, m] * b[n, m, ...] for a small m (faster than einsum for m = 2, 3)."""
+    out = a[:, 0, None] * b[:, 0] if b.ndim == 3 else a[:, 0] * b[:, 0]
+    for k in range(1, a.shape[1]):
+        out = out + (a[:, k, None] * b[:, k] if b.ndim == 3 else a[:, k] * b[:, k])
+    return out
+
+
 def accumulate(terms: Sequence[ResidualTerm], layout: KeyLayout) -> BlockSystem:
     """Sum J^T W J and J^T W r of all terms into the block structure of ``layout`` (vectorised)."""
     D, K, N = layout.dim, layout.n_keys, layout.n_poses
     diag_idx, diag_val, cross_a, cross_b, cross_val = [], [], [], [], []
     grad_idx, grad_val = [], []
-    dp_var, dp_pose, dp_val, pp_idx, pp_val, gp_idx, gp_val = [], [], [], [], [], [], []
+    dp_var, dp_pose, dp_val, gp_idx, gp_val = [], [], [], [], []
+    H_pp = np.zeros((6 * N, 6 * N))
     f = 0.0
     for t in terms:
         if len(t.weight) == 0:
@@ -160,22 +175,25 @@ def accumulate(terms: Sequence[ResidualTerm], layout: KeyLayout) -> BlockSystem:
                 lo = ka < kb                              # the transpose comes from the (b, a) pass
                 cross_a.append(xa[lo]); cross_b.append(xb[lo]); cross_val.append(h[lo])
         if t.pose is not None and N:
-            Jp = t.lin.J_pose * sw[:, None, None, None]  # (n, m, npo, 6)
-            npo = Jp.shape[2]
-            for c in range(npo):
-                pc = t.pose[:, c]
-                gp_idx.append((pc[:, None] * 6 + np.arange(6)).ravel())
-                gp_val.append(np.einsum("nmk,nm->nk", Jp[:, :, c], rw).ravel())
-                for a in range(nt):
-                    va = t.var[:, a]
-                    ok = va >= 0
-                    dp_var.append(va[ok]); dp_pose.append(pc[ok])
-                    dp_val.append(np.einsum("nm,nmk->nk", Jt[:, :, a], Jp[:, :, c])[ok])
-                for e in range(npo):
-                    pe = t.pose[:, e]
-                    blk = np.einsum("nmk,nml->nkl", Jp[:, :, c], Jp[:, :, e])   # (n, 6, 6)
-                    pp_idx.append(((pc * N + pe)[:, None] * 36 + np.arange(36)).ravel())
-                    pp_val.append(blk.reshape(-1))
+            n, m, npo, _ = t.lin.J_pose.shape
+            Jp = (t.lin.J_pose * sw[:, None, None, None]).reshape(n, m, npo * 6)   # (n, m, npo * 6)
+            col = (t.pose[:, :, None] * 6 + np.arange(6)).reshape(n, npo * 6)     # pose tangent coordinate
+            gp_idx.append(col.ravel())
+            gp_val.append(_row_dot(rw, Jp).ravel())
+            for a in range(nt):
+                va = t.var[:, a]
+                ok = va >= 0
+                val = _row_dot(Jt[:, :, a], Jp)[ok].reshape(-1, 6)              # (n_ok * npo, 6)
+                dp_var.append(np.repeat(va[ok], npo)); dp_pose.append(t.pose[ok].ravel()); dp_val.append(val)
+            # pose-pose blocks: one BLAS product per distinct tuple of poses (a view pair)
+            code = t.pose @ (N ** np.arange(npo))
+            order = np.argsort(code, kind="stable")
+            starts = np.flatnonzero(np.r_[True, np.diff(code[order]) != 0])
+            for s0, s1 in zip(starts, np.r_[starts[1:], n]):
+                rows = order[s0:s1]
+                sl = slice(rows[0], rows[-1] + 1) if rows[-1] - rows[0] == s1 - s0 - 1 else rows
+                A = Jp[sl].reshape(-1, npo * 6)
+                H_pp[np.ix_(col[rows[0]], col[rows[0]])] += A.T @ A
     cat = lambda xs, dt=float: np.concatenate(xs) if xs else np.zeros(0, dt)
     G_diag = np.bincount(cat(diag_idx, int), cat(diag_val), minlength=K * D * D).reshape(K, D, D)
     g = -np.bincount(cat(grad_idx, int), cat(grad_val), minlength=K * D).reshape(K, D)
@@ -197,7 +215,7 @@ def accumulate(terms: Sequence[ResidualTerm], layout: KeyLayout) -> BlockSystem:
         dp_keys = np.stack([uniq // N, uniq % N], axis=1)
         idx = ((inv * D + dv % D)[:, None] * 6 + np.arange(6)).ravel()
         G_dp = np.bincount(idx, dval.ravel(), minlength=len(uniq) * D * 6).reshape(-1, D, 6)
-        G_pose = np.bincount(cat(pp_idx, int), cat(pp_val), minlength=N * N * 36).reshape(N, N, 6, 6)
+        G_pose = np.ascontiguousarray(H_pp.reshape(N, 6, N, 6).transpose(0, 2, 1, 3))
         g_pose = -np.bincount(cat(gp_idx, int), cat(gp_val), minlength=N * 6).reshape(N, 6)
     else:
         dp_keys, G_dp = np.zeros((0, 2), int), np.zeros((0, D, 6))
@@ -303,14 +321,6 @@ class PoseSchurSystem:
     f: float
 
 
-def _row_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """sum_m a[n, m] * b[n, m, ...] for a small m (faster than einsum for m = 2, 3)."""
-    out = a[:, 0, None] * b[:, 0] if b.ndim == 3 else a[:, 0] * b[:, 0]
-    for k in range(1, a.shape[1]):
-        out = out + (a[:, k, None] * b[:, k] if b.ndim == 3 else a[:, k] * b[:, k])
-    return out
-
-
 def accumulate_pose_schur(terms: Sequence[ResidualTerm], n_vars: int, n_poses: int) -> PoseSchurSystem:
     """Sum J^T W J and J^T W r of terms with one depth column each (``var`` (n, 1)) and optional poses.
 
@@ -371,14 +381,7 @@ def solve_pose_schur(system: PoseSchurSystem, layout: KeyLayout, lam_var, lam_po
     Bi = system.Bt / h
     S = system.H_pp - Bi @ system.Bt.T
     S = 0.5 * (S + S.T)
-    import os
-    _m = os.environ.get("SCHUR_DAMP", "full")
-    if _m == "full":
-        S[np.diag_indices_from(S)] += lam_pose * (np.diag(system.H_pp) + min_diag)
-    elif _m == "reduced":
-        S[np.diag_indices_from(S)] += lam_pose * (np.diag(S) + min_diag)
-    elif _m == "prior":
-        S[np.diag_indices_from(S)] += lam_pose * np.tile([1 / 0.017 ** 2] * 3 + [1e4] * 3, N)
+    S[np.diag_indices_from(S)] += lam_pose * (np.diag(system.H_pp) + min_diag)
     rhs = system.g_p - Bi @ system.g
     graph = gtsam.GaussianFactorGraph()
     z6 = np.zeros(6)

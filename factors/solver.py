@@ -12,7 +12,17 @@ in bulk, hands the Gauss-Newton system to GTSAM (``factors.linear``), which elim
 step. Without free poses the problem splits into independent groups (per-pixel Stage I: the tracks;
 Stage II: every variable alone, since each half-residual sees one depth), so step acceptance and the LM
 damping are per group: a group whose cost went up keeps its old values and a larger damping, the others
-move on, and converged groups stop changing. With free poses there is one group.
+move on, and converged groups stop changing.
+
+With free poses there is one group, and Stage II is a bundle adjustment whose data term is blind to a
+global similarity (rigid motion, and in per-pixel mode scale: depths and camera positions scaled together);
+only the pose priors fix those 7 directions. Three things keep that path right and fast:
+* each Gauss-Newton step eliminates the depths onto the poses in closed form (``linear.solve_pose_schur``);
+* after each accepted step :meth:`RefinementGraph.align_gauge` moves the solution along the similarity to the
+  point the priors prefer (damping would otherwise let it drift for many iterations: the gauge's only
+  curvature is the priors', tiny next to the data's);
+* once the pose step is below ``LMSettings.pose_freeze_tol`` prior sigmas, the poses are held and the depths'
+  Huber tail finishes on the per-variable fixed-pose path.
 """
 from __future__ import annotations
 
@@ -214,28 +224,47 @@ class RefinementGraph:
         return RefinementGraph(self.scene, self.obs, self.vars, self.delta_3d, self.delta_2d, None,
                                self.prior_sigma, self.layout.dim)
 
-    def _prior_residuals(self, poses) -> np.ndarray:
-        """Whitened PriorFactorPose3 errors Log(T0^-1 T) / sigma, (N, 6)."""
+    def _prior_residuals(self, poses, views) -> np.ndarray:
+        """Whitened PriorFactorPose3 errors Log(T0^-1 T) / sigma of ``views`` (their ``poses``), flat (6 n,)."""
         sig = self.pose_sigma_vector
-        return np.array([gtsam.Pose3(T0).localCoordinates(gtsam.Pose3(T)) / sig
-                         for T0, T in zip(self.poses0, poses)])
+        return np.concatenate([gtsam.Pose3(self.poses0[v]).localCoordinates(gtsam.Pose3(T)) / sig
+                               for v, T in zip(views, poses)])
+
+    def view_groups(self) -> list[list[int]]:
+        """Views linked by correspondences (each group has its own gauge); a view without any is its own."""
+        n = len(self.scene)
+        parent = list(range(n))
+
+        def find(a):
+            while parent[a] != a:
+                parent[a] = parent[parent[a]]
+                a = parent[a]
+            return a
+        for i, j, _ in self.obs.pairs:
+            parent[find(i)] = find(j)
+        groups: dict = {}
+        for v in range(n):
+            groups.setdefault(find(v), []).append(v)
+        return list(groups.values())
 
     def align_gauge(self, theta, poses, stage: int, iterations: int = 5):
         """Move (theta, poses) along the data term's gauge orbit to the point the pose priors prefer.
 
-        Stage II's reprojection errors do not change when the world is moved rigidly (z-depths are in the
-        camera frame) nor, in per-pixel mode, when the depths and the camera positions are scaled together
-        (``z = theta (1 + off)`` scales with theta). Only the pose priors see these 7 (6 in superpixel mode,
-        whose log-scale prior pins the scale) directions, which Levenberg-Marquardt resolves slowly: their
-        curvature is the priors' alone and the damping on the data's much larger curvature swamps it. This
-        solves the small prior-only problem for the similarity (omega, t, log s) exactly (Gauss-Newton on 7
-        parameters); the Stage II cost is unchanged and the prior cost can only drop.
-        Returns (theta, poses, prior cost after).
+        Stage II's reprojection errors do not change when a group of linked views is moved rigidly (z-depths
+        are in the camera frame) nor, in per-pixel mode, when its depths and camera positions are scaled
+        together (``z = theta (1 + off)`` scales with theta). Only the pose priors see these 7 directions per
+        group (6 in superpixel mode, whose log-scale prior pins the scale), which Levenberg-Marquardt resolves
+        slowly: their curvature is the priors' alone and the damping on the data's much larger curvature
+        swamps it. This solves the small prior-only problem for each group's similarity (omega, t, log s)
+        by Gauss-Newton on 7 parameters; the Stage II cost is unchanged and the prior cost can only drop.
+        Returns (theta, poses, total prior cost after), or (theta, poses, None) when not applicable.
         """
         if not self.free_poses or stage != 2:
             return theta, poses, None
         with_scale = not self.vars.log_scale
         k = 7 if with_scale else 6
+        theta = np.array(theta, float, copy=True)
+        poses = [np.asarray(T, float).copy() for T in poses]
 
         def apply(x, P):
             R = gtsam.Rot3.Expmap(x[:3]).matrix()
@@ -248,27 +277,31 @@ class RefinementGraph:
                 out.append(T2)
             return out, sc
 
-        base = [np.asarray(T, float) for T in poses]
-        x = np.zeros(7)
-        r0 = self._prior_residuals(base).ravel()
-        cost0 = 0.5 * float(r0 @ r0)
-        r = r0
-        for _ in range(iterations):
-            J = np.empty((len(r), k))
-            eps = 1e-7
-            for c in range(k):
-                dx = np.zeros(7); dx[c] = eps
-                J[:, c] = (self._prior_residuals(apply(x + dx, base)[0]).ravel() - r) / eps
-            step = np.linalg.lstsq(J, -r, rcond=None)[0]
-            x[:k] += step
-            r = self._prior_residuals(apply(x, base)[0]).ravel()
-            if np.abs(step).max() < 1e-10:
-                break
-        cost = 0.5 * float(r @ r)
-        if not cost < cost0:
-            return theta, poses, cost0
-        new_poses, sc = apply(x, base)
-        return (theta * sc if with_scale else theta), new_poses, cost
+        for views in self.view_groups():
+            base = [poses[v] for v in views]
+            x = np.zeros(7)
+            r = r0 = self._prior_residuals(base, views)
+            for _ in range(iterations):
+                J = np.empty((len(r), k))
+                for c in range(k):
+                    dx = np.zeros(7)
+                    dx[c] = 1e-7
+                    J[:, c] = (self._prior_residuals(apply(x + dx, base)[0], views) - r) / 1e-7
+                step = np.linalg.lstsq(J, -r, rcond=None)[0]
+                x[:k] += step
+                r = self._prior_residuals(apply(x, base)[0], views)
+                if np.abs(step).max() < 1e-10:
+                    break
+            if not r @ r < r0 @ r0:
+                continue
+            moved, sc = apply(x, base)
+            for v, T in zip(views, moved):
+                poses[v] = T
+            if with_scale and sc != 1.0:
+                sel = np.isin(self.vars.view_of_var, views)
+                theta[sel] *= sc
+        r = self._prior_residuals(poses, range(len(poses)))
+        return theta, poses, 0.5 * float(r @ r)
 
     def retract_poses(self, poses, dp):
         if not self.free_poses:

@@ -62,15 +62,18 @@ class FuseConfig:
     pixels of all views as in the paper, independent of ``merge_voxel_m``; merging first would make a
     well-aligned (refined) cloud sparser than a misaligned one -- its duplicates collapse into fewer voxels --
     and the filter would then erode it more. False: merge, then filter the merged cloud."""
-    match_dilate_px: int = 2
-    """Dilate the correspondence mask M_i by this many pixels (square). Default 2 = half the matcher's 4 px
-    stride, so the strided grid covers its cells. The added pixels carry no refinement variable: the
-    refinement propagates its (smooth) correction to them (``RefineConfig.propagate_px``, same default) and
-    ``mg_factor.uncertainty`` gives them a sigma; when the depth has sigma maps, an added pixel without an
-    estimate (sigma 0: no consistent variable nearby, e.g. across a depth edge) is left out. Depth without
-    sigma maps (the unrefined cloud) keeps all added pixels. 0: only matched pixels (the paper's M_i).
-    Measured on the demo (seeds 0-4, both presets): without it the refined cloud, whose views agree, covers
-    no more of the surface than its 4 px grid and loses F-score to the misaligned unrefined cloud on seed 2."""
+    match_dilate_px: int = 4
+    """Dilate the correspondence mask M_i by this many pixels (square). Default 4 = the matcher's stride, so
+    the strided grid covers its cells and the matched surface up to one grid step beyond its last match.
+    The added pixels carry no refinement variable: the refinement propagates its (smooth) correction to
+    them (``RefineConfig.propagate_px``, same default) and ``mg_factor.uncertainty`` gives them a sigma
+    (those it could not correct keep Z_tilde and the sigma of an unrefined depth). When the depth has
+    sigma maps, an added pixel without any estimate (sigma 0) is left out; depth without sigma maps (the
+    unrefined cloud) keeps all added pixels. 0: only matched pixels (the paper's M_i). Measured on the demo
+    (dense matcher, seeds 0-4, both presets): with 0 the refined cloud, whose views agree, covers no more
+    of the surface than its grid and loses F-score at 5 mm to the misaligned unrefined cloud, whose depth
+    errors scatter points into the gaps between grid samples (perfect depth at the same pixels covers less
+    than the unrefined cloud does)."""
     segmentation: str = "auto"
     """S_i: 'auto' (default: 'objects' when every view has instance_ids, else 'all'), 'objects'
     (instance_ids > 0; the table is background), 'all' (no segmentation), 'masks' (user masks, see

@@ -10,6 +10,11 @@ linearises all correspondences in bulk with numpy, hands the Gauss-Newton system
 ``HessianFactor``s, and GTSAM orders and eliminates it (``factors.linear``). The same factors exist as
 ``gtsam.CustomFactor``s (``factors.consistency``): they are the reference the tests compare against and
 the naive baseline of the benchmark (``LevenbergMarquardtOptimizer`` over Python callbacks).
+With ``pose_sigma`` set, Stage II is a bundle adjustment with pose priors: the depths are eliminated onto the
+poses in closed form and GTSAM solves the pose system with the ``PriorFactorPose3``s (``factors.solver``).
+The data cannot see a global similarity of the rig, so the refined poses sit in the similarity frame closest
+to the input poses (measured: 1 cm / 1 deg noise on 5 views -> ~6.5 mm / ~0.3 deg, with the relative
+geometry exact to < 0.1 mm; ``tests/test_pose_refine.py``).
 
 Documented behaviour on degenerate input:
 * a view with no correspondence keeps its depth unchanged (logged, ``stats['views_without_matches']``);
@@ -67,25 +72,28 @@ class RefineConfig:
     """Initial Levenberg-Marquardt damping (relative to the Hessian diagonal, default 1e-4)."""
     pose_sigma: Optional[tuple] = None
     """None (default): poses fixed, no pose variables (costs nothing). (rot_rad, trans_m): every
-    T_world_cam becomes a gtsam.Pose3 variable with a PriorFactorPose3 of these sigmas, refined jointly."""
+    T_world_cam becomes a gtsam.Pose3 variable with a PriorFactorPose3 of these sigmas, refined jointly in
+    Stage II (Stage I keeps the poses fixed). The priors alone fix the global frame and scale (the gauge)."""
     min_parallax_px: float = 0.5
     """Drop a correspondence when a 10 % change of its depth moves its reprojection by less than this
     (pixels, default 0.5): its depth is unobservable (pure rotation / far point)."""
     revert_inconsistent: bool = True
     """Per-pixel mode: after Stage II, a pixel none of whose reprojection errors is below delta_2d_px
     (all its matches violate the epipolar geometry) keeps its initial depth (default True)."""
-    propagate_px: int = 2
-    """Per-pixel mode: pixels without a variable within this many pixels (square window) of consistent
-    variables of their view get the variables' log correction log(Z*/Z_tilde), averaged with edge-aware
-    weights (:func:`neighbour_average`), so Z* is dense around a strided matcher's grid (default 2 = half
-    the 4 px stride; 0 = off: such pixels keep Z_tilde). The correction is smooth within a surface (it
-    removes the network's smooth distortion), so this carries the refinement to the pixels in between."""
-    propagate_sigma_px: float = 1.5
-    """Spatial Gaussian sigma of the propagation weights, pixels (default 1.5)."""
-    propagate_edge_rel: float = 0.02
+    propagate_px: int = 4
+    """Per-pixel mode: pixels without a variable within this distance (pixels, disc of radius + 0.5) of
+    consistent variables of their view get the variables' log correction log(Z*/Z_tilde), averaged with
+    edge-aware weights (:func:`neighbour_average`), so Z* is dense around a strided matcher's grid
+    (default 4 = the matcher's stride; 0 = off: such pixels keep Z_tilde). The correction is smooth within
+    a surface (it removes the network's smooth distortion), so this carries the refinement to the pixels
+    in between; averaging over ~10-20 variables also keeps their per-pixel noise out of it."""
+    propagate_sigma_px: float = 3.0
+    """Spatial Gaussian sigma of the propagation weights, pixels (default 3)."""
+    propagate_edge_rel: float = 0.01
     """Edge-awareness of the propagation: a variable's weight at a pixel falls as
-    exp(-(log Z_tilde(pixel) - log Z_tilde(variable))^2 / (2 x this^2)) (unitless, default 0.02 = 2 %
-    depth difference), so corrections do not cross depth discontinuities."""
+    exp(-(log Z_tilde(pixel) - log Z_tilde(variable))^2 / (2 x this^2)) (unitless, default 0.01 = 1 %
+    depth difference, ~5 mm at 0.5 m), so corrections do not cross depth discontinuities and flying
+    pixels (depths between two surfaces) receive none."""
     superpixel_method: str = "slic"
     """'slic' (skimage SLIC on the RGB image) or 'grid' (square cells), default 'slic'."""
     n_superpixels: int = 600
@@ -158,6 +166,8 @@ class Propagation:
             mean log correction of nearby consistent variables.
         concentration: per view H x W float32, ``sum w^2 / (sum w)^2`` of those weights (1 = one variable
             decides, 1/n for n equal weights; 0 outside ``mask``): the variance share of the weighted mean.
+        sources: (n_vars,) bool, the variables whose corrections were propagated (not reverted, every
+            reprojection error within delta_2d_px).
     """
 
     radius_px: int
@@ -165,13 +175,14 @@ class Propagation:
     edge_rel: float
     mask: tuple
     concentration: tuple
+    sources: np.ndarray = field(default=None, repr=False, compare=False)
 
 
 def neighbour_average(V, values: np.ndarray, keep: np.ndarray, radius_px: int, sigma_px: float,
                       edge_rel: float) -> list:
     """Edge-aware normalised convolution of per-variable ``values`` (n_vars, k) onto nearby pixels.
 
-    Every kept per-pixel variable spreads to the pixels of its view within ``radius_px`` (square window)
+    Every kept per-pixel variable spreads to the pixels of its view within ``radius_px + 0.5`` (disc)
     with weight ``exp(-|offset|^2 / (2 sigma_px^2) - (log Z_tilde(pixel) - log Z_tilde(var))^2 / (2 edge_rel^2))``.
     Returns per view (sum of weights (H*W,), weighted mean of each value (H*W, k), sum of squared weights
     (H*W,)); the means are 0 where no weight arrives. Scatter over variables x offsets in a padded image
@@ -183,8 +194,10 @@ def neighbour_average(V, values: np.ndarray, keep: np.ndarray, radius_px: int, s
     values = np.asarray(values, np.float64).reshape(V.n_vars, -1)
     k = values.shape[1]
     dy, dx = np.mgrid[-R:R + 1, -R:R + 1]
-    off = (dy * Wp + dx).ravel()
-    spatial = (-(dx * dx + dy * dy) / (2.0 * sigma_px ** 2)).ravel()
+    disc = (dx * dx + dy * dy) <= (R + 0.5) ** 2
+    dy, dx = dy[disc], dx[disc]
+    off = dy * Wp + dx
+    spatial = -(dx * dx + dy * dy) / (2.0 * sigma_px ** 2)
     a_edge = 1.0 / (2.0 * edge_rel ** 2)
     out = []
     for v, Z in enumerate(V.init_depth):
@@ -212,12 +225,11 @@ MIN_PROPAGATION_WEIGHT = 0.05
 """A pixel takes a propagated correction only when the weights reaching it sum to at least this."""
 
 
-def propagated_depth(V, theta: np.ndarray, reverted: Optional[np.ndarray], radius_px: int, sigma_px: float,
+def propagated_depth(V, theta: np.ndarray, sources: Optional[np.ndarray], radius_px: int, sigma_px: float,
                      edge_rel: float):
-    """Z* maps with the log correction of consistent variables propagated to pixels without a variable.
-
-    Returns (depth maps, ``Propagation``)."""
-    keep = np.ones(V.n_vars, bool) if reverted is None else ~np.asarray(reverted, bool)
+    """Z* maps with the log correction of the ``sources`` variables (bool (n_vars,), None = all) propagated
+    to pixels without a variable. Returns (depth maps, ``Propagation``)."""
+    keep = np.ones(V.n_vars, bool) if sources is None else np.asarray(sources, bool)
     corr = np.log(np.maximum(theta, 1e-12) / np.maximum(V.theta0, 1e-12))
     maps = V.depth_maps(theta)
     masks, conc = [], []
@@ -232,7 +244,7 @@ def propagated_depth(V, theta: np.ndarray, reverted: Optional[np.ndarray], radiu
         cc[m] = w2[m] / wsum[m] ** 2
         masks.append(m.reshape(V.hw))
         conc.append(cc.reshape(V.hw))
-    return maps, Propagation(int(radius_px), float(sigma_px), float(edge_rel), tuple(masks), tuple(conc))
+    return maps, Propagation(int(radius_px), float(sigma_px), float(edge_rel), tuple(masks), tuple(conc), keep)
 
 
 def _view_groups(n: int, obs) -> list[list[int]]:
@@ -341,9 +353,12 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
     theta2, poses2, rep2 = fsolver.levenberg_marquardt(graph, 2, theta1, poses1, settings2,
                                                        np.arange(V.n_vars), config.solver)
     progress.log(f"refine stage II: {rep2.iterations} iterations, cost {rep2.cost_initial:.4g} -> {rep2.cost_final:.4g}")
-    n_reverted, reverted = 0, None
-    if config.mode == "pixel" and config.revert_inconsistent:
+    n_reverted, reverted, worst = 0, None, None
+    if config.mode == "pixel" and (config.revert_inconsistent or config.propagate_px > 0):
         _, _, e2 = graph.stage2(theta2, poses2, jac=False)
+        worst = np.zeros(V.n_vars)
+        np.maximum.at(worst, np.r_[V.var_a, V.var_b], e2)
+    if config.mode == "pixel" and config.revert_inconsistent:
         best = np.full(V.n_vars, np.inf)
         np.minimum.at(best, np.r_[V.var_a, V.var_b], e2)
         bad = best > config.delta_2d_px
@@ -363,7 +378,12 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
     propagation = None
     if config.mode == "pixel" and config.propagate_px > 0:
         t = time.perf_counter()
-        maps2, propagation = propagated_depth(V, theta2, reverted, config.propagate_px, config.propagate_sigma_px,
+        # sources: variables all of whose matches are Huber inliers (an outlier match that the kernel only
+        # down-weighted leaves its variable's correction unreliable)
+        sources = worst <= config.delta_2d_px
+        if reverted is not None:
+            sources &= ~reverted
+        maps2, propagation = propagated_depth(V, theta2, sources, config.propagate_px, config.propagate_sigma_px,
                                               config.propagate_edge_rel)
         stats["n_propagated"] = int(sum(int(m.sum()) for m in propagation.mask))
         timings["propagation"] = time.perf_counter() - t

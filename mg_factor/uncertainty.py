@@ -16,8 +16,8 @@ graph has no coupling at all, every conditional is parent-free and the recursion
 ``r = pi_t(T_t^-1 T_s P_s(x_s)) - x_t``. *Both* endpoints are measured pixel positions with the same
 noise ``sigma_px^2 / Q`` per axis (Q fixes the relative noise, as in the refinement's weights). The target's
 noise enters ``r`` directly; the source's enters through the point it defines,
-``P_s(x) = (theta + g . (x - c)) K^-1 (x, 1)`` (``g`` = gradient of the smoothed initial depth, ``c`` the
-pixel centre: the parameterisation of ``factors.variables``), i.e. through the local homography
+``P_s(x) = theta (1 + g . (x - c) / Z_tilde(c)) K^-1 (x, 1)`` (``g`` = gradient of the smoothed initial depth,
+``c`` the pixel centre: the parameterisation of ``factors.variables``), i.e. through the local homography
 ``A = d r / d x_s``. So (``endpoint_noise=True``)
 
     Cov(r) = s0^2 Sigma,    Sigma = (I + A A^T) / Q.
@@ -257,16 +257,16 @@ def _half_noise(graph, theta, poses, endpoint_noise: bool) -> np.ndarray:
                     gu = gv = np.zeros(len(ix))
                 else:
                     off = V.off_a[ix] if direction == 0 else V.off_b[ix]
-                    z = theta[var] + off
+                    z = V.depth(theta, var, off)[0]                 # theta (1 + off), off relative
                     if s_ not in grads:
                         grads[s_] = _depth_gradients(V.init_depth[s_])
-                    gu, gv = grads[s_][0][pix], grads[s_][1][pix]
-                    z0 = V.init_depth[s_].reshape(-1)[pix]
+                    z0 = np.maximum(V.init_depth[s_].reshape(-1)[pix], 1e-12)
+                    gu, gv = grads[s_][0][pix] / z0, grads[s_][1][pix] / z0     # relative gradient
                     # where factors.variables disabled the offset (depth edge), the variable is the depth
                     # along the measured ray: no slope term
-                    capped = np.abs(gu * (uv[:, 0] - pix % W) + gv * (uv[:, 1] - pix // W)) > \
-                        MAX_SUBPIXEL_OFFSET_REL * z0
-                    gu, gv = np.where(capped, 0.0, gu), np.where(capped, 0.0, gv)
+                    capped = np.abs(gu * (uv[:, 0] - pix % W) + gv * (uv[:, 1] - pix // W)) > MAX_SUBPIXEL_OFFSET_REL
+                    gu = np.where(capped, 0.0, gu) * theta[var]             # d z / d x = theta grad(off)
+                    gv = np.where(capped, 0.0, gv) * theta[var]
                 Ks, Kt = graph.K[s_], graph.K[t_]
                 Ts, Tt = poses[s_], poses[t_]
                 Mr = Tt[:3, :3].T @ Ts[:3, :3]
@@ -344,46 +344,76 @@ def _calibration(graph, term, prior_term, Sig, config: UncertaintyConfig):
     return f, s02, dof, F
 
 
-def _reverted_sigma(V, theta, reverted, window_px: float) -> np.ndarray:
-    """z-sigma of reverted variables: local RMS relative correction of the others times their depth."""
-    out = np.zeros(int(reverted.sum()))
+def _unrefined_rel_error(V, theta, reverted, window_px: float) -> list:
+    """Per view (H*W,) expected relative error of the unrefined depth Z_tilde: the local root-mean-square of
+    the relative corrections log(Z*/Z_tilde) of the consistent variables (Gaussian window), or the view's
+    RMS where the window holds (almost) none."""
     H, W = V.hw
     c = np.log(np.maximum(theta, 1e-12) / np.maximum(V.theta0, 1e-12))
-    idx_rev = np.flatnonzero(reverted)
+    out = []
     for v in range(len(V.init_depth)):
-        sv = V.view_of_var == v
-        ok = sv & ~reverted
-        rv = sv[idx_rev]
-        if not rv.any():
-            continue
+        ok = (V.view_of_var == v) & ~reverted
         if not ok.any():
-            raise DegenerateError(f"depth_sigmas: every variable of view {v} was reverted; its unrefined error "
-                                  "cannot be estimated")
+            out.append(None)
+            continue
         num = np.zeros(H * W, np.float32)
         den = np.zeros(H * W, np.float32)
         num[V.pix_of_var[ok]] = c[ok] ** 2
         den[V.pix_of_var[ok]] = 1.0
         nb = cv2.GaussianBlur(num.reshape(H, W), (0, 0), window_px).reshape(-1)
         db = cv2.GaussianBlur(den.reshape(H, W), (0, 0), window_px).reshape(-1)
-        p = V.pix_of_var[idx_rev[rv]]
         glob = float(np.mean(c[ok] ** 2))
-        ms = np.where(db[p] > 1e-3, nb[p] / np.maximum(db[p], 1e-12), glob)
-        out[rv] = np.sqrt(ms) * V.theta0[idx_rev[rv]]
+        out.append(np.sqrt(np.where(db > 1e-3, nb / np.maximum(db, 1e-12), glob)))
     return out
+
+
+def _reverted_sigma(V, rel_err, reverted) -> np.ndarray:
+    """z-sigma of reverted variables (they keep Z_tilde): the local unrefined error times their depth."""
+    idx = np.flatnonzero(reverted)
+    out = np.zeros(len(idx))
+    for v in range(len(V.init_depth)):
+        rv = V.view_of_var[idx] == v
+        if not rv.any():
+            continue
+        if rel_err[v] is None:
+            raise DegenerateError(f"depth_sigmas: every variable of view {v} was reverted; its unrefined error "
+                                  "cannot be estimated")
+        out[rv] = rel_err[v][V.pix_of_var[idx[rv]]] * V.theta0[idx[rv]]
+    return out
+
+
+def _unpropagated_sigma(V, rel_err, propagation, sig_z) -> None:
+    """Pixels within the propagation radius of a variable that got no correction (no consistent neighbour on
+    their surface, e.g. at a depth edge) keep Z_tilde: they get the local unrefined error, in place."""
+    H, W = V.hw
+    R = propagation.radius_px
+    kernel = np.ones((2 * R + 1, 2 * R + 1), np.uint8)
+    for v in range(len(V.init_depth)):
+        if rel_err[v] is None:
+            continue
+        has = np.zeros(H * W, np.uint8)
+        has[V.pix_of_var[V.view_of_var == v]] = 1
+        near = cv2.dilate(has.reshape(H, W), kernel).reshape(-1).astype(bool)
+        m = near & ~has.astype(bool) & ~np.asarray(propagation.mask[v], bool).reshape(-1)
+        z0 = V.init_depth[v].reshape(-1)
+        m &= z0 > 0
+        sig_z[v].reshape(-1)[m] = rel_err[v][m] * z0[m]
 
 
 def _propagated_sigma(V, theta, sd, reverted, propagation, depth_maps, sig_z) -> None:
     """Sigma of pixels that received a propagated correction (``refine.Propagation``), in place.
 
     Such a pixel's depth is ``Z_tilde(p) exp(c_bar)``, ``c_bar`` the weighted mean log correction ``c`` of its
-    neighbours. Its relative variance is the neighbours' relative variance plus the prediction variance of
-    a weighted mean, ``var(c) (1 + sum w^2 / (sum w)^2)``; ``var(c)`` (and the neighbours' variance) is
-    pooled over the consistent variables in a Gaussian window of sigma = the propagation radius, i.e. the
-    neighbourhood the correction came from. It carries the per-pixel noise of ``Z_tilde``, which a smooth
-    correction cannot remove, and grows where the window mixes surfaces (depth edges).
+    source neighbours. Around its local mean, ``c`` of a neighbour is ``-n + eps``: the per-pixel noise
+    ``n`` of ``Z_tilde`` (which the pixel keeps: a smooth correction cannot remove it) plus the neighbour's
+    refined error ``eps`` (relative variance known, mean ``v_eps``). So the pixel's relative variance is
+    ``var(n) + conc var(c)`` with ``var(n) = max(var(c) - v_eps, 0)`` and ``conc = sum w^2 / (sum w)^2`` (the
+    variance share of a weighted mean). ``var(c)`` and ``v_eps`` are pooled over the source variables in a
+    Gaussian window of sigma = the propagation radius, the neighbourhood the correction came from; ``var(c)``
+    also grows where the window mixes surfaces (depth edges), which is where propagation is least reliable.
     """
     pool_px = float(max(propagation.radius_px, 1))
-    keep = ~reverted
+    keep = ~reverted if getattr(propagation, "sources", None) is None else np.asarray(propagation.sources, bool)
     c = np.log(np.maximum(theta, 1e-12) / np.maximum(V.theta0, 1e-12))
     rel2 = (sd / np.maximum(theta, 1e-12)) ** 2
     H, W = V.hw
@@ -402,7 +432,10 @@ def _propagated_sigma(V, theta, sd, reverted, propagation, depth_maps, sig_z) ->
         mc, mc2, mr2 = b[1] / den, b[2] / den, b[3] / den
         var_c = np.maximum(mc2 - mc * mc, 0.0)
         conc = np.asarray(propagation.concentration[v], np.float64).reshape(-1)[m]
-        rel = np.sqrt(mr2 + var_c * (1.0 + conc))
+        # var_c = var(n) + var(eps): Z_tilde's own noise n (which the pixel keeps) plus the neighbours'
+        # refined errors eps (known: mr2), which enter the weighted mean only with weight conc
+        var_n = np.maximum(var_c - mr2, 0.0)
+        rel = np.sqrt(var_n + conc * var_c)
         sig_z[v].reshape(-1)[m] = rel * np.asarray(depth_maps[v], np.float64).reshape(-1)[m]
 
 
@@ -465,8 +498,11 @@ def depth_sigmas(result, config: UncertaintyConfig = UncertaintyConfig()) -> Dep
                 C[1:, 1:] = Spp
                 cov_world[var_i] = J[n_] @ C @ J[n_].T * s02
     sd = np.sqrt(np.maximum(var, 0))
+    rel_err = None
+    if not V.log_scale and (reverted.any() or getattr(result, "propagation", None) is not None):
+        rel_err = _unrefined_rel_error(V, theta, reverted, config.reverted_window_px)
     if reverted.any():
-        sd[reverted] = _reverted_sigma(V, theta, reverted, config.reverted_window_px)
+        sd[reverted] = _reverted_sigma(V, rel_err, reverted)
         var = np.where(reverted, sd ** 2, var)
     if V.log_scale:
         scale_sig = V.var_maps(sd, 0.0)
@@ -476,6 +512,7 @@ def depth_sigmas(result, config: UncertaintyConfig = UncertaintyConfig()) -> Dep
         propagation = getattr(result, "propagation", None)
         if propagation is not None:
             _propagated_sigma(V, theta, sd, reverted, propagation, result.depth_refined.depth, sig_z)
+            _unpropagated_sigma(V, rel_err, propagation, sig_z)
     H, W = V.hw
     norms: dict = {}
     sig_r = []

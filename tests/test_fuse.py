@@ -384,3 +384,25 @@ def test_radius_filter_counts_observations_before_merging(scene, matches):
     unfiltered = fuse(scene, depth, matches, FuseConfig(merge_voxel_m=0.01, n_min=0))
     # ~4 observations per 1 cm voxel here: merged-first leaves ~1/4 of the support and wipes the box out.
     assert len(raw_first) > 0.9 * len(unfiltered) and len(merged_first) < 0.2 * len(unfiltered)
+
+
+def test_dilated_pixels_need_an_estimate_when_sigma_is_given(scene):
+    """With sigma maps, pixels added by dilating a strided M_i are fused only where the depth has an estimate
+    (sigma > 0); without sigma maps (unrefined depth) all of them are."""
+    strided = exact_matches(scene, stride=4)
+    cfg = FuseConfig(match_dilate_px=2)
+    assert cfg.match_dilate_px <= FuseConfig().match_dilate_px
+    M0 = correspondence_masks(strided, len(scene), HW)
+    M2 = correspondence_masks(strided, len(scene), HW, dilate_px=2)
+    plain = exact_depth(scene)
+    sig = tuple(np.where(M0[k] | (np.arange(HW[1])[None, :] < 64), 0.001, 0.0).astype(np.float32)
+                for k in range(len(scene)))
+    with_sigma = DepthMaps(plain.depth, plain.conf, sig)
+    V_plain = valid_masks(scene, plain, strided, cfg)
+    V_sig = valid_masks(scene, with_sigma, strided, cfg)
+    for k in range(len(scene)):
+        assert np.array_equal(V_sig[k], V_plain[k] & (M0[k] | (sig[k] > 0)))
+        added = V_plain[k] & ~M0[k]
+        assert added.any() and (added & (sig[k] == 0)).any()
+        assert not (V_sig[k] & ~M0[k] & (sig[k] == 0)).any()
+        assert np.array_equal(V_plain[k], M2[k] & V_plain[k])

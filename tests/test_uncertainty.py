@@ -10,7 +10,7 @@ from mg_factor.factors import fixtures as fx
 from mg_factor.factors import linear
 from mg_factor.refine import RefineConfig, refine_depths
 from mg_factor.types import DepthMaps, depth_to_world
-from mg_factor.uncertainty import _information_graph, _selected_inverse, depth_sigmas
+from mg_factor.uncertainty import UncertaintyConfig, _information_graph, _selected_inverse, depth_sigmas
 
 
 @pytest.fixture(scope="module")
@@ -64,3 +64,131 @@ def test_free_pose_world_covariance(case):
     assert u.cov_world is not None and u.cov_world.shape[1:] == (3, 3)
     ev = np.linalg.eigvalsh(u.cov_world[:50])
     assert np.all(ev > -1e-12) and np.all(ev[:, -1] > 0)
+
+
+# --------------------------------------------------------------------------- noise model and calibration
+@pytest.fixture(scope="module")
+def strided():
+    """A 4 px query grid (like the dense matcher) with 5 % gross outliers: reverted pixels, inflated variables
+    and propagated pixels all occur."""
+    scene = fx.make_plane_scene(3, H=72, W=96, seed=0)
+    Z = fx.perturb_depth(scene, smooth_rel=0.02, pixel_rel=0.002, seed=1)
+    dz = DepthMaps(tuple(Z), tuple(np.ones_like(z) for z in Z))
+    m = fx.exact_correspondences(scene, stride=4, noise_px=0.3, outlier_share=0.05, seed=2, both_orders=True)
+    r = refine_depths(scene, dz, m, RefineConfig())
+    return scene, dz, m, r, depth_sigmas(r)
+
+
+def test_endpoint_noise_term_is_the_residual_jacobian_wrt_the_source_pixel(strided):
+    """Sigma Q - I of a Stage II half equals A A^T with A = d r / d x_s, checked by central differences of the
+    residual through the ray *and* the sub-pixel offset of factors.variables."""
+    from mg_factor.factors.consistency import rays, stage2_linearize
+    from mg_factor.factors.variables import MAX_SUBPIXEL_OFFSET_REL
+    from mg_factor.uncertainty import _depth_gradients, _half_noise
+
+    scene, _, _, r, _ = strided
+    g, V, o = r.graph, r.graph.vars, r.graph.obs
+    poses = list(r.T_world_cam_refined)
+    Sig = _half_noise(g, r.theta, poses, True)
+    q2 = np.r_[o.q, o.q]
+    assert np.allclose(_half_noise(g, r.theta, poses, False) * q2[:, None, None], np.eye(2))
+    i, j, sl = o.pairs[0]
+    W = V.hw[1]
+    grad = _depth_gradients(V.init_depth[i])
+    rows = np.arange(sl.start, sl.stop)[:40]
+    checked = 0
+    for k in rows:
+        pix, var = int(o.pix_a[k]), int(V.var_a[k])
+        z0 = float(V.init_depth[i].reshape(-1)[pix])
+
+        def resid(uv):
+            off = (grad[0][pix] * (uv[0] - pix % W) + grad[1][pix] * (uv[1] - pix // W)) / z0
+            if abs(off) > MAX_SUBPIXEL_OFFSET_REL:
+                off = 0.0
+            z = np.array([r.theta[var] * (1 + off)])
+            lin, _ = stage2_linearize(z, np.ones(1), rays(uv[None], scene.views[i].K), poses[i], scene.views[j].K,
+                                      poses[j], o.uv_b[k][None], jac=False)
+            return lin.r[0]
+        uv0 = o.uv_a[k].astype(float)
+        off0 = (grad[0][pix] * (uv0[0] - pix % W) + grad[1][pix] * (uv0[1] - pix // W)) / z0
+        if abs(off0) > 0.5 * MAX_SUBPIXEL_OFFSET_REL:      # keep clear of the offset cap
+            continue
+        h = 1e-4
+        A = np.stack([(resid(uv0 + h * e) - resid(uv0 - h * e)) / (2 * h) for e in np.eye(2)], axis=1)
+        np.testing.assert_allclose(Sig[k] * q2[k] - np.eye(2), A @ A.T, rtol=1e-4, atol=1e-6)
+        checked += 1
+    assert checked >= 20
+
+
+def test_variance_factor_follows_the_true_match_noise():
+    """s0^2 is estimated from the residuals: doubling the pixel noise of the matches quadruples it."""
+    scene = fx.make_plane_scene(3, H=72, W=96, seed=0)
+    Z = fx.perturb_depth(scene, smooth_rel=0.02, pixel_rel=0.002, seed=1)
+    dz = DepthMaps(tuple(Z), tuple(np.ones_like(z) for z in Z))
+    s0 = {}
+    for noise in (0.3, 0.6):
+        m = fx.exact_correspondences(scene, stride=2, noise_px=noise, outlier_share=0.02, seed=2, both_orders=True)
+        s0[noise] = depth_sigmas(refine_depths(scene, dz, m, RefineConfig())).variance_factor
+    assert 3.0 < s0[0.6] / s0[0.3] < 5.3, s0
+
+
+def _errors(scene, depth, sigma, mask_fn):
+    e, s = [], []
+    for v, view in enumerate(scene.views):
+        ok = mask_fn(v) & (sigma[v] > 0) & (view.depth > 0)
+        pe = depth_to_world(depth[v], view.K, view.T_world_cam)[ok]
+        pg = depth_to_world(view.depth, view.K, view.T_world_cam)[ok]
+        e.append(np.linalg.norm(pe - pg, axis=1)); s.append(sigma[v][ok])
+    return np.concatenate(e), np.concatenate(s)
+
+
+def test_outlier_variables_carry_their_own_variance_factor(strided):
+    """Variables failing the chi^2 test (gross outlier matches the Huber kernel only down-weights) are the
+    ones with large errors; with their local factor their sigma still covers those errors."""
+    scene, _, _, r, u = strided
+    V = r.graph.vars
+    zg = np.concatenate([scene.views[v].depth.reshape(-1)[V.pix_of_var[V.view_of_var == v]] for v in range(3)])
+    order = np.concatenate([np.flatnonzero(V.view_of_var == v) for v in range(3)])
+    err = np.empty(V.n_vars)
+    err[order] = np.abs(r.theta[order] - zg)
+    sd = np.sqrt(u.var_theta)
+    ok = ~r.reverted
+    inflated = ok & (u.local_factor > 1)
+    assert 10 < inflated.sum() < 0.2 * ok.sum()
+    assert np.median(err[inflated]) > 3 * np.median(err[ok & ~inflated])
+    assert np.mean(err[inflated] <= 2 * sd[inflated]) > 0.85
+    without = depth_sigmas(r, UncertaintyConfig(outlier_test_level=1.0))
+    assert np.mean(err[inflated] <= 2 * np.sqrt(without.var_theta[inflated])) < 0.6
+
+
+def test_reverted_and_propagated_pixels_get_honest_sigmas(strided):
+    """Reverted pixels keep Z_tilde and get the sigma of an unrefined depth; pixels between the 4 px grid get
+    the propagated correction (more accurate than Z_tilde) and a sigma that covers their error."""
+    scene, dz, _, r, u = strided
+    V = r.graph.vars
+    assert r.reverted.sum() > 10 and r.propagation is not None
+    rev = [np.zeros(scene.hw, bool) for _ in scene.views]
+    for v in range(3):
+        rev[v].reshape(-1)[V.pix_of_var[(V.view_of_var == v) & r.reverted]] = True
+    e, s = _errors(scene, r.depth_refined.depth, u.sigma_ray, lambda v: rev[v])
+    assert len(e) == r.reverted.sum() and np.all(s > 0) and np.mean(e <= 2 * s) > 0.85
+    _, s_var = _errors(scene, r.depth_refined.depth, u.sigma_ray,
+                       lambda v: np.isin(np.arange(scene.hw[0] * scene.hw[1]),
+                                         V.pix_of_var[(V.view_of_var == v) & ~r.reverted]).reshape(scene.hw))
+    assert np.median(s) > 2 * np.median(s_var)            # an unrefined depth is less certain than a refined one
+    prop = r.propagation.mask
+    e_p, s_p = _errors(scene, r.depth_refined.depth, u.sigma_ray, lambda v: prop[v])
+    e_0, _ = _errors(scene, dz.depth, u.sigma_ray, lambda v: prop[v])
+    assert len(e_p) > 3 * V.n_vars                         # the 4 px grid now covers its cells
+    assert np.median(e_p) < 0.5 * np.median(e_0)
+    cov = np.mean(e_p <= 2 * s_p)
+    assert 0.85 <= cov <= 0.995, cov
+    assert spearmanr(s_p, e_p).correlation > 0
+
+
+def test_config_validation():
+    from mg_factor.errors import InputError
+    with pytest.raises(InputError, match="outlier_test_level"):
+        UncertaintyConfig(outlier_test_level=0.2)
+    with pytest.raises(InputError, match="reverted_window_px"):
+        UncertaintyConfig(reverted_window_px=0)
