@@ -51,7 +51,17 @@ Huber kernel only down-weights, pixels at depth discontinuities) fails the test
 **Reverted pixels** (per-pixel mode: every reprojection error above delta_2d, so the refinement kept the
 unrefined depth ``Z_tilde``) get the uncertainty of ``Z_tilde``: the local root-mean-square of the relative
 correction ``log(Z* / Z_tilde)`` of the non-reverted variables of the same view (Gaussian window of
-``reverted_window_px``), times their depth -- the expected error of an unrefined depth there.
+``reverted_window_px``), times their depth -- the expected error of an unrefined depth there. The same
+holds for pixels within the propagation radius that received no correction (they keep ``Z_tilde`` too).
+
+**Propagated pixels** (``refine.Propagation``: pixels between the matcher's grid that received the
+edge-aware mean correction of nearby consistent variables) keep the per-pixel noise of ``Z_tilde`` and
+inherit a share of their neighbours' errors; see ``_propagated_sigma`` for the decomposition.
+
+Measured on ``mg-factor demo`` (dense matcher, seeds 0-4; fused points, ``metrics`` of the report):
+2-sigma coverage 0.92-0.94 (smooth preset) and 0.94-0.96 (pixel_noise), Spearman(sigma, error) 0.5-0.6;
+before (``Sigma = I / Q``, one global s0^2 from the Huber inliers, sigma 0 for reverted pixels) 0.82-0.88
+and ~0.3 on the simulator's ground-truth matches.
 
 Outputs: a depth variable's sigma along z is ``sqrt(Var)``; along the viewing ray it is
 ``||K^-1 (u, v, 1)|| sigma_z`` (the ray has unit z). With free poses the 3x3 world covariance of each pixel's

@@ -26,7 +26,7 @@ def test_demo_report_has_scale_and_metrics(report_dir):
     assert m["n_pixels"] > 1000 and m["median_abs_mm"] < 10 and m["acc_1cm"] > 0.8
     assert rep["timings_s"]["scale_recovery"] > 0
     assert (report_dir / "depth_errors.png").stat().st_size > 1000
-    assert not list(report_dir.glob(".*tmp"))  # atomic writes leave no temporaries
+    assert not list(report_dir.rglob(".*"))  # atomic writes leave no hidden temporaries
 
 
 def test_scaled_depth_really_is_metric():

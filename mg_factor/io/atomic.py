@@ -14,28 +14,11 @@ import numpy as np
 
 
 @contextmanager
-def atomic_write(path, mode: str = "wb"):
-    """Yield a file object; on success it replaces ``path`` atomically, on error it is removed."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, mode) as f:
-            yield f
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
-@contextmanager
 def atomic_path(path):
-    """Yield a temporary *path* (same suffix) for writers that need a file name (Open3D, savez)."""
+    """Yield a temporary *path* (same folder and suffix) that replaces ``path`` on success, vanishes on error.
+
+    For writers that need a file name (Open3D, matplotlib); ``atomic_write`` builds on it.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
@@ -49,6 +32,16 @@ def atomic_path(path):
         except FileNotFoundError:
             pass
         raise
+
+
+@contextmanager
+def atomic_write(path, mode: str = "wb"):
+    """Yield an open file; on success it replaces ``path`` atomically, on error it is removed."""
+    with atomic_path(path) as tmp:
+        with open(tmp, mode) as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
 
 
 def _jsonable(o):
