@@ -119,9 +119,15 @@ def run_pipeline(scene: Scene, predictions: Sequence[PairPrediction], matches: S
         report["refinement"] = {k: rres.stats[k] for k in
                                 ("mode", "iterations", "final_cost", "n_variables", "n_components", "n_factors",
                                  "n_correspondences", "before", "after_stage1", "after_stage2",
-                                 "n_reverted_inconsistent", "view_groups", "views_without_matches", "dropped")
+                                 "n_reverted_inconsistent", "n_propagated", "view_groups", "views_without_matches",
+                                 "dropped")
                                 if k in rres.stats}
-        report["uncertainty"] = {"variances_s": unc.seconds, "variance_factor": unc.variance_factor, "dof": unc.dof}
+        report["uncertainty"] = {"variances_s": unc.seconds, "variance_factor": unc.variance_factor, "dof": unc.dof,
+                                 "n_reverted": unc.n_reverted}
+        if unc.local_factor is not None and len(unc.local_factor):
+            report["uncertainty"]["share_inflated"] = float(np.mean(unc.local_factor > 1))
+        if "propagation" in rres.stats["timings_s"]:
+            timings["propagation"] = rres.stats["timings_s"]["propagation"]
         result.depth_stage1 = rres.depth_stage1
         result.extras["refine"] = rres
         result.extras["uncertainty"] = unc
