@@ -92,6 +92,8 @@ def write_demo_outputs(result: PipelineResult, out_dir: Path) -> None:
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    # A report from an earlier run must not vouch for files this run is about to replace.
+    (out_dir / "report.json").unlink(missing_ok=True)
     outputs = result.report.setdefault("outputs", {})
     if result.cloud is not None:
         paths = write_fused(out_dir, result.cloud)

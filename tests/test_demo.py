@@ -41,3 +41,21 @@ def test_cli_bad_input_is_one_line(capsys):
     assert main(["demo", "--out", "/tmp/never", "--views", "1", "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "error" in err[0]
+
+
+def test_failed_write_leaves_no_stale_report(tmp_path, monkeypatch):
+    from mg_factor import demo as demo_mod
+    from mg_factor.io import outputs
+
+    res = run_demo(DemoConfig(seed=0, n_views=2))
+    demo_mod.write_demo_outputs(res, tmp_path)
+    assert (tmp_path / "report.json").exists()
+
+    def boom(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(outputs, "write_depth_maps", boom)
+    with pytest.raises(OSError):
+        demo_mod.write_demo_outputs(res, tmp_path)
+    # The old report is gone, so the folder no longer claims a complete result.
+    assert not (tmp_path / "report.json").exists()
