@@ -311,8 +311,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--out", required=True, help="report folder (report.md, summary.json, CSV, PNG)")
     e.add_argument("--seeds", type=int, nargs="+", default=None, help="synthetic scene seeds (default: 0 1 2)")
     e.add_argument("--views", type=int, default=5, help="views per ablation scene (default: %(default)s)")
-    e.add_argument("--width", type=int, default=256, help="synthetic image width px (default: %(default)s)")
-    e.add_argument("--height", type=int, default=144, help="synthetic image height px (default: %(default)s)")
+    e.add_argument("--width", type=int, default=512, help="synthetic image width px (default: %(default)s)")
+    e.add_argument("--height", type=int, default=288, help="synthetic image height px (default: %(default)s)")
     e.add_argument("--preset", default="smooth", choices=["smooth", "pixel_noise"],
                    help="simulator error preset (default: %(default)s)")
     e.add_argument("--sweep-min", type=int, default=2, help="fewest views in the sweep (default: %(default)s)")

@@ -105,8 +105,9 @@ def test_3d_check_rejects_occluded_pixels():
     scene = _scene(occluder=True)
     pred = _prediction(scene)
     kept = mt.matching_accuracy(match_predictions([pred], EXACT), scene)
-    loose = mt.matching_accuracy(match_predictions([pred], MatchingConfig(stride_px=2, max_dist_rel=1e3)), scene)
-    # Without the check, background pixels of j hidden behind the square in i are matched to the square.
+    loose = mt.matching_accuracy(match_predictions([pred], MatchingConfig(stride_px=2, max_dist_rel=1e3,
+                                                                          min_descriptor_score=-1)), scene)
+    # Without the check (and without the descriptor check, which catches most of these too), background pixels of j hidden behind the square in i are matched to the square.
     assert loose["no_true_match"] > 0.01
     assert kept["no_true_match"] < 0.001 and kept["within_2px"] > 0.99
     assert kept["n_matches"] < loose["n_matches"]
@@ -204,6 +205,43 @@ def test_synthetic_tabletop_at_512x288_meets_the_2px_bar():
     proj = mt.matching_accuracy(match_predictions(preds, MatchingConfig(refine_windows=())), scene)
     assert acc["within_2px"] >= 0.9 and acc["n_matches"] > 6 * 2000 and acc["median_error_px"] < 0.6
     assert proj["within_2px"] < acc["within_2px"] - 0.3  # the simulator's pointmap error needs the descriptors
+
+
+def _tabletop(preset: str, seed: int, n_views: int):
+    from dataclasses import replace
+
+    from mg_factor.datasets.synthetic import SyntheticSceneConfig, make_tabletop_scene
+    from mg_factor.demo import simulator_preset
+    from mg_factor.frontends.simulator import all_ordered_pairs, simulate_predictions
+
+    scene = make_tabletop_scene(seed, replace(SyntheticSceneConfig(), n_views=n_views)).scene
+    return scene, simulate_predictions(scene, all_ordered_pairs(n_views), simulator_preset(preset), seed)
+
+
+def test_descriptor_check_removes_false_matches_not_true_ones():
+    # Where the projective step lands beyond the refinement's reach of the true match (flying pixels /
+    # misaligned layers of X_ij), the window argmax is a low-similarity spurious peak: the check drops it.
+    scene, preds = _tabletop("pixel_noise", 1, 3)
+    err = {s: np.concatenate([match_errors_px(c, scene)
+                              for c in match_predictions(preds, MatchingConfig(min_descriptor_score=s))])
+           for s in (-1.0, MatchingConfig().min_descriptor_score)}
+    off, on = err[-1.0], err[MatchingConfig().min_descriptor_score]
+    assert np.sum(on > 2) < 0.4 * np.sum(off > 2)          # most matches > 2 px off (or occluded) are gone
+    assert np.sum(on <= 2) > 0.95 * np.sum(off <= 2)       # true matches stay (measured 96.5 %)
+    assert np.mean(on <= 2) > 0.97
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("preset", ["pixel_noise", "smooth"])
+def test_demo_with_dense_matcher_is_within_20_percent_of_ground_truth_matches(preset):
+    # Issue 6 bar, seed 0: the refined depth error with the real matcher vs the simulator's correspondences.
+    from mg_factor.demo import DemoConfig, run_demo
+
+    m = {k: run_demo(DemoConfig(seed=0, preset=preset, matcher=k)).report["metrics"]
+         for k in ("dense", "ground_truth")}
+    for key in ("abs_rel", "median_abs_mm"):
+        assert m["dense"]["refined"][key] <= 1.2 * m["ground_truth"]["refined"][key]
+    assert m["dense"]["fused"]["chamfer_mm"] <= 1.2 * m["ground_truth"]["fused"]["chamfer_mm"]
 
 
 def test_matching_from_a_prediction_file_with_float16_descriptors(tmp_path):

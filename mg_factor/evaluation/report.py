@@ -52,10 +52,11 @@ class EvaluateConfig:
     """Synthetic scene seeds for the ablation and the COLMAP comparison (default 0, 1, 2)."""
     n_views: int = 5
     """Views per synthetic scene for the ablation (paper: 5)."""
-    width: int = 256
-    """Synthetic image width, pixels (default 256: half MASt3R's 512, to keep the default run short)."""
-    height: int = 144
-    """Synthetic image height, pixels (default 144)."""
+    width: int = 512
+    """Synthetic image width, pixels (default 512: MASt3R's working resolution, as in the demo; the default
+    run takes about 2 minutes on 2 cores)."""
+    height: int = 288
+    """Synthetic image height, pixels (default 288)."""
     preset: str = "smooth"
     """Simulator preset: 'smooth' or 'pixel_noise' (default 'smooth')."""
     sweep_views: tuple = (2, 3, 4, 5, 6, 7, 8, 9)

@@ -11,7 +11,8 @@ For an ordered pair (i, j) both pointmaps live in camera i's frame, so every pix
    out-of-overlap pixels, whose ray hits another surface in image i.
 3. **Descriptor refinement.** Move p to the argmax of ``D_ij(x_j) . D_ii(q)`` over a (2r+1)^2 window
    around it, coarse to fine: windows of shrinking dilation (at 512x288: +-6 px in steps of 2 on 2x2-averaged
-   descriptors, then +-2 px at full resolution with a parabolic sub-pixel fit of the peak).
+   descriptors, then +-2 px at full resolution with a parabolic sub-pixel fit of the peak); keep it only
+   when that similarity is at least ``min_descriptor_score`` (a low peak is no match).
 4. **Confidence.** ``Q = sqrt(Q_ii(x_i) Q_ij(x_j))`` (paper eq. 3); keep ``Q > tau_Q``.
 
 Everything is vectorised over all query pixels and over several pairs at once in torch (CPU or CUDA).
@@ -54,6 +55,14 @@ class MatchingConfig:
         subpixel_fit: otherwise refine the descriptor argmax to sub-pixel precision with a parabola through
             its neighbours' scores (last full-resolution window). Default True.
         border_px: reject matches whose pixel in image i lies closer than this to the border, pixels. Default 1.
+        min_descriptor_score: descriptor validity: after refinement keep a match only when the cosine
+            similarity D_ij(x_j) . D_ii(x_i) (nearest pixel of x_i, L2-normalised descriptors) is at least
+            this; ignored without descriptors; -1 = off. The refinement's argmax is a match only if it is
+            similar at all: where the true match lies outside the refinement's reach (projective step pulled
+            off by a flying pixel or a misaligned layer of X_ij, near-occlusions the 3D check lets through)
+            the argmax is a spurious local peak of low similarity. Measured on the simulator (pixel_noise,
+            seed 0): true matches (< 1 px) have median similarity 0.91 (10th percentile 0.79), matches 5+ px
+            off 0.45; 0.6 removes 80 % of the matches > 2 px off and 1 % of those within. Default 0.6.
         pairs_per_batch: ordered pairs processed together (memory ~ 60 MB per pair at 512x288). Default 10.
         device: torch device, "cpu", "cuda" or "auto" (cuda when available). Default "cpu".
         num_threads: torch CPU threads while matching (restored afterwards; 0 = leave torch's setting).
@@ -71,6 +80,7 @@ class MatchingConfig:
     keep_subpixel: bool = False
     subpixel_fit: bool = True
     border_px: int = 1
+    min_descriptor_score: float = 0.6
     pairs_per_batch: int = 10
     device: str = "cpu"
     num_threads: int = 1
@@ -181,16 +191,19 @@ def _to(a: np.ndarray, dev) -> torch.Tensor:
 
 
 @torch.no_grad()
-def _match_batch(preds: Sequence[PairPrediction], config: MatchingConfig, dev) -> list[Correspondences]:
+def _solve(preds: Sequence[PairPrediction], query: torch.Tensor, config: MatchingConfig, dev):
+    """Steps 1-4 for B pairs and B x N integer query pixels (u, v) of image j.
+
+    Returns (uv_i B x N x 2 float, valid B x N bool: projective, 3D and border checks, Q B x N).
+    """
     H, W = preds[0].hw
     X_ii = torch.stack([_to(p.X_ii, dev) for p in preds])
-    X_ij = torch.stack([_to(p.X_ij, dev) for p in preds])
     Q_ii = torch.stack([_to(p.Q_ii, dev) for p in preds])
-    Q_ij = torch.stack([_to(p.Q_ij, dev) for p in preds])
     B = len(preds)
-    grid = _query_grid(H, W, config.stride_px, dev)  # N x 2
-    gu, gv = grid[:, 0], grid[:, 1]
-    Xq = X_ij[:, gv, gu]  # B x N x 3
+    bidx = torch.arange(B, device=dev)[:, None].expand(query.shape[:2])
+    gu, gv = query[..., 0], query[..., 1]
+    Xq = torch.stack([_to(p.X_ij, dev) for p in preds])[bidx, gv, gu]  # B x N x 3
+    Qq = torch.stack([_to(p.Q_ij, dev) for p in preds])[bidx, gv, gu]
     q = _unit(Xq)
 
     # 1. projective matching, initialised by projecting with a pinhole fitted to X_ii.
@@ -221,12 +234,19 @@ def _match_batch(preds: Sequence[PairPrediction], config: MatchingConfig, dev) -
                 continue
             D_ii = torch.from_numpy(pr.D_ii).to(dev)
             D_ij = torch.from_numpy(pr.D_ij).to(dev)
-            ref, sub = _refine(D_ii, D_ij, grid[n], p_int[b, n], windows, config.subpixel_fit)
+            ref, sub = _refine(D_ii, D_ij, query[b, n], p_int[b, n], windows, config.subpixel_fit)
             pf = ref.to(p.dtype) + sub
             if config.keep_subpixel:
                 same = (ref == p_int[b, n]).all(dim=-1)
                 pf = torch.where(same[:, None], p[b, n], pf)
             uv_i[b, n] = pf
+            if config.min_descriptor_score > -1:
+                pn = pf.round().long()
+                pn[:, 0].clamp_(0, W - 1)
+                pn[:, 1].clamp_(0, H - 1)
+                xq = query[b, n]
+                score = (D_ii[pn[:, 1], pn[:, 0]] * D_ij[xq[:, 1], xq[:, 0]]).sum(-1)
+                valid[b, n] &= score >= config.min_descriptor_score
         valid &= ((uv_i[..., 0] >= bp) & (uv_i[..., 0] <= W - 1 - bp)
                   & (uv_i[..., 1] >= bp) & (uv_i[..., 1] <= H - 1 - bp))
 
@@ -234,10 +254,16 @@ def _match_batch(preds: Sequence[PairPrediction], config: MatchingConfig, dev) -
     ui = uv_i.round().long()
     ui_u = ui[..., 0].clamp(0, W - 1)
     ui_v = ui[..., 1].clamp(0, H - 1)
-    bidx = torch.arange(B, device=dev)[:, None].expand_as(ui_u)
-    Q = torch.sqrt(Q_ii[bidx, ui_v, ui_u] * Q_ij[:, gv, gu])
-    keep = valid & (Q > config.tau_Q)
+    Q = torch.sqrt(Q_ii[bidx, ui_v, ui_u] * Qq)
+    return uv_i, valid, Q
 
+
+@torch.no_grad()
+def _match_batch(preds: Sequence[PairPrediction], config: MatchingConfig, dev) -> list[Correspondences]:
+    H, W = preds[0].hw
+    grid = _query_grid(H, W, config.stride_px, dev)  # N x 2
+    uv_i, valid, Q = _solve(preds, grid[None].expand(len(preds), -1, -1), config, dev)
+    keep = valid & (Q > config.tau_Q)
     out = []
     uv_j = grid.to(torch.float64)
     for b, pr in enumerate(preds):
