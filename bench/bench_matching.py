@@ -126,6 +126,8 @@ def _np_match_pair(pr, cfg: mt.MatchingConfig) -> Correspondences:
         uv_i[n] = np.where(keep_sub[:, None], p[n], pi + sub)
         valid &= (uv_i[:, 0] >= bp) & (uv_i[:, 0] <= W - 1 - bp) & (uv_i[:, 1] >= bp) & (uv_i[:, 1] <= H - 1 - bp)
     ui = np.clip(np.rint(uv_i).astype(int), 0, [W - 1, H - 1])
+    if cfg.min_descriptor_score > -1:  # same descriptor validity check as the torch matcher
+        valid &= np.sum(D_i[ui[:, 1], ui[:, 0]] * D_j[gv, gu], axis=1) >= cfg.min_descriptor_score
     Q = np.sqrt(pr.Q_ii[ui[:, 1], ui[:, 0]].astype(np.float64) * pr.Q_ij[gv, gu])
     k = valid & (Q > cfg.tau_Q)
     return Correspondences(pr.i, pr.j, uv_i[k], np.stack([gu, gv], 1)[k].astype(np.float64), Q[k])
