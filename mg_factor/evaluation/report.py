@@ -543,7 +543,9 @@ def run_evaluation(out_dir, config: EvaluateConfig = EvaluateConfig(), progress:
 def _evaluate_real(root: Path, config: EvaluateConfig, progress: Progress) -> dict:
     from mg_factor.datasets.base import LoaderConfig, open_capture
     try:
-        loader = open_capture(root, "auto", loader=LoaderConfig(long_side_px=config.real_long_side_px))
+        # GraspNet: both cameras, so each view id has a short-baseline RealSense/Kinect stereo partner (the
+        # sample's two view ids alone are 57 deg apart, too wide for rectified stereo).
+        loader = open_capture(root, "auto", camera="both", loader=LoaderConfig(long_side_px=config.real_long_side_px))
         frames = [f for f in config.real_frames if f in set(loader.view_ids())] or None
         scene = loader.load(frames)
         progress.log(f"real capture {root.name}: {len(scene)} views, stereo front end")
