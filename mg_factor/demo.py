@@ -100,7 +100,8 @@ def write_demo_outputs(result: PipelineResult, out_dir: Path) -> None:
         outputs.update({k: str(v.relative_to(out_dir)) for k, v in paths.items()})
     if result.depth_refined is not None:
         scene = result.scene_refined or result.scene
-        paths = write_depth_maps(out_dir, scene, result.depth_refined, result.fusion_masks)
+        paths = write_depth_maps(out_dir, scene, result.depth_refined, result.fusion_masks,
+                                 result.extras.get("cov_world"))
         outputs["depth"] = [str(p.relative_to(out_dir)) for p in paths]
     stages = {"scaled": result.depth_scaled, **result.extras.get("depth_stages", {})}
     # Dense maps (all pixels with an estimate) read better than the sparse valid-match pixels.

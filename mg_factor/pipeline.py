@@ -128,6 +128,13 @@ def run_pipeline(scene: Scene, predictions: Sequence[PairPrediction], matches: S
             report["uncertainty"]["share_inflated"] = float(np.mean(unc.local_factor > 1))
         if "propagation" in rres.stats["timings_s"]:
             timings["propagation"] = rres.stats["timings_s"]["propagation"]
+        if unc.cov_world is not None:  # free poses: full 3x3 world covariance of every variable's point
+            V = rres.graph.vars
+            W = scene.hw[1]
+            result.extras["cov_world"] = [
+                {"cov_pixel": np.stack([V.pix_of_var[s] % W, V.pix_of_var[s] // W], 1).astype(np.int32),
+                 "cov_world": unc.cov_world[s].astype(np.float32)}
+                for s in (np.flatnonzero(V.view_of_var == k) for k in range(len(scene)))]
         result.depth_stage1 = rres.depth_stage1
         result.extras["refine"] = rres
         result.extras["uncertainty"] = unc

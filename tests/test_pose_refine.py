@@ -209,3 +209,24 @@ def test_disconnected_groups_with_free_poses():
         assert after < min(before, 0.15), (a, b, before, after)   # measured ~0.09 deg
     st = r.stats
     assert st["after_stage2"]["reproj_median_px"] < 0.5 * st["before"]["reproj_median_px"]
+
+
+def test_free_pose_covariances_are_exported(tmp_path):
+    """With pose_sigma set, depth/<view>.npz carries a symmetric positive semi-definite 3x3 world covariance
+    per refined pixel (depth and pose uncertainty together)."""
+    from dataclasses import replace as _replace
+
+    from mg_factor.demo import DemoConfig, run_demo, write_demo_outputs
+    from mg_factor.io.outputs import read_depth_npz
+    from mg_factor.refine import RefineConfig
+
+    cfg = DemoConfig(seed=0, n_views=3)
+    cfg = _replace(cfg, scene=_replace(cfg.scene, width=256, height=144),
+                   pipeline=_replace(cfg.pipeline, refine=RefineConfig(pose_sigma=(0.01, 0.005))))
+    res = run_demo(cfg)
+    write_demo_outputs(res, tmp_path)
+    d = read_depth_npz(sorted((tmp_path / "depth").glob("*.npz"))[0])
+    C, pix = d["cov_world"], d["cov_pixel"]
+    assert C.shape[1:] == (3, 3) and len(C) == len(pix) > 100
+    assert np.allclose(C, np.transpose(C, (0, 2, 1)), atol=1e-12)
+    assert np.all(np.linalg.eigvalsh(C.astype(np.float64)) > -1e-12)  # positive semi-definite

@@ -64,11 +64,13 @@ def write_fused(out_dir, cloud) -> dict:
     return paths
 
 
-def write_depth_maps(out_dir, scene, depth, valid: Optional[Sequence[np.ndarray]] = None) -> list[Path]:
+def write_depth_maps(out_dir, scene, depth, valid: Optional[Sequence[np.ndarray]] = None,
+                     extra: Optional[Sequence[dict]] = None) -> list[Path]:
     """Write DIR/depth/<view>.npz per view.
 
     ``valid``: per-view masks (e.g. the fusion mask V_i from ``mg_factor.fuse.valid_masks``); default
-    depth > 0. ``sigma`` is zeros when ``depth.sigma`` is None.
+    depth > 0. ``sigma`` is zeros when ``depth.sigma`` is None. ``extra``: per-view dicts of further arrays
+    stored in the same file (e.g. ``cov_world`` / ``cov_pixel`` when poses were refined).
     """
     if len(depth) != len(scene):
         raise InputError(f"write_depth_maps: {len(depth)} depth maps for {len(scene)} views")
@@ -84,8 +86,10 @@ def write_depth_maps(out_dir, scene, depth, valid: Optional[Sequence[np.ndarray]
         if ok.shape != d.shape:
             raise InputError(f"write_depth_maps: valid mask of view '{v.name}' is {ok.shape}, depth is {d.shape}")
         p = folder / f"{names[k]}.npz"
+        more = dict(extra[k]) if extra is not None else {}
         write_npz(p, depth=d.astype(np.float32), sigma=np.asarray(s, np.float32), valid=ok,
-                  conf=depth.conf[k].astype(np.float32), K=v.K, T_world_cam=v.T_world_cam, name=np.array(v.name))
+                  conf=depth.conf[k].astype(np.float32), K=v.K, T_world_cam=v.T_world_cam, name=np.array(v.name),
+                  **more)
         paths.append(p)
     return paths
 
