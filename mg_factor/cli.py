@@ -20,7 +20,8 @@ def _cmd_demo(args) -> int:
     from mg_factor.demo import DemoConfig, run_demo, write_demo_outputs
     from mg_factor.progress import Progress
 
-    cfg = DemoConfig(seed=args.seed, n_views=args.views, preset=args.preset, matcher=args.matcher)
+    cfg = DemoConfig(seed=args.seed, n_views=args.views, preset=args.preset, matcher=args.matcher,
+                     pipeline=_pipeline_config(args))
     if args.scale_estimator:
         cfg = replace(cfg, pipeline=replace(cfg.pipeline, scale=replace(cfg.pipeline.scale, estimator=args.scale_estimator)))
     progress = Progress(quiet=args.quiet)
@@ -29,6 +30,26 @@ def _cmd_demo(args) -> int:
     progress.log(f"wrote {Path(args.out) / 'report.json'}")
     print(json.dumps(_summary(result.report), indent=2))
     return 0
+
+
+def _pipeline_config(args):
+    """PipelineConfig from the options shared by demo and reconstruct."""
+    import math
+    from dataclasses import replace
+
+    from mg_factor.config import PipelineConfig
+
+    cfg = PipelineConfig()
+    if getattr(args, "pose_sigma", None):
+        rot_deg, trans_mm = args.pose_sigma
+        cfg = replace(cfg, refine=replace(cfg.refine, pose_sigma=(math.radians(rot_deg), trans_mm / 1000.0)))
+    return cfg
+
+
+def _add_pose_sigma(parser) -> None:
+    parser.add_argument("--pose-sigma", nargs=2, type=float, metavar=("ROT_DEG", "TRANS_MM"), default=None,
+                        help="refine the poses jointly with these prior sigmas (e.g. 0.5 5 for kinematics a few "
+                             "mm off); default: poses fixed")
 
 
 def _cmd_bench(args) -> int:
@@ -99,7 +120,7 @@ def _cmd_reconstruct(args) -> int:
     scfg = StereoConfig(max_view_angle_deg=args.max_view_angle, matcher=args.matcher,
                         match_stride_px=args.match_stride, max_matches_per_pair=args.max_matches_per_pair,
                         wide_pair_matches=args.wide_pair_matches)
-    pcfg = PipelineConfig()
+    pcfg = _pipeline_config(args)
     if args.frontend == "mast3r":
         preds, matches, frontend_report = _mast3r_frontend(args, scene, pcfg, progress, timings)
     else:
@@ -245,6 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--scale-estimator", choices=["median", "ratio_of_sums"], default=None,
                    help="per-view scale estimator (default: median)")
     d.add_argument("--quiet", action="store_true", help="no progress lines")
+    _add_pose_sigma(d)
     d.set_defaults(func=_cmd_demo)
 
     b = sub.add_parser("bench", help="benchmarks (refinement, variances, matching, per-stage runtime) with ratios "
@@ -305,6 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stereo: guided SIFT matches for pairs too wide for rectified stereo (off by default)")
     r.add_argument("--long-side", type=int, default=512, help="working resolution, long side px (default: %(default)s)")
     r.add_argument("--quiet", action="store_true", help="no progress lines")
+    _add_pose_sigma(r)
     r.set_defaults(func=_cmd_reconstruct)
     e = sub.add_parser("evaluate", help="ablation (scale recovery x refinement), view-count sweep, runtime "
                        "breakdown and COLMAP comparison on synthetic scenes (+ real captures) -> report folder")
