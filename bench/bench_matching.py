@@ -4,7 +4,7 @@ Times ``mg_factor.frontends.matching.match_predictions`` (torch, float32, vector
 against a naive float64 numpy implementation of the same algorithm, measured in the same run, and scores
 both against ground-truth correspondences (exact depth + poses).
 
-    /work/venv/bin/python bench/bench_matching.py [--seed 0] [--runs 7] [--threads 1] [--device cpu]
+    python bench/bench_matching.py [--seed 0] [--runs 7] [--threads 1] [--device cpu]
 
 ``--threads`` is ``MatchingConfig.num_threads`` (default 1, the library default); the run also times 2
 threads for comparison. Both are medians of ``--runs`` runs in this process after a warm-up run.

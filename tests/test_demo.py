@@ -38,7 +38,7 @@ def test_scaled_depth_really_is_metric():
 
 
 def test_cli_bad_input_is_one_line(capsys):
-    assert main(["demo", "--out", "/tmp/never", "--views", "1", "--quiet"]) == 2
+    assert main(["demo", "--out", "never_written", "--views", "1", "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "error" in err[0]
 
