@@ -22,7 +22,6 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -80,7 +79,7 @@ def _naive_vs_ours(scene, depth, matches, n_sub=2000, seed=0):
 
 def _perkey_baseline(result, n_keys=30):
     import gtsam
-    from mg_factor.factors.linear import KeyLayout
+
     from mg_factor.uncertainty import _information_graph
     g = result.graph
     g1 = type(g)(g.scene, g.obs, g.vars, g.delta_3d, g.delta_2d, g.pose_sigma, g.prior_sigma, key_dim=1)

@@ -27,8 +27,8 @@ only the pose priors fix those 7 directions. Three things keep that path right a
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
-from typing import Optional, Sequence
+from dataclasses import dataclass
+from typing import Optional
 
 import gtsam
 import numpy as np

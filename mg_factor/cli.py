@@ -103,7 +103,6 @@ def _cmd_reconstruct(args) -> int:
     from mg_factor.datasets.base import LoaderConfig, open_capture
     from mg_factor.datasets.sampling import choose_view_ids
     from mg_factor.demo import write_demo_outputs
-    from mg_factor.config import PipelineConfig
     from mg_factor.frontends.stereo import StereoConfig, run_stereo_frontend, stereo_report
     from mg_factor.pipeline import run_pipeline
     from mg_factor.progress import Progress

@@ -87,7 +87,7 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: Progress | None = None
 
 def write_demo_outputs(result: PipelineResult, out_dir: Path) -> None:
     """Write plots, then report.json (atomically, last, so its presence means the run completed)."""
-    from mg_factor.evaluation.plots import plot_depth_errors
+    from mg_factor.evaluation.plots import plot_consistency, plot_depth_errors
     from mg_factor.io.outputs import write_depth_maps, write_fused
 
     out_dir = Path(out_dir)
@@ -108,4 +108,8 @@ def write_demo_outputs(result: PipelineResult, out_dir: Path) -> None:
     plot = plot_depth_errors(result.scene, stages, out_dir / "depth_errors.png")
     if plot is not None:
         result.report.setdefault("plots", {})["depth_errors"] = plot.name
+    if result.depth_stage1 is not None:
+        plot = plot_consistency(result.scene, result.depth_scaled, result.depth_refined, result.matches,
+                                out_dir / "consistency.png")
+        result.report.setdefault("plots", {})["consistency"] = plot.name
     write_json(out_dir / "report.json", result.report)

@@ -11,7 +11,7 @@ Conventions used everywhere inside mg-factor:
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Optional, Sequence
 
 import numpy as np

@@ -81,7 +81,7 @@ from scipy.stats import chi2
 
 from mg_factor.errors import DegenerateError, InputError
 from mg_factor.factors import linear
-from mg_factor.factors.consistency import project_jac, skew
+from mg_factor.factors.consistency import skew
 from mg_factor.factors.linear import KeyLayout
 from mg_factor.factors.solver import _remap, _terms_and_costs
 from mg_factor.factors.variables import MAX_SUBPIXEL_OFFSET_REL

@@ -5,8 +5,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 import pytest
-from gtsam.utils.numerical_derivative import (numericalDerivative21, numericalDerivative22,
-                                              numericalDerivative31, numericalDerivative32,
+from gtsam.utils.numerical_derivative import (numericalDerivative31, numericalDerivative32,
                                               numericalDerivative33, numericalDerivative41,
                                               numericalDerivative42, numericalDerivative43,
                                               numericalDerivative44)

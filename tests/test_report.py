@@ -5,7 +5,6 @@ import csv
 import json
 import math
 
-import numpy as np
 import pytest
 
 from mg_factor.datasets.synthetic import SyntheticSceneConfig, make_tabletop_scene

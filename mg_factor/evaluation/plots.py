@@ -1,4 +1,4 @@
-"""Figures written next to the numbers: per-view depth error maps per stage."""
+"""Figures written next to the numbers: per-view depth error maps per stage, before/after consistency."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from mg_factor.io.atomic import atomic_path  # noqa: E402
-from mg_factor.types import DepthMaps, Scene  # noqa: E402
+from mg_factor.types import DepthMaps, Scene, backproject, transform  # noqa: E402
 
 
 def plot_depth_errors(scene: Scene, stages: Mapping[str, DepthMaps], path, masks: Optional[Sequence[np.ndarray]] = None,
@@ -41,5 +41,56 @@ def plot_depth_errors(scene: Scene, stages: Mapping[str, DepthMaps], path, masks
     fig.colorbar(im, ax=axes[:, 1:].ravel().tolist(), shrink=0.6, label="|depth error| (mm)")
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=90, format="png")
+    plt.close(fig)
+    return Path(path)
+
+
+def correspondence_gaps(scene: Scene, depth: DepthMaps, matches, view: int):
+    """(uv, gap_mm) for view's matched pixels: distance between the two back-projected 3D points."""
+    uvs, gaps = [], []
+    H, W = scene.hw
+    for m in matches:
+        for a, b, uva, uvb in ((m.i, m.j, m.uv_i, m.uv_j), (m.j, m.i, m.uv_j, m.uv_i)):
+            if a != view:
+                continue
+            ia = np.clip(np.rint(uva).astype(int), 0, [W - 1, H - 1])
+            ib = np.clip(np.rint(uvb).astype(int), 0, [W - 1, H - 1])
+            za = depth.depth[a][ia[:, 1], ia[:, 0]].astype(np.float64)
+            zb = depth.depth[b][ib[:, 1], ib[:, 0]].astype(np.float64)
+            ok = (za > 0) & (zb > 0)
+            pa = transform(scene.views[a].T_world_cam, backproject(uva[ok], za[ok], scene.views[a].K))
+            pb = transform(scene.views[b].T_world_cam, backproject(uvb[ok], zb[ok], scene.views[b].K))
+            uvs.append(uva[ok])
+            gaps.append(np.linalg.norm(pa - pb, axis=1) * 1000)
+    if not uvs:
+        return np.zeros((0, 2)), np.zeros(0)
+    return np.concatenate(uvs), np.concatenate(gaps)
+
+
+def consistency_figure(scene: Scene, before: DepthMaps, after: DepthMaps, matches):
+    """Per view (first three): matched pixels coloured by their 3D gap before / after refinement, and histograms."""
+    n = min(len(scene), 3)
+    fig, axes = plt.subplots(n, 3, figsize=(12, 2.6 * n), squeeze=False)
+    for k in range(n):
+        for c, (name, d) in enumerate((("before refinement", before), ("after refinement", after))):
+            uv, gap = correspondence_gaps(scene, d, matches, k)
+            ax = axes[k, c]
+            ax.imshow(scene.views[k].rgb, alpha=0.35)
+            sc = ax.scatter(uv[:, 0], uv[:, 1], c=np.minimum(gap, 10), s=0.5, cmap="inferno", vmin=0, vmax=10)
+            ax.set_title(f"view {scene.views[k].name} {name}: median {np.median(gap) if len(gap) else np.nan:.2f} mm",
+                         fontsize=8)
+            ax.axis("off")
+            axes[k, 2].hist(np.minimum(gap, 20), bins=60, histtype="step", label=name)
+        axes[k, 2].set_xlabel("correspondence 3D gap (mm, clipped at 20)")
+        axes[k, 2].legend(fontsize=7)
+    fig.colorbar(sc, ax=axes[:, :2].ravel().tolist(), shrink=0.6, label="gap (mm)")
+    return fig
+
+
+def plot_consistency(scene: Scene, before: DepthMaps, after: DepthMaps, matches, path) -> Path:
+    """Write ``consistency_figure`` to ``path`` (atomically)."""
+    fig = consistency_figure(scene, before, after, matches)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=90, bbox_inches="tight", format="png")
     plt.close(fig)
     return Path(path)

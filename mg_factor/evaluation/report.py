@@ -31,10 +31,10 @@ import numpy as np
 from mg_factor.config import PipelineConfig
 from mg_factor.errors import InputError, MGFactorError
 from mg_factor.evaluation import colmap_baseline as cb
-from mg_factor.evaluation.metrics import consistency_mm, match_masks
+from mg_factor.evaluation.metrics import consistency_mm
 from mg_factor.io.atomic import atomic_path, atomic_write, write_json
 from mg_factor.progress import Progress
-from mg_factor.types import DepthMaps, Scene, backproject, transform
+from mg_factor.types import DepthMaps, Scene
 
 CELLS = ("none", "A", "B", "AB")
 """Ablation cells: A = scale recovery (else pose alignment), B = refinement."""
@@ -309,50 +309,9 @@ def _plots(out_dir: Path, summary: dict, sweep: list, first: Optional[dict], pro
         if p is not None:
             figs["depth_errors"] = Path(p).name
         if "A" in arr["depth"] and "AB" in arr["depth"]:
-            save(_consistency_figure(scene, arr["depth"]["A"], arr["depth"]["AB"], arr["matches"], plt),
-                 "consistency.png")
+            from mg_factor.evaluation.plots import consistency_figure
+            save(consistency_figure(scene, arr["depth"]["A"], arr["depth"]["AB"], arr["matches"]), "consistency.png")
     return figs
-
-
-def _correspondence_gaps(scene: Scene, depth: DepthMaps, matches, view: int):
-    """(uv, gap_mm) for view's matched pixels: distance between the two back-projected 3D points."""
-    uvs, gaps = [], []
-    H, W = scene.hw
-    for m in matches:
-        for a, b, uva, uvb in ((m.i, m.j, m.uv_i, m.uv_j), (m.j, m.i, m.uv_j, m.uv_i)):
-            if a != view:
-                continue
-            ia = np.clip(np.rint(uva).astype(int), 0, [W - 1, H - 1])
-            ib = np.clip(np.rint(uvb).astype(int), 0, [W - 1, H - 1])
-            za = depth.depth[a][ia[:, 1], ia[:, 0]].astype(np.float64)
-            zb = depth.depth[b][ib[:, 1], ib[:, 0]].astype(np.float64)
-            ok = (za > 0) & (zb > 0)
-            pa = transform(scene.views[a].T_world_cam, backproject(uva[ok], za[ok], scene.views[a].K))
-            pb = transform(scene.views[b].T_world_cam, backproject(uvb[ok], zb[ok], scene.views[b].K))
-            uvs.append(uva[ok])
-            gaps.append(np.linalg.norm(pa - pb, axis=1) * 1000)
-    if not uvs:
-        return np.zeros((0, 2)), np.zeros(0)
-    return np.concatenate(uvs), np.concatenate(gaps)
-
-
-def _consistency_figure(scene: Scene, before: DepthMaps, after: DepthMaps, matches, plt):
-    n = min(len(scene), 3)
-    fig, axes = plt.subplots(n, 3, figsize=(12, 2.6 * n), squeeze=False)
-    for k in range(n):
-        for c, (name, d) in enumerate((("before refinement", before), ("after refinement", after))):
-            uv, gap = _correspondence_gaps(scene, d, matches, k)
-            ax = axes[k, c]
-            ax.imshow(scene.views[k].rgb, alpha=0.35)
-            sc = ax.scatter(uv[:, 0], uv[:, 1], c=np.minimum(gap, 10), s=0.5, cmap="inferno", vmin=0, vmax=10)
-            ax.set_title(f"view {scene.views[k].name} {name}: median {np.median(gap) if len(gap) else np.nan:.2f} mm",
-                         fontsize=8)
-            ax.axis("off")
-            axes[k, 2].hist(np.minimum(gap, 20), bins=60, histtype="step", label=name)
-        axes[k, 2].set_xlabel("correspondence 3D gap (mm, clipped at 20)")
-        axes[k, 2].legend(fontsize=7)
-    fig.colorbar(sc, ax=axes[:, :2].ravel().tolist(), shrink=0.6, label="gap (mm)")
-    return fig
 
 
 # --------------------------------------------------------------------------- tables
@@ -622,7 +581,6 @@ def compare_colmap(scene: Scene, out_dir, config: CompareConfig = CompareConfig(
     progress = progress or Progress()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    ecfg = EvaluateConfig(pipeline=config.pipeline, sparse=config.sparse)
     t = time.perf_counter()
     preds, matches = _stereo(scene, progress)
     t_front = time.perf_counter() - t
