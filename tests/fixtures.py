@@ -68,3 +68,21 @@ def scaled_prediction(scene: Scene, i: int, j: int, scale: float, conf_ii=None) 
     X_ij = transform(invert_rigid(vi.T_world_cam), pw) * scale
     C = np.full((H, W), 5.0) if conf_ii is None else conf_ii
     return PairPrediction(i, j, X_ii, X_ij, C, np.full((H, W), 5.0), np.full((H, W), 8.0), np.full((H, W), 8.0))
+
+
+def reprojection_error(va: View, vb: View, T_world_a=None, T_world_b=None) -> np.ndarray:
+    """Depth of view a moved into view b: |z_projected - z_b| at the landing pixels (metres).
+
+    Checks pose direction on real captures: with correct T_world_cam the sensor depths agree to a few mm.
+    """
+    from mg_factor.types import depth_to_world
+
+    Ta = va.T_world_cam if T_world_a is None else T_world_a
+    Tb = vb.T_world_cam if T_world_b is None else T_world_b
+    P = depth_to_world(va.depth, va.K, Ta)[va.depth > 0]
+    uv, z = project(transform(invert_rigid(Tb), P), vb.K)
+    H, W = vb.hw
+    u, v = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
+    ok = (z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    zb = vb.depth[v[ok], u[ok]]
+    return np.abs(z[ok][zb > 0] - zb[zb > 0])

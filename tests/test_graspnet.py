@@ -12,22 +12,11 @@ from mg_factor.datasets.base import LoaderConfig
 from mg_factor.errors import InputError
 from mg_factor.types import depth_to_world, invert_rigid, project, transform
 
+from fixtures import reprojection_error
+
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "graspnet"
 SCENE = DATA / "scenes" / "scene_0000"
 needs_data = pytest.mark.skipif(not SCENE.is_dir(), reason=f"GraspNet sample not found at {SCENE}")
-
-
-def reprojection_error(va, vb, T_world_a=None, T_world_b=None):
-    """Sensor depth of view a moved into view b: |z_projected - z_b| at the landing pixels (metres)."""
-    Ta = va.T_world_cam if T_world_a is None else T_world_a
-    Tb = vb.T_world_cam if T_world_b is None else T_world_b
-    P = depth_to_world(va.depth, va.K, Ta)[va.depth > 0]
-    uv, z = project(transform(invert_rigid(Tb), P), vb.K)
-    H, W = vb.hw
-    u, v = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
-    ok = (z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-    zb = vb.depth[v[ok], u[ok]]
-    return np.abs(z[ok][zb > 0] - zb[zb > 0])
 
 
 def test_official_splits():

@@ -12,18 +12,10 @@ from mg_factor.datasets.rgbd_sequence import RGBDSequenceConfig, RGBDSequenceLoa
 from mg_factor.errors import InputError
 from mg_factor.types import depth_to_world, invert_rigid, project, transform
 
+from fixtures import reprojection_error
+
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "tabletop_box"
 needs_data = pytest.mark.skipif(not DATA.is_dir(), reason=f"tabletop_box capture not found at {DATA}")
-
-
-def reprojection_error(va, vb, Ta, Tb):
-    P = depth_to_world(va.depth, va.K, Ta)[va.depth > 0]
-    uv, z = project(transform(invert_rigid(Tb), P), vb.K)
-    H, W = vb.hw
-    u, v = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
-    ok = (z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-    zb = vb.depth[v[ok], u[ok]]
-    return np.abs(z[ok][zb > 0] - zb[zb > 0])
 
 
 def test_resize_nearest_uses_pixel_centres():
