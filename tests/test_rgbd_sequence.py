@@ -10,7 +10,7 @@ import pytest
 from mg_factor.datasets.base import LoaderConfig, resize_nearest
 from mg_factor.datasets.rgbd_sequence import RGBDSequenceConfig, RGBDSequenceLoader
 from mg_factor.errors import InputError
-from mg_factor.types import depth_to_world, invert_rigid, project, transform
+from mg_factor.types import depth_to_world, invert_rigid, project
 
 from fixtures import reprojection_error
 
