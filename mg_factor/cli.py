@@ -194,6 +194,12 @@ def _real_capture_metrics(result, config, table_world: bool) -> None:
                                                 "with segmentation 'all'; refined depth")
 
 
+def _default_real_data() -> tuple:
+    """The repository's sample captures (``../shared/data`` beside the checkout), those that are present."""
+    root = Path(__file__).resolve().parents[2] / "shared" / "data"
+    return tuple(str(root / name) for name in ("tabletop_box", "graspnet") if (root / name).is_dir())
+
+
 def _cmd_evaluate(args) -> int:
     from mg_factor.evaluation.report import EvaluateConfig, run_evaluation
     from mg_factor.progress import Progress
@@ -203,7 +209,8 @@ def _cmd_evaluate(args) -> int:
         seeds=tuple(args.seeds) if args.seeds else d.seeds, n_views=args.views,
         width=args.width, height=args.height, preset=args.preset,
         sweep_views=() if args.no_sweep else tuple(range(args.sweep_min, args.sweep_max + 1)),
-        real_data=tuple(args.real_data or ()), colmap=not args.no_colmap)
+        real_data=_default_real_data() if args.real_data is None else tuple(args.real_data),
+        colmap=not args.no_colmap)
     summary = run_evaluation(Path(args.out), cfg, Progress(quiet=args.quiet))
     keys = ("ablation", "ours", "colmap_sparse", "checks")
     print(json.dumps({k: summary.get(k) for k in keys}, indent=2, default=str))
@@ -341,7 +348,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--sweep-max", type=int, default=9, help="most views in the sweep (default: %(default)s)")
     e.add_argument("--no-sweep", action="store_true", help="skip the view-count sweep")
     e.add_argument("--real-data", nargs="*", default=None,
-                   help="real capture folders (RGB-D sequence or GraspNet scene), e.g. ../shared/data/tabletop_box")
+                   help="real capture folders (RGB-D sequence or GraspNet scene); default: the sample captures in "
+                        "../shared/data beside the checkout when present; give the flag with no folder to skip")
     e.add_argument("--no-colmap", action="store_true", help="skip the COLMAP baselines")
     e.add_argument("--quiet", action="store_true", help="no progress lines")
     e.set_defaults(func=_cmd_evaluate)
