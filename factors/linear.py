@@ -142,6 +142,21 @@ def _row_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
+def _pose_tuple_groups(pose: np.ndarray, col: np.ndarray, n_poses: int):
+    """Rows grouped by their tuple of pose indices (a view pair): yields (row selector, pose tangent columns).
+
+    The selector is a slice when a group's rows are contiguous (no gather copy), else an index array.
+    """
+    n, npo = pose.shape
+    code = pose @ (n_poses ** np.arange(npo))
+    order = np.argsort(code, kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(code[order]) != 0])
+    for s0, s1 in zip(starts, np.r_[starts[1:], n]):
+        rows = order[s0:s1]
+        sl = slice(rows[0], rows[-1] + 1) if rows[-1] - rows[0] == s1 - s0 - 1 else rows
+        yield sl, col[rows[0]]
+
+
 def accumulate(terms: Sequence[ResidualTerm], layout: KeyLayout) -> BlockSystem:
     """Sum J^T W J and J^T W r of all terms into the block structure of ``layout`` (vectorised)."""
     D, K, N = layout.dim, layout.n_keys, layout.n_poses
@@ -186,14 +201,9 @@ def accumulate(terms: Sequence[ResidualTerm], layout: KeyLayout) -> BlockSystem:
                 val = _row_dot(Jt[:, :, a], Jp)[ok].reshape(-1, 6)              # (n_ok * npo, 6)
                 dp_var.append(np.repeat(va[ok], npo)); dp_pose.append(t.pose[ok].ravel()); dp_val.append(val)
             # pose-pose blocks: one BLAS product per distinct tuple of poses (a view pair)
-            code = t.pose @ (N ** np.arange(npo))
-            order = np.argsort(code, kind="stable")
-            starts = np.flatnonzero(np.r_[True, np.diff(code[order]) != 0])
-            for s0, s1 in zip(starts, np.r_[starts[1:], n]):
-                rows = order[s0:s1]
-                sl = slice(rows[0], rows[-1] + 1) if rows[-1] - rows[0] == s1 - s0 - 1 else rows
+            for sl, cols in _pose_tuple_groups(t.pose, col, N):
                 A = Jp[sl].reshape(-1, npo * 6)
-                H_pp[np.ix_(col[rows[0]], col[rows[0]])] += A.T @ A
+                H_pp[np.ix_(cols, cols)] += A.T @ A
     cat = lambda xs, dt=float: np.concatenate(xs) if xs else np.zeros(0, dt)
     G_diag = np.bincount(cat(diag_idx, int), cat(diag_val), minlength=K * D * D).reshape(K, D, D)
     g = -np.bincount(cat(grad_idx, int), cat(grad_val), minlength=K * D).reshape(K, D)
@@ -354,15 +364,10 @@ def accumulate_pose_schur(terms: Sequence[ResidualTerm], n_vars: int, n_poses: i
         g_p -= np.bincount(col.ravel(), _row_dot(wr, Jp).ravel(), minlength=P)
         Bt += np.bincount((col[ok] * n_vars + vo[:, None]).ravel(), _row_dot(wJt, Jp)[ok].ravel(),
                           minlength=P * n_vars)
-        code = t.pose @ (N ** np.arange(npo))
-        order = np.argsort(code, kind="stable")
-        starts = np.flatnonzero(np.r_[True, np.diff(code[order]) != 0])
-        for s0, s1 in zip(starts, np.r_[starts[1:], n]):
-            rows = order[s0:s1]
-            sl = slice(rows[0], rows[-1] + 1) if rows[-1] - rows[0] == s1 - s0 - 1 else rows
+        for sl, cols in _pose_tuple_groups(t.pose, col, N):
             A = Jp[sl].reshape(-1, npo * 6)                                       # (rows * m, npo * 6)
             Aw = (Jp[sl] * w[sl, None, None]).reshape(-1, npo * 6)
-            H_pp[np.ix_(col[rows[0]], col[rows[0]])] += A.T @ Aw
+            H_pp[np.ix_(cols, cols)] += A.T @ Aw
     return PoseSchurSystem(h, g, Bt.reshape(P, n_vars), H_pp, g_p, f)
 
 

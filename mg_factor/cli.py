@@ -58,8 +58,8 @@ def _cmd_bench(args) -> int:
     script = Path(__file__).resolve().parents[1] / "bench" / "run.py"
     if not script.is_file():
         raise MGFactorError(f"benchmarks live in the source checkout (bench/run.py); not found at {script}")
-    sys.argv = [str(script), "--out", args.out, "--reps", str(args.reps)] + (["--quick"] if args.quick else [])
-    runpy.run_path(str(script), run_name="__main__")
+    bench_main = runpy.run_path(str(script), run_name="mg_factor_bench")["main"]
+    bench_main(["--out", args.out, "--reps", str(args.reps)] + (["--quick"] if args.quick else []))
     return 0
 
 

@@ -40,6 +40,7 @@ class PipelineResult:
     depth_refined: Optional[DepthMaps] = None  # Z* with sigma (metres along the ray); = depth_scaled when off
     scene_refined: Optional[Scene] = None      # the scene with refined poses (same as scene when poses fixed)
     cloud: Optional[FusedCloud] = None         # fused, filtered cloud with per-point sigma
+    cloud_unrefined: Optional[FusedCloud] = None  # the same fusion of depth_scaled (with a reference, when refining)
     fusion_masks: Optional[list] = None        # V_i per view
     report: dict = field(default_factory=dict)
     extras: dict = field(default_factory=dict)
@@ -177,8 +178,8 @@ def _fuse_stage(result: PipelineResult, config: PipelineConfig, progress: Progre
         return
     report["metrics"]["fused"] = fm
     if config.fuse_unrefined and config.run_refinement:
-        cloud0 = fuse(scene, result.depth_scaled, valid, config.fuse)
-        report["metrics"]["fused_unrefined"] = evaluate_fused(cloud0, scene, config.fuse)
+        result.cloud_unrefined = fuse(scene, result.depth_scaled, valid, config.fuse)
+        report["metrics"]["fused_unrefined"] = evaluate_fused(result.cloud_unrefined, scene, config.fuse)
     cal = sigma_calibration(result.cloud, scene) if config.run_refinement else None
     if cal is not None:
         report.setdefault("uncertainty", {}).update(cal)

@@ -81,42 +81,6 @@ class EvaluateConfig:
 
 
 # --------------------------------------------------------------------------- stage helpers
-def _refine_config(pipeline: PipelineConfig):
-    from mg_factor.refine import RefineConfig
-    return getattr(pipeline, "refine", None) or RefineConfig()
-
-
-def _fuse_config(pipeline: PipelineConfig):
-    from mg_factor.fuse import FuseConfig
-    return getattr(pipeline, "fuse", None) or FuseConfig()
-
-
-def _refined(result, pipeline: PipelineConfig, progress: Progress) -> tuple[DepthMaps, float]:
-    """Z* of a pipeline result: taken from the pipeline when it refined, else refined here (timed)."""
-    for name in ("depth_refined",):
-        d = getattr(result, name, None)
-        if isinstance(d, DepthMaps):
-            return d, float(result.report.get("timings_s", {}).get("refinement", float("nan")))
-    r = result.extras.get("refine")
-    if r is not None and hasattr(r, "depth_refined"):
-        return r.depth_refined, float(result.report.get("timings_s", {}).get("refinement", float("nan")))
-    from mg_factor.refine import refine_depths
-    t = time.perf_counter()
-    out = refine_depths(result.scene, result.depth_scaled, result.matches, _refine_config(pipeline), progress)
-    return out.depth_refined, time.perf_counter() - t
-
-
-def _fused_points(scene: Scene, depth: DepthMaps, matches, pipeline: PipelineConfig) -> tuple[np.ndarray, float]:
-    from mg_factor.errors import DegenerateError
-    from mg_factor.fuse import fuse
-    t = time.perf_counter()
-    try:
-        pts = fuse(scene, depth, matches, _fuse_config(pipeline)).points
-    except DegenerateError:
-        pts = np.zeros((0, 3))
-    return pts, time.perf_counter() - t
-
-
 def _simulate(scene: Scene, preset: str, seed: int):
     from mg_factor.demo import simulator_preset, synthetic_frontend
     # The same front end as ``mg-factor demo``: simulated predictions + the dense matcher.
@@ -145,7 +109,7 @@ def evaluate_scene(scene: Scene, predictions, matches, front_end_s: float, confi
     from mg_factor.pipeline import run_pipeline
 
     pipe = config.pipeline
-    fcfg = _fuse_config(pipe)
+    fcfg = pipe.fuse
     ref = gt_cloud(scene, fcfg)
     out: dict = {"scene": scene.name, "n_views": len(scene), "cells": {}, "timings_s": {}}
     arrays: dict = {"depth": {}, "cloud": {}, "reference": ref}
@@ -156,11 +120,12 @@ def evaluate_scene(scene: Scene, predictions, matches, front_end_s: float, confi
         t = res.report.get("timings_s", {})
         want = [c for c in cells if ("A" in c) == (source == "triangulation")]
         for cell in want:
-            if "B" in cell:
-                depth, t_ref = _refined(res, pipe, progress)
-            else:
-                depth, t_ref = res.depth_scaled, 0.0
-            pts, t_fuse = _fused_points(scene, depth, res.matches, pipe)
+            # The pipeline already fused both the refined and the scaled depth: reuse its clouds.
+            refined = "B" in cell
+            depth = res.depth_refined if refined else res.depth_scaled
+            pts = (res.cloud if refined else res.cloud_unrefined).points
+            t_ref = t.get("refinement", 0.0) if refined else 0.0
+            t_fuse = t.get("fusion", float("nan"))
             m = cb.score_cloud(pts, ref)
             m["consistency_mm"] = consistency_mm(scene, depth, res.matches)
             out["cells"][cell] = m
@@ -175,10 +140,11 @@ def evaluate_scene(scene: Scene, predictions, matches, front_end_s: float, confi
                                                                 if k != "front_end" and np.isfinite(v))
         arrays.setdefault("matches", res.matches)
     if colmap:
+        seg = segmentation_masks(scene, fcfg)
         try:
             sparse = cb.run_colmap_sparse(scene, config.sparse, progress=progress)
-            out["colmap_sparse"] = cb.evaluate_baseline(sparse, scene, ref, segmentation_masks(scene, fcfg))
-            arrays["cloud"]["colmap_sparse"] = cb.segment_cloud(sparse, scene, segmentation_masks(scene, fcfg)).points
+            out["colmap_sparse"] = cb.evaluate_baseline(sparse, scene, ref, seg)
+            arrays["cloud"]["colmap_sparse"] = cb.segment_cloud(sparse, scene, seg).points
         except MGFactorError as e:
             out["colmap_sparse"] = {"failed": str(e), **cb.score_cloud(np.zeros((0, 3)), ref)}
         dense_reason = cb.colmap_dense_unavailable()
@@ -186,7 +152,7 @@ def evaluate_scene(scene: Scene, predictions, matches, front_end_s: float, confi
             out["colmap_dense"] = {"skipped": dense_reason}
         else:
             dense = cb.run_colmap_dense(scene, sparse_config=config.sparse, progress=progress)
-            out["colmap_dense"] = cb.evaluate_baseline(dense, scene, ref, segmentation_masks(scene, fcfg))
+            out["colmap_dense"] = cb.evaluate_baseline(dense, scene, ref, seg)
     if keep:
         out["_arrays"] = arrays
     return out
@@ -585,12 +551,11 @@ def compare_colmap(scene: Scene, out_dir, config: CompareConfig = CompareConfig(
     preds, matches = _stereo(scene, progress)
     t_front = time.perf_counter() - t
     res = run_pipeline(scene, preds, matches, config.pipeline, progress)
-    refined, t_ref = _refined(res, config.pipeline, progress)
-    pts, t_fuse = _fused_points(scene, refined, res.matches, config.pipeline)
+    refined, pts = res.depth_refined, res.cloud.points
     tim = res.report.get("timings_s", {})
     ours_rt = {"front_end": t_front, "aggregation": tim.get("aggregation"), "scale_recovery": tim.get("scale_recovery"),
-               "refinement": t_ref, "fusion": t_fuse}
-    fcfg = _fuse_config(config.pipeline)
+               "refinement": tim.get("refinement"), "fusion": tim.get("fusion")}
+    fcfg = config.pipeline.fuse
     sparse = cb.run_colmap_sparse(scene, config.sparse, work_dir=out_dir / "colmap_sparse", progress=progress)
     seg = segmentation_masks(scene, fcfg)
     sparse_seg = cb.segment_cloud(sparse, scene, seg)
