@@ -46,14 +46,29 @@ def check_intrinsics(K, owner: str) -> np.ndarray:
     return K
 
 
-def check_rigid(T, name: str, owner: str, tol: float = 1e-4) -> np.ndarray:
-    """Check ``T`` is a 4x4 rigid transform (orthonormal rotation, det +1, last row 0 0 0 1)."""
+RIGID_TOL = 1e-3
+"""Largest max |R^T R - I| of a pose's rotation block that is accepted (and re-orthonormalised). Poses of public
+RGB-D datasets (7-Scenes, 3DMatch, TransCG's camera-to-camera transform) are orthonormal only to 1.2-1.6e-4
+(printed with few digits); beyond 1e-3 the block is not a rounded rotation but a wrong matrix."""
+_RIGID_NOTE = 1e-6  # above float32 storage noise (~1e-7): worth a logged note when re-orthonormalised
+
+
+def check_rigid(T, name: str, owner: str, tol: float = RIGID_TOL) -> np.ndarray:
+    """Check ``T`` is a 4x4 rigid transform (orthonormal rotation, det +1, last row 0 0 0 1).
+
+    A rotation block orthonormal to within ``tol`` is replaced by its nearest rotation (SVD), with a logged
+    note when the error exceeds float32 noise; beyond ``tol`` (or det < 0) InputError."""
     T = check_array(T, name, owner, (4, 4)).astype(np.float64)
     R = T[:3, :3]
     err = np.abs(R.T @ R - np.eye(3)).max()
-    if err > tol or np.linalg.det(R) < 0:
+    if not err <= tol or np.linalg.det(R) < 0:
         raise InputError(f"{_where(owner, name)} is not a rigid transform: rotation block is not "
-                         f"orthonormal with det +1 (max |R^T R - I| = {err:.2e}, det = {np.linalg.det(R):.4f})")
+                         f"orthonormal with det +1 (max |R^T R - I| = {err:.2e}, accepted up to {tol:.0e}; "
+                         f"det = {np.linalg.det(R):.4f})")
+    if err > _RIGID_NOTE:
+        import logging
+        logging.getLogger(__name__).warning("%s: rotation orthonormal only to %.1e (max |R^T R - I|); "
+                                            "re-orthonormalised", _where(owner, name), err)
     if np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-9:
         raise InputError(f"{_where(owner, name)} last row is {T[3].tolist()}, expected [0, 0, 0, 1]")
     # Re-orthonormalise tiny drift so downstream code (GTSAM Rot3) sees an exact rotation.
