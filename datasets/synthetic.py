@@ -24,7 +24,8 @@ import numpy as np
 import open3d as o3d
 
 from mg_factor.errors import InputError
-from mg_factor.types import Scene, View
+from mg_factor.geometry import look_at, pixel_rays
+from mg_factor.types import Scene, View, pixel_grid
 
 # GraspNet-1Billion RealSense D435 colour intrinsics at 1280 x 720 (camK.npy of the realsense folder).
 REALSENSE_FX, REALSENSE_FY = 927.16973877, 927.36688232
@@ -143,24 +144,6 @@ def rescale_intrinsics(K: np.ndarray, from_wh: tuple[int, int], to_wh: tuple[int
 
 
 # --------------------------------------------------------------------------- cameras
-def look_at_T_world_cam(center: np.ndarray, target: np.ndarray, roll_rad: float = 0.0,
-                        up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """OpenCV camera (x right, y down, z forward) at ``center`` looking at ``target`` with ``up`` upright."""
-    z = np.asarray(target, float) - np.asarray(center, float)
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    if np.linalg.norm(x) < 1e-6:  # looking straight along 'up'
-        x = np.cross(z, (0.0, 1.0, 0.0))
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    c, s = np.cos(roll_rad), np.sin(roll_rad)
-    x, y = c * x + s * y, -s * x + c * y
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z], axis=1)
-    T[:3, 3] = center
-    return T
-
-
 def sample_camera_poses(rng: np.random.Generator, config: SyntheticSceneConfig) -> list[np.ndarray]:
     """T_world_cam of each view: evenly spread azimuths on an arc, random distance/elevation/look-at/roll."""
     n = config.n_views
@@ -176,7 +159,7 @@ def sample_camera_poses(rng: np.random.Generator, config: SyntheticSceneConfig) 
         target = np.array([rng.uniform(-j, j), rng.uniform(-j, j), rng.uniform(0, j / 2)])
         center = target + dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
         roll = np.deg2rad(rng.uniform(-config.roll_jitter_deg, config.roll_jitter_deg))
-        out.append(look_at_T_world_cam(center, target, roll))
+        out.append(look_at(center, target, roll_rad=roll))
     return out
 
 
@@ -351,9 +334,7 @@ class _Renderer:
 
     def render(self, K: np.ndarray, T_world_cam: np.ndarray, hw: tuple[int, int]):
         H, W = hw
-        v, u = np.mgrid[0:H, 0:W].astype(np.float64)
-        rays_cam = np.stack([(u - K[0, 2] - K[0, 1] * (v - K[1, 2]) / K[1, 1]) / K[0, 0],
-                             (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1).reshape(-1, 3)
+        rays_cam = pixel_rays(pixel_grid(H, W), K).reshape(-1, 3)
         R = np.eye(4)
         R[:3, :3] = T_world_cam[:3, :3]
         d_world = _rigid(R, rays_cam)  # z = 1 in camera: t_hit is the z-depth

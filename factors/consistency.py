@@ -29,6 +29,7 @@ import gtsam
 import numpy as np
 
 from mg_factor.factors.robust import gtsam_huber_model
+from mg_factor.geometry import pixel_rays
 
 
 # --------------------------------------------------------------------------- small geometry helpers
@@ -41,11 +42,8 @@ def skew(p: np.ndarray) -> np.ndarray:
     return S
 
 
-def rays(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Pixels (N, 2) -> rays (N, 3) with unit z: K^-1 (u, v, 1)."""
-    x = (uv[:, 0] - K[0, 2] - K[0, 1] * (uv[:, 1] - K[1, 2]) / K[1, 1]) / K[0, 0]
-    y = (uv[:, 1] - K[1, 2]) / K[1, 1]
-    return np.stack([x, y, np.ones_like(x)], axis=1)
+rays = pixel_rays
+"""Pixels (N, 2) -> rays (N, 3) with unit z: K^-1 (u, v, 1) (``mg_factor.geometry.pixel_rays``)."""
 
 
 def project_jac(p: np.ndarray, K: np.ndarray):

@@ -9,22 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from mg_factor.geometry import look_at
 from mg_factor.types import Correspondences, Scene, View, backproject, pixel_grid, project, transform
-
-
-def look_at(center: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """T_world_cam of an OpenCV camera at ``center`` looking at ``target``."""
-    z = target - center
-    z = z / np.linalg.norm(z)
-    x = np.cross(z, np.asarray(up, float))
-    if np.linalg.norm(x) < 1e-9:
-        x = np.array([1.0, 0.0, 0.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z], axis=1)
-    T[:3, 3] = center
-    return T
 
 
 def _raycast(K, T_world_cam, H, W, box_half=0.06, box_h=0.05):

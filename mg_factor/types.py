@@ -17,6 +17,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from mg_factor.errors import InputError
+from mg_factor.geometry import pixel_rays
 
 
 # --------------------------------------------------------------------------- checks
@@ -314,9 +315,7 @@ def pixel_grid(H: int, W: int) -> np.ndarray:
 
 def backproject(uv: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Pixels (..., 2) with z-depth (...) -> camera-frame points (..., 3)."""
-    x = (uv[..., 0] - K[0, 2] - K[0, 1] * (uv[..., 1] - K[1, 2]) / K[1, 1]) / K[0, 0]
-    y = (uv[..., 1] - K[1, 2]) / K[1, 1]
-    return np.stack([x * z, y * z, z], axis=-1)
+    return pixel_rays(uv, K) * np.asarray(z)[..., None]
 
 
 def project(p_cam: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

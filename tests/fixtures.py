@@ -3,25 +3,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from mg_factor.geometry import look_at  # noqa: F401  (re-exported for the tests)
+
 from mg_factor.types import Correspondences, PairPrediction, Scene, View, backproject, invert_rigid, \
     pixel_grid, project, transform
 
 K_SMALL = np.array([[120.0, 0, 63.5], [0, 120.0, 35.5], [0, 0, 1]])
-
-
-def look_at(center, target, up=(0, 0, 1)) -> np.ndarray:
-    """T_world_cam for an OpenCV camera at ``center`` looking at ``target``."""
-    z = np.asarray(target, float) - center
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    if np.linalg.norm(x) < 1e-6:
-        x = np.cross(z, (0, 1, 0))
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z], 1)
-    T[:3, 3] = center
-    return T
 
 
 def plane_depth(T_world_cam, K, hw, n=(0.1, 0.05, 1.0), d=0.0):

@@ -9,7 +9,8 @@ from scipy.spatial import cKDTree
 
 from mg_factor.errors import InputError
 from mg_factor.io import colmap as cio
-from mg_factor.types import Scene, View, depth_to_world, project, transform
+from mg_factor.geometry import look_at, pixel_rays
+from mg_factor.types import Scene, View, depth_to_world, pixel_grid, project, transform
 
 
 # --------------------------------------------------------------------------- fixture: textured box on a plane
@@ -30,17 +31,6 @@ def _value_noise(p: np.ndarray, cell: float, seed: int) -> np.ndarray:
     return out
 
 
-def _look_at(c, target, up=(0, 0, 1)) -> np.ndarray:
-    z = target - c
-    z = z / np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
-    T[:3, 3] = c
-    return T
-
-
 def box_mesh() -> o3d.geometry.TriangleMesh:
     box = o3d.geometry.TriangleMesh.create_box(0.10, 0.08, 0.06).translate((-0.05, -0.04, 0.0))
     table = o3d.geometry.TriangleMesh.create_box(0.6, 0.6, 0.001).translate((-0.3, -0.3, -0.001))
@@ -53,13 +43,12 @@ def render_box_scene(n_views: int = 3, H: int = 120, W: int = 160, f: float = 15
     rs = o3d.t.geometry.RaycastingScene()
     rs.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(box_mesh()))
     K = np.array([[f, 0, (W - 1) / 2 + 0.3], [0, f, (H - 1) / 2 - 0.2], [0, 0, 1.0]])
-    v, u = np.mgrid[0:H, 0:W]
-    rays_cam = np.stack([(u - K[0, 2]) / f, (v - K[1, 2]) / f, np.ones((H, W))], -1).reshape(-1, 3)
+    rays_cam = pixel_rays(pixel_grid(H, W), K).reshape(-1, 3)
     views = []
     for k in range(n_views):
         az = arc * k / max(n_views - 1, 1)
         c = np.array([0.35 * np.cos(az), 0.35 * np.sin(az), 0.35])
-        T = _look_at(c, np.array([0.0, 0.0, 0.02]))
+        T = look_at(c, np.array([0.0, 0.0, 0.02]))
         d = rays_cam @ T[:3, :3].T          # z = 1 in the camera frame: t_hit is the z-depth
         rays = np.concatenate([np.broadcast_to(c, d.shape), d], 1).astype(np.float32)
         t = rs.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
@@ -150,8 +139,7 @@ def test_normals_from_depth_of_a_plane():
     n_true = np.array([0.3, -0.2, -1.0])
     n_true /= np.linalg.norm(n_true)
     d0 = 0.6  # plane n . p = -d0 (in front of the camera)
-    v, u = np.mgrid[0:H, 0:W]
-    ray = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((H, W))], -1)
+    ray = pixel_rays(pixel_grid(H, W), K)
     depth = (-d0 / (ray @ n_true)).astype(np.float32)
     depth[10:14, 20:30] = 0  # a hole: one-sided differences around it
     n = cio.normals_from_depth(depth, K)

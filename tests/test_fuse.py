@@ -13,6 +13,7 @@ from mg_factor.errors import DegenerateError, InputError
 from mg_factor.evaluation.cloud_metrics import cloud_metrics, evaluate_fused, nn_distances
 from mg_factor.fuse import (FuseConfig, FusedCloud, correspondence_masks, fuse, gt_cloud, merge_duplicates,
                             radius_filter, radius_outlier_mask, segmentation_masks, unproject_views, valid_masks)
+from mg_factor.geometry import look_at
 from mg_factor.types import (Correspondences, DepthMaps, Scene, View, backproject, invert_rigid, pixel_grid,
                              project, transform)
 
@@ -20,17 +21,6 @@ HW = (96, 128)
 K = np.array([[110.0, 0, 63.5], [0, 110.0, 47.5], [0, 0, 1]])
 BOX_CENTER = np.array([0.0, 0.0, 0.04])
 BOX_SIZE = 0.08
-
-
-def _look_at(center, target):
-    z = np.asarray(target, float) - center
-    z /= np.linalg.norm(z)
-    x = np.cross(z, (0, 0, 1.0))
-    x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
-    T[:3, 3] = center
-    return T
 
 
 def _meshes():
@@ -65,7 +55,7 @@ def box_scene(n_views=3) -> Scene:
     for k in range(n_views):
         az = 0.3 + 1.2 * k / (n_views - 1)                  # an arc, as the paper's coverage-oriented views
         c = np.array([0.35 * np.cos(az), 0.35 * np.sin(az), 0.35])
-        T = _look_at(c, BOX_CENTER)
+        T = look_at(c, BOX_CENTER)
         depth, inst = _render(T)
         rgb = rng.integers(0, 255, (*HW, 3), dtype=np.uint8)
         views.append(View(f"v{k}", rgb, K, T, depth=depth, instance_ids=inst, depth_is_exact=True))

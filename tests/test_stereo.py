@@ -9,23 +9,12 @@ import numpy as np
 import pytest
 
 from mg_factor.frontends.stereo import StereoConfig, rectify_pair, stereo_predictions
+from mg_factor.geometry import look_at
 from mg_factor.types import Scene, View, backproject, pixel_grid, project, transform
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 K = np.array([[200.0, 0.0, 127.3], [0.0, 201.0, 96.1], [0.0, 0.0, 1.0]])
 HW = (192, 256)
-
-
-def look_at(c, target=(0.0, 0.0, 0.0)):
-    c = np.asarray(c, float)
-    z = np.asarray(target, float) - c
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0, 0, 1.0])
-    x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
-    T[:3, 3] = c
-    return T
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +46,7 @@ def render_table(T_world_cam, texture, ss=3):
 def scene_of(centres, texture):
     views = []
     for k, c in enumerate(centres):
-        T = look_at(c)
+        T = look_at(c, (0.0, 0.0, 0.0))
         rgb, depth = render_table(T, texture)
         views.append(View(f"v{k}", rgb, K, T, depth=depth, depth_is_exact=True))
     return Scene("plane", tuple(views))

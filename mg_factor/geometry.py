@@ -1,0 +1,42 @@
+"""Camera geometry shared by every module: pixel rays (K^-1) and the look-at camera pose.
+
+One place for each, so that the skew term of K and the OpenCV axis convention (x right, y down, z forward)
+are written once. Depends on numpy only (``mg_factor.types`` builds on it, not the other way round).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def pixel_rays(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixels (..., 2) -> camera rays (..., 3) with unit z: K^-1 (u, v, 1), skew included.
+
+    A point at z-depth z on the ray of pixel uv is ``z * pixel_rays(uv, K)``.
+    """
+    uv = np.asarray(uv, dtype=np.float64)
+    y = (uv[..., 1] - K[1, 2]) / K[1, 1]
+    x = (uv[..., 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
+    return np.stack([x, y, np.ones_like(x)], axis=-1)
+
+
+def look_at(center, target, up=(0.0, 0.0, 1.0), roll_rad: float = 0.0) -> np.ndarray:
+    """T_world_cam (4x4) of an OpenCV camera at ``center`` looking at ``target``, ``up`` upright in the image.
+
+    ``roll_rad`` turns the camera about its optical axis afterwards. When looking straight along ``up``,
+    the world y axis stands in for ``up``.
+    """
+    center = np.asarray(center, dtype=np.float64)
+    z = np.asarray(target, dtype=np.float64) - center
+    z = z / np.linalg.norm(z)
+    x = np.cross(z, np.asarray(up, dtype=np.float64))
+    if np.linalg.norm(x) < 1e-6:
+        x = np.cross(z, (0.0, 1.0, 0.0))
+    x = x / np.linalg.norm(x)
+    y = np.cross(z, x)
+    if roll_rad:
+        c, s = np.cos(roll_rad), np.sin(roll_rad)
+        x, y = c * x + s * y, -s * x + c * y
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z], axis=1)
+    T[:3, 3] = center
+    return T
