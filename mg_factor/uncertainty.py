@@ -85,6 +85,7 @@ from mg_factor.factors.consistency import skew
 from mg_factor.factors.linear import KeyLayout
 from mg_factor.factors.solver import _remap, _terms_and_costs
 from mg_factor.factors.variables import MAX_SUBPIXEL_OFFSET_REL
+from mg_factor.geometry import pixel_rays
 from mg_factor.types import pixel_grid
 
 
@@ -451,9 +452,7 @@ def _propagated_sigma(V, theta, sd, reverted, propagation, depth_maps, sig_z) ->
 
 def _ray_norms(K: np.ndarray, H: int, W: int) -> np.ndarray:
     uv = pixel_grid(H, W).reshape(-1, 2)
-    d = np.stack([(uv[:, 0] - K[0, 2] - K[0, 1] * (uv[:, 1] - K[1, 2]) / K[1, 1]) / K[0, 0],
-                  (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(uv))], 1)
-    return np.linalg.norm(d, axis=1).reshape(H, W)
+    return np.linalg.norm(pixel_rays(uv, K), axis=1).reshape(H, W)
 
 
 # --------------------------------------------------------------------------- entry point
