@@ -11,6 +11,8 @@ import logging
 import sys
 from pathlib import Path
 
+from mg_factor.cli_checks import (LONG_SIDE_PX, OneLineParser, UsageError, float_in, int_in, long_side_type,
+                                  seed_type, view_ids_type)
 from mg_factor.errors import MGFactorError
 
 
@@ -20,16 +22,25 @@ def _cmd_demo(args) -> int:
     from mg_factor.demo import DemoConfig, run_demo, write_demo_outputs
     from mg_factor.progress import Progress
 
-    cfg = DemoConfig(seed=args.seed, n_views=args.views, preset=args.preset, matcher=args.matcher,
-                     pipeline=_pipeline_config(args))
+    cfg = DemoConfig(seed=args.seed, n_views=args.views, preset=args.preset, family=args.family,
+                     matcher=args.matcher, pipeline=_pipeline_config(args))
     if args.scale_estimator:
         cfg = replace(cfg, pipeline=replace(cfg.pipeline, scale=replace(cfg.pipeline.scale, estimator=args.scale_estimator)))
     progress = Progress(quiet=args.quiet)
+    _check_demo_work(cfg, args.force)
     result = run_demo(cfg, progress)
     write_demo_outputs(result, Path(args.out))
     progress.log(f"wrote {Path(args.out) / 'report.json'}")
     print(json.dumps(_summary(result.report), indent=2))
     return 0
+
+
+def _check_demo_work(cfg, force: bool) -> None:
+    """Refuse (before any work) a demo whose all-pairs predictions would not fit the work limits."""
+    from mg_factor.cli_checks import estimate_pairs_work, work_limit_check
+
+    est = estimate_pairs_work(cfg.n_views, (cfg.scene.height, cfg.scene.width), "demo")
+    work_limit_check(est, f"demo --views {cfg.n_views}", force, "use fewer --views (5-8 take 1-3 min)")
 
 
 def _pipeline_config(args):
@@ -47,7 +58,7 @@ def _pipeline_config(args):
 
 
 def _add_pose_sigma(parser) -> None:
-    parser.add_argument("--pose-sigma", nargs=2, type=float, metavar=("ROT_DEG", "TRANS_MM"), default=None,
+    parser.add_argument("--pose-sigma", nargs=2, type=float_in(0, None, lo_open=True), metavar=("ROT_DEG", "TRANS_MM"), default=None,
                         help="refine the poses jointly with these prior sigmas (e.g. 0.5 5 for kinematics a few "
                              "mm off); default: poses fixed")
 
@@ -98,100 +109,22 @@ def _cmd_filter_grasps(args) -> int:
 
 
 def _cmd_reconstruct(args) -> int:
-    import time
-
-    from mg_factor.datasets.base import LoaderConfig, open_capture
-    from mg_factor.datasets.sampling import choose_view_ids
-    from mg_factor.demo import write_demo_outputs
-    from mg_factor.frontends.stereo import StereoConfig, run_stereo_frontend, stereo_report
-    from mg_factor.pipeline import run_pipeline
+    from mg_factor.apps.reconstruct import ReconstructConfig, reconstruct
+    from mg_factor.frontends.stereo import StereoConfig
     from mg_factor.progress import Progress
 
-    t0 = time.perf_counter()
     progress = Progress(quiet=args.quiet)
-    loader = open_capture(args.scene, args.format, args.camera, LoaderConfig(long_side_px=args.long_side))
-    ids = None if args.view_ids is None else [int(x) for x in args.view_ids.split(",") if x.strip()]
-    ids = choose_view_ids(loader, ids, args.views, args.seed)
-    scene = loader.load(ids)
-    progress.log(f"loaded {len(scene)} views of {scene.name} at {scene.hw[1]}x{scene.hw[0]}: "
-                 f"{', '.join(v.name for v in scene.views)}")
-    timings = {}
+    ids = None if args.view_ids is None else tuple(int(x) for x in args.view_ids.split(",") if x.strip())
     scfg = StereoConfig(max_view_angle_deg=args.max_view_angle, matcher=args.matcher,
                         match_stride_px=args.match_stride, max_matches_per_pair=args.max_matches_per_pair,
                         wide_pair_matches=args.wide_pair_matches)
-    pcfg = _pipeline_config(args)
-    if args.frontend == "mast3r":
-        preds, matches, frontend_report = _mast3r_frontend(args, scene, pcfg, progress, timings)
-    else:
-        with progress.stage("stereo_frontend", timings):
-            fr = run_stereo_frontend(scene, scfg, progress)
-        preds, matches, frontend_report = fr.predictions, fr.correspondences, stereo_report(scene, fr)
-    result = run_pipeline(scene, preds, matches, pcfg, progress=progress)
-    table_world = type(loader).__name__ == "GraspNetLoader"  # GraspNet's world is the table frame
-    _real_capture_metrics(result, pcfg, table_world)
-    result.report["timings_s"] = {**timings, **result.report["timings_s"], "total": time.perf_counter() - t0}
-    result.report["capture"] = {"path": str(loader.root), "format": type(loader).__name__, "camera": args.camera,
-                                "view_ids": [str(i) for i in ids], "depth_reference": "sensor depth (not exact)",
-                                "world_frame": "table (z up, table top at z = 0)" if table_world else "capture"}
-    result.report["frontend"] = frontend_report
-    write_demo_outputs(result, Path(args.out))
+    cfg = ReconstructConfig(format=args.format, camera=args.camera, view_ids=ids, n_views=args.views, seed=args.seed,
+                            long_side_px=args.long_side, frontend=args.frontend, predictions=args.predictions,
+                            stereo=scfg, pipeline=_pipeline_config(args))
+    result = reconstruct(args.scene, Path(args.out), cfg, progress)
     progress.log(f"wrote {Path(args.out) / 'report.json'}")
     print(json.dumps(_summary(result.report), indent=2))
     return 0
-
-
-def _mast3r_frontend(args, scene, pcfg, progress, timings):
-    """Predictions from a MASt3R prediction file (docs/mast3r_format.md), matched by the dense matcher."""
-    from mg_factor.errors import InputError
-    from mg_factor.frontends.mast3r import load_predictions
-    from mg_factor.frontends.matching import MatchingConfig, match_predictions
-
-    if not args.predictions:
-        raise InputError("--frontend mast3r needs --predictions FILE (written by 'mg-factor mast3r-infer')")
-    pset = load_predictions(args.predictions, scene)
-    if tuple(pset.spec.work_hw) != tuple(scene.hw):
-        raise InputError(f"{args.predictions}: predictions are at {pset.spec.work_hw[1]}x{pset.spec.work_hw[0]} but "
-                         f"the views were loaded at {scene.hw[1]}x{scene.hw[0]}; pass --long-side to match")
-    with progress.stage("matching", timings):
-        matches = match_predictions(pset.predictions, MatchingConfig(tau_Q=pcfg.aggregate.tau_q))
-    return list(pset.predictions), matches, {"frontend": "mast3r", "predictions": str(args.predictions),
-                                              "n_pairs": len(pset.predictions)}
-
-
-def _real_capture_metrics(result, config, table_world: bool) -> None:
-    """Add to ``report['metrics']`` what sensor depth and labels allow beyond the pipeline's metrics:
-
-    * ``confident_pixels``: depth metrics of the scaled / Stage I / refined depth on the matched pixels whose
-      aggregated stereo confidence passes tau_C (the fusion pixels before segmentation); the default metrics
-      use every matched pixel, including ones where the stereo depth is only a hole-filled placeholder.
-    * ``table_plane`` (labelled captures with the table as world frame, i.e. GraspNet): distance to z = 0 of
-      the refined depth's points on table pixels of the fusion mask with segmentation 'all' (fusion's default
-      keeps objects only); see ``table_plane_residual``. ``table_plane_scaled``: the same before refinement.
-    """
-    from dataclasses import replace
-
-    from mg_factor.evaluation.metrics import depth_metrics, table_plane_residual
-    from mg_factor.fuse import valid_masks
-
-    scene, metrics = result.scene, result.report["metrics"]
-    if all(v.depth is None for v in scene.views):
-        return
-    masks = result.extras["masks"]
-    conf_masks = [m & (c > config.fuse.tau_c) for m, c in zip(masks, result.depth_scaled.conf)]
-    stages = {"scaled": result.depth_scaled, "stage1": result.depth_stage1, "refined": result.depth_refined}
-    metrics["confident_pixels"] = {k: depth_metrics(scene, d, result.matches, conf_masks)
-                                   for k, d in stages.items() if d is not None}
-    metrics["confident_pixels"]["pixels"] = f"matched and C_hat > tau_C = {config.fuse.tau_c:g}"
-    labelled = all(v.instance_ids is not None for v in scene.views)
-    if labelled and table_world:
-        fmask = valid_masks(result.scene_refined, result.depth_refined, result.matches,
-                            replace(config.fuse, segmentation="all"))
-        poses = [v.T_world_cam for v in result.scene_refined.views]
-        metrics["table_plane"] = table_plane_residual(scene, result.depth_refined, fmask, T_world_cam=poses)
-        metrics["table_plane_scaled"] = table_plane_residual(scene, result.depth_scaled, fmask)
-        if metrics["table_plane"] is not None:
-            metrics["table_plane"]["pixels"] = ("label 0 with sensor point within 3 cm of z = 0, in the fusion mask "
-                                                "with segmentation 'all'; refined depth")
 
 
 def _default_real_data() -> tuple:
@@ -201,7 +134,7 @@ def _default_real_data() -> tuple:
 
 
 def _cmd_evaluate(args) -> int:
-    from mg_factor.evaluation.report import EvaluateConfig, run_evaluation
+    from mg_factor.apps.evaluate import EvaluateConfig, run_evaluation
     from mg_factor.progress import Progress
 
     d = EvaluateConfig()
@@ -218,7 +151,7 @@ def _cmd_evaluate(args) -> int:
 
 
 def _cmd_compare_colmap(args) -> int:
-    from mg_factor.evaluation.report import CompareConfig, compare_colmap, is_colmap_workspace, load_colmap_workspace
+    from mg_factor.apps.compare import CompareConfig, compare_colmap, is_colmap_workspace, load_colmap_workspace
     from mg_factor.progress import Progress
 
     progress = Progress(quiet=args.quiet)
@@ -256,16 +189,23 @@ def _cmd_mast3r_infer(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="mg-factor", description=__doc__.splitlines()[0])
+    p = OneLineParser(prog="mg-factor", description=__doc__.splitlines()[0])
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = p.add_subparsers(dest="command", required=True)
 
+    from mg_factor.frontends.simulator import FAMILIES
+
     d = sub.add_parser("demo", help="run the full pipeline on a synthetic tabletop scene with exact ground truth")
     d.add_argument("--out", default="mg_factor_demo", help="output folder (default: %(default)s)")
-    d.add_argument("--seed", type=int, default=0, help="scene and simulator seed (default: %(default)s)")
-    d.add_argument("--views", type=int, default=5, help="number of views (default: %(default)s)")
+    d.add_argument("--seed", type=seed_type, default=0, help="scene and simulator seed (default: %(default)s)")
+    d.add_argument("--views", type=int_in(2), default=5, help="number of views (default: %(default)s; runs "
+                   "estimated above 30 min or 75%% of the memory are refused unless --force)")
+    d.add_argument("--force", action="store_true", help="run even above the work limits (see --views)")
     d.add_argument("--preset", default="smooth", choices=["smooth", "pixel_noise"],
                    help="simulator error preset (default: %(default)s)")
+    d.add_argument("--family", default=None, choices=[*FAMILIES, "random"],
+                   help="front-end error family, parameters drawn per seed (docs/simulator.md); overrides --preset; "
+                        "'random' draws the family too")
     d.add_argument("--matcher", default="dense", choices=["dense", "ground_truth"],
                    help="correspondences: dense matching of the simulated predictions (default) or the "
                         "simulator's ground-truth reprojections plus noise")
@@ -278,7 +218,7 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="benchmarks (refinement, variances, matching, per-stage runtime) with ratios "
                                      "against baselines timed in the same run; writes DIR/bench.json")
     b.add_argument("--out", required=True, help="output folder")
-    b.add_argument("--reps", type=int, default=5, help="repetitions per timing (default: %(default)s)")
+    b.add_argument("--reps", type=int_in(1, 1000), default=5, help="repetitions per timing (default: %(default)s)")
     b.add_argument("--quick", action="store_true", help="smoke run")
     b.set_defaults(func=_cmd_bench)
     # Further subcommands register below (one function each).
@@ -293,11 +233,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--grasp-frame", default="world",
                    help="frame of the grasps: 'world' (the cloud's, default) or a view name whose camera frame "
                         "they are in (pose read from DIR/depth/<view>.npz next to the cloud)")
-    g.add_argument("--min-points", type=int, default=gd.min_points,
+    g.add_argument("--min-points", type=int_in(0), default=gd.min_points,
                    help="min cloud points in the closing region (default: %(default)s)")
-    g.add_argument("--max-contact-sigma-mm", type=float, default=gd.max_contact_sigma_m * 1000,
+    g.add_argument("--max-contact-sigma-mm", type=float_in(0, 1000, lo_open=True), default=gd.max_contact_sigma_m * 1000,
                    help="max median sigma of a finger's contact patch, mm (default: %(default)s)")
-    g.add_argument("--contact-band-mm", type=float, default=gd.contact_band_m * 1000,
+    g.add_argument("--contact-band-mm", type=float_in(0, 100), default=gd.contact_band_m * 1000,
                    help="contact patch thickness along the closing direction, mm (default: %(default)s)")
     g.add_argument("--reject-unknown-sigma", action="store_true",
                    help="also remove grasps whose contacts have no known sigma")
@@ -311,41 +251,44 @@ def build_parser() -> argparse.ArgumentParser:
                    help="capture layout (default: detect)")
     r.add_argument("--camera", default="realsense", choices=["realsense", "kinect", "both"],
                    help="GraspNet camera; 'both' loads RealSense and Kinect views of each id (default: %(default)s)")
-    r.add_argument("--view-ids", default=None, help="comma-separated view/frame ids, e.g. 16,135 (default: sample)")
-    r.add_argument("--views", type=int, default=5,
+    r.add_argument("--view-ids", type=view_ids_type, default=None, help="comma-separated view/frame ids, e.g. 16,135 (default: sample)")
+    r.add_argument("--views", type=int_in(2), default=5,
                    help="number of coverage-sampled views when --view-ids is not given (default: %(default)s)")
-    r.add_argument("--seed", type=int, default=0, help="view-sampling seed (default: %(default)s)")
+    r.add_argument("--seed", type=seed_type, default=0, help="view-sampling seed (default: %(default)s)")
     r.add_argument("--frontend", default="stereo", choices=["stereo", "mast3r"],
                    help="two-view front end: 'stereo' = rectified SGBM, no learned weights (default); "
                         "'mast3r' = a prediction file given by --predictions, matched densely")
     r.add_argument("--predictions", default=None,
                    help="MASt3R prediction file or folder for --frontend mast3r (docs/mast3r_format.md)")
-    r.add_argument("--max-view-angle", type=float, default=50.0,
+    r.add_argument("--max-view-angle", type=float_in(0, 180, lo_open=True), default=50.0,
                    help="stereo: drop pairs whose viewing directions differ by more, degrees (default: %(default)s)")
     r.add_argument("--matcher", default="flow", choices=["flow", "disparity"],
                    help="stereo correspondences: 'flow' = DIS optical flow on the rectified pair, independent of "
                         "the SGBM depth (default); 'disparity' = read off the SGBM depth itself")
-    r.add_argument("--match-stride", type=int, default=2,
+    r.add_argument("--match-stride", type=int_in(1, 64), default=2,
                    help="stereo: correspondence grid stride in each image, px (default: %(default)s)")
-    r.add_argument("--max-matches-per-pair", type=int, default=20000,
+    r.add_argument("--max-matches-per-pair", type=int_in(0), default=20000,
                    help="stereo: correspondence budget per ordered pair, 0 = no cap (default: %(default)s)")
     r.add_argument("--wide-pair-matches", action="store_true",
                    help="stereo: guided SIFT matches for pairs too wide for rectified stereo (off by default)")
-    r.add_argument("--long-side", type=int, default=512, help="working resolution, long side px (default: %(default)s)")
+    r.add_argument("--long-side", type=long_side_type, default=512,
+                   help="working resolution, long side px, 32-4096 (default: %(default)s)")
+    r.add_argument("--force", action="store_true",
+                   help="run even when the up-front estimate exceeds 30 min or 75%% of the memory")
     r.add_argument("--quiet", action="store_true", help="no progress lines")
     _add_pose_sigma(r)
     r.set_defaults(func=_cmd_reconstruct)
     e = sub.add_parser("evaluate", help="ablation (scale recovery x refinement), view-count sweep, runtime "
                        "breakdown and COLMAP comparison on synthetic scenes (+ real captures) -> report folder")
     e.add_argument("--out", required=True, help="report folder (report.md, summary.json, CSV, PNG)")
-    e.add_argument("--seeds", type=int, nargs="+", default=None, help="synthetic scene seeds (default: 0 1 2)")
-    e.add_argument("--views", type=int, default=5, help="views per ablation scene (default: %(default)s)")
-    e.add_argument("--width", type=int, default=512, help="synthetic image width px (default: %(default)s)")
-    e.add_argument("--height", type=int, default=288, help="synthetic image height px (default: %(default)s)")
+    e.add_argument("--seeds", type=seed_type, nargs="+", default=None, help="synthetic scene seeds (default: 0 1 2)")
+    e.add_argument("--views", type=int_in(2, 50), default=5, help="views per ablation scene (default: %(default)s)")
+    e.add_argument("--width", type=int_in(*LONG_SIDE_PX), default=512, help="synthetic image width px (default: %(default)s)")
+    e.add_argument("--height", type=int_in(*LONG_SIDE_PX), default=288, help="synthetic image height px (default: %(default)s)")
     e.add_argument("--preset", default="smooth", choices=["smooth", "pixel_noise"],
                    help="simulator error preset (default: %(default)s)")
-    e.add_argument("--sweep-min", type=int, default=2, help="fewest views in the sweep (default: %(default)s)")
-    e.add_argument("--sweep-max", type=int, default=9, help="most views in the sweep (default: %(default)s)")
+    e.add_argument("--sweep-min", type=int_in(2, 50), default=2, help="fewest views in the sweep (default: %(default)s)")
+    e.add_argument("--sweep-max", type=int_in(2, 50), default=9, help="most views in the sweep (default: %(default)s)")
     e.add_argument("--no-sweep", action="store_true", help="skip the view-count sweep")
     e.add_argument("--real-data", nargs="*", default=None,
                    help="real capture folders (RGB-D sequence or GraspNet scene); default: the sample captures in "
@@ -357,9 +300,9 @@ def build_parser() -> argparse.ArgumentParser:
                        "workspace (images/ + sparse/) or a capture folder (GraspNet scene / RGB-D sequence)")
     c.add_argument("scene", help="COLMAP workspace or capture folder")
     c.add_argument("--out", required=True, help="output folder (compare.json, compare.md, colmap_workspace/)")
-    c.add_argument("--view-ids", default=None, help="capture folders: comma-separated view/frame ids")
-    c.add_argument("--views", type=int, default=5, help="capture folders: coverage-sampled views (default: %(default)s)")
-    c.add_argument("--long-side", type=int, default=512, help="capture folders: working long side px (default: %(default)s)")
+    c.add_argument("--view-ids", type=view_ids_type, default=None, help="capture folders: comma-separated view/frame ids")
+    c.add_argument("--views", type=int_in(2), default=5, help="capture folders: coverage-sampled views (default: %(default)s)")
+    c.add_argument("--long-side", type=long_side_type, default=512, help="capture folders: working long side px (default: %(default)s)")
     c.add_argument("--no-export", action="store_true", help="do not write our depth as a COLMAP dense workspace")
     c.add_argument("--quiet", action="store_true", help="no progress lines")
     c.set_defaults(func=_cmd_compare_colmap)
@@ -373,30 +316,86 @@ def build_parser() -> argparse.ArgumentParser:
                    help="capture layout (default: detect)")
     m.add_argument("--camera", default="realsense", choices=["realsense", "kinect", "both"],
                    help="GraspNet camera (default: %(default)s)")
-    m.add_argument("--view-ids", default=None, help="comma-separated view/frame ids (default: sample)")
-    m.add_argument("--views", type=int, default=5, help="coverage-sampled views without --view-ids (default: %(default)s)")
-    m.add_argument("--seed", type=int, default=0, help="view-sampling seed (default: %(default)s)")
-    m.add_argument("--batch-size", type=int, default=4, help="ordered pairs per forward pass (default: %(default)s)")
+    m.add_argument("--view-ids", type=view_ids_type, default=None, help="comma-separated view/frame ids (default: sample)")
+    m.add_argument("--views", type=int_in(2), default=5, help="coverage-sampled views without --view-ids (default: %(default)s)")
+    m.add_argument("--seed", type=seed_type, default=0, help="view-sampling seed (default: %(default)s)")
+    m.add_argument("--batch-size", type=int_in(1, 256), default=4, help="ordered pairs per forward pass (default: %(default)s)")
     m.add_argument("--device", default="cuda", help="torch device (default: %(default)s)")
-    m.add_argument("--long-edge", type=int, default=512, help="working long edge px (default: %(default)s)")
+    m.add_argument("--long-edge", type=int_in(*LONG_SIDE_PX), default=512, help="working long edge px (default: %(default)s)")
     m.add_argument("--quiet", action="store_true", help="no progress lines")
     m.set_defaults(func=_cmd_mast3r_infer)
     return p
 
 
 def main(argv=None) -> int:
+    """Run one command. Every error a user can cause -- bad arguments, bad or unreadable input files,
+    unwritable outputs, work over the limits, out of memory -- is printed as ONE stderr line with exit status 2;
+    an unexpected exception (a bug) is one line with exit status 1 (-v shows its traceback)."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except UsageError as e:
+        print(f"{e.prog}: error: {e} (see '{e.prog} --help')", file=sys.stderr)
+        return 2
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
+    prefix = f"mg-factor {args.command}: error:"
     try:
-        return int(args.func(args) or 0)
+        with _quiet_numerics(args.verbose):
+            return int(args.func(args) or 0)
     except MGFactorError as e:
-        print(f"mg-factor {args.command}: error: {e}", file=sys.stderr)
-        return 2
+        print(f"{prefix} {_one_line(e)}", file=sys.stderr)
     except FileNotFoundError as e:
-        print(f"mg-factor {args.command}: error: file not found: {e.filename or e}", file=sys.stderr)
-        return 2
+        print(f"{prefix} file not found: {e.filename or _one_line(e)}", file=sys.stderr)
+    except (PermissionError, IsADirectoryError, NotADirectoryError, FileExistsError) as e:
+        print(f"{prefix} {_os_error_text(e)}", file=sys.stderr)
+    except OSError as e:  # disk full, read-only file system, too long names, I/O errors
+        print(f"{prefix} {_os_error_text(e)}", file=sys.stderr)
+    except MemoryError:
+        print(f"{prefix} out of memory; lower --views or --long-side (work limits are estimated up front, "
+              "see --help)", file=sys.stderr)
+    except KeyboardInterrupt:
+        print(f"mg-factor {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # noqa: BLE001 -- a bug, not bad input: one line, exit 1, traceback with -v
+        if args.verbose:
+            raise
+        print(f"mg-factor {args.command}: internal error: {type(e).__name__}: {_one_line(e)} (a bug; rerun with "
+              "-v for the traceback)", file=sys.stderr)
+        return 1
+    return 2
+
+
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split()) or type(e).__name__
+
+
+def _os_error_text(e: OSError) -> str:
+    what = {PermissionError: "permission denied", IsADirectoryError: "is a folder, expected a file",
+            NotADirectoryError: "a path component is a file, expected a folder",
+            FileExistsError: "already exists"}.get(type(e))
+    name = e.filename if e.filename is not None else ""
+    if e.filename2:
+        name = f"{name} -> {e.filename2}"
+    reason = what or (e.strerror or _one_line(e)).lower()
+    return f"'{name}': {reason}" if name else reason
+
+
+def _quiet_numerics(verbose: bool):
+    """Numpy floating-point warnings are noise on a user's terminal (the checks report bad values);
+    shown with -v."""
+    import contextlib
+    import warnings
+
+    import numpy as np
+
+    if verbose:
+        return contextlib.nullcontext()
+    stack = contextlib.ExitStack()
+    stack.enter_context(np.errstate(all="ignore"))
+    stack.enter_context(warnings.catch_warnings())
+    warnings.simplefilter("ignore", RuntimeWarning)
+    return stack
 
 
 if __name__ == "__main__":

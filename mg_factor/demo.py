@@ -2,15 +2,16 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
+from typing import Optional
 
 from mg_factor.config import PipelineConfig
 from mg_factor.datasets.synthetic import SyntheticSceneConfig, make_tabletop_scene
 from mg_factor.errors import InputError
 from mg_factor.frontends.matching import MatchingConfig, match_predictions, matching_accuracy
-from mg_factor.frontends.simulator import SimulatorConfig, all_ordered_pairs, simulate_correspondences, \
-    simulate_predictions
+from mg_factor.frontends.simulator import SimulatorConfig, all_ordered_pairs, family_config, \
+    simulate_correspondences, simulate_predictions
 from mg_factor.io.atomic import write_json
 from mg_factor.pipeline import PipelineResult, run_pipeline
 from mg_factor.progress import Progress
@@ -26,6 +27,9 @@ class DemoConfig:
     """Number of views (paper: N = 5 on GraspNet)."""
     preset: str = "smooth"
     """Simulator preset: 'smooth' (smooth-error dominated, default) or 'pixel_noise'."""
+    family: Optional[str] = None
+    """Front-end error family (``simulator.FAMILIES`` or 'random'), parameters drawn from ``seed``;
+    overrides ``preset`` when set. Default None (use the preset)."""
     matcher: str = "dense"
     """'dense' (default): MASt3R-SLAM-style dense matching of the simulated pointmaps and descriptors
     (``mg_factor.frontends.matching``); 'ground_truth': the simulator's reprojection-based correspondences."""
@@ -40,6 +44,27 @@ def simulator_preset(name: str) -> SimulatorConfig:
     if name not in presets:
         raise ValueError(f"unknown simulator preset '{name}', choose from {sorted(presets)}")
     return presets[name]()
+
+
+def demo_simulator(config: "DemoConfig") -> tuple[str, SimulatorConfig]:
+    """(family name, simulator config) of a demo: the family drawn for its seed, else the preset."""
+    if config.family is not None:
+        return family_config(config.family, config.seed)
+    return config.preset, simulator_preset(config.preset)
+
+
+def simulator_overrides(sim: SimulatorConfig) -> dict:
+    """The fields of ``sim`` that differ from the default model (what a family drew), JSON-ready."""
+    base = SimulatorConfig()
+    return {f.name: getattr(sim, f.name) for f in fields(sim) if getattr(sim, f.name) != getattr(base, f.name)}
+
+
+def exact_truth_report(result: PipelineResult) -> None:
+    """With exact depth in every view: ``report['matching']`` (accuracy of every retained match against the
+    true correspondence). The scale truth (``scale.per_view_rel_error``) comes from the pipeline."""
+    scene = result.scene
+    if all(v.depth is not None and v.depth_is_exact for v in scene.views):
+        result.report["matching"] = {**result.report.get("matching", {}), **matching_accuracy(result.matches, scene)}
 
 
 def synthetic_frontend(scene, sim: SimulatorConfig, seed: int, matcher: str = "dense", tau_q: float = 3.0,
@@ -71,17 +96,18 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: Progress | None = None
     with progress.stage("synthetic_scene", timings):
         syn = make_tabletop_scene(config.seed, replace(config.scene, n_views=config.n_views))
     scene = syn.scene
-    sim = simulator_preset(config.preset)
+    family, sim = demo_simulator(config)
     preds, matches = synthetic_frontend(scene, sim, config.seed, config.matcher, config.pipeline.aggregate.tau_q,
                                         progress, timings)
     result = run_pipeline(scene, preds, matches, config.pipeline, progress)
     # Matching accuracy against the exact correspondence of every retained match (after tau_Q).
-    result.report["matching"] = {"matcher": config.matcher, **matching_accuracy(result.matches, scene)}
+    result.report["matching"] = {"matcher": config.matcher}
+    exact_truth_report(result)
     result.report["timings_s"] = {**timings, **result.report["timings_s"]}
     result.report["demo"] = {"seed": config.seed, "n_views": config.n_views, "preset": config.preset,
-                             "matcher": config.matcher}
+                             "family": family, "family_requested": config.family,
+                             "simulator": simulator_overrides(sim), "matcher": config.matcher}
     result.report["timings_s"]["total"] = time.perf_counter() - t0
-    result.extras["synthetic"] = syn
     return result
 
 
@@ -100,12 +126,10 @@ def write_demo_outputs(result: PipelineResult, out_dir: Path) -> None:
         outputs.update({k: str(v.relative_to(out_dir)) for k, v in paths.items()})
     if result.depth_refined is not None:
         scene = result.scene_refined or result.scene
-        paths = write_depth_maps(out_dir, scene, result.depth_refined, result.fusion_masks,
-                                 result.extras.get("cov_world"))
+        paths = write_depth_maps(out_dir, scene, result.depth_refined, result.fusion_masks, result.cov_world)
         outputs["depth"] = [str(p.relative_to(out_dir)) for p in paths]
-    stages = {"scaled": result.depth_scaled, **result.extras.get("depth_stages", {})}
-    # Dense maps (all pixels with an estimate) read better than the sparse valid-match pixels.
-    plot = plot_depth_errors(result.scene, stages, out_dir / "depth_errors.png")
+    # The same pixel sets as report.json's metrics (fused V_i, matched, fused_propagated, gt_covered).
+    plot = plot_depth_errors(result.scene, result.depth_stages(), result.pixel_sets, out_dir / "depth_errors.png")
     if plot is not None:
         result.report.setdefault("plots", {})["depth_errors"] = plot.name
     if result.depth_stage1 is not None:

@@ -215,3 +215,180 @@ def test_bad_input_names_the_problem(scene):
     no_depth = Scene("nodepth", (View("a", v.rgb, v.K, v.T_world_cam), scene.views[1]))
     with pytest.raises(InputError, match="view 'a'.*depth"):
         simulate_predictions(no_depth, [(0, 1)], NODESC)
+
+
+# --------------------------------------------------------------------------- error families
+from scipy.stats import kurtosis, t as student_t  # noqa: E402
+
+from mg_factor.frontends.simulator import FAMILIES, FamilyRanges, family_config  # noqa: E402
+
+DRAWN = [f for f in FAMILIES if f not in ("smooth", "pixel_noise")]
+RANGES = FamilyRanges()
+
+
+def _family_sims(scene, name, seed):
+    _, cfg = family_config(name, seed)
+    return cfg, simulate_predictions_with_truth(scene, all_ordered_pairs(3), replace(cfg, descriptors=False), seed)
+
+
+def _noise_residual(scene, pred, t):
+    """Per-pixel log-depth noise / difficulty, off flying and bleeding pixels (exact truth)."""
+    log_ratio = np.log(pred.X_ii[..., 2] / scene.views[pred.i].depth / t.scale)
+    ok = ~t.flying_ii & ~t.bleed_ii
+    return (log_ratio - t.log_distortion_ii)[ok] / np.exp(t.log_difficulty_ii[ok])
+
+
+def test_family_parameters_are_drawn_per_scene_inside_their_ranges():
+    for name in DRAWN:
+        cfgs = [family_config(name, s)[1] for s in range(12)]
+        assert family_config(name, 3) == family_config(name, 3)  # seeded
+        scales = np.exp([c.scale_log_mean for c in cfgs])
+        assert np.all((scales >= 0.5) & (scales <= 2.0)) and scales.min() < 0.8 and scales.max() > 1.25
+        assert len({c.scale_log_mean for c in cfgs}) == 12  # a new draw per scene
+    for c in (family_config("flat_descriptors", s)[1] for s in range(12)):
+        assert RANGES.descriptor_cell_m[0] <= c.descriptor_cell_m <= RANGES.descriptor_cell_m[1]
+        snr = 1 / (c.descriptor_noise_sigma * np.sqrt(c.descriptor_dim))
+        assert RANGES.descriptor_snr[0] - 1e-9 <= snr <= RANGES.descriptor_snr[1] + 1e-9
+    for c in (family_config("heavy_tail", s)[1] for s in range(12)):
+        assert 2 <= c.pixel_noise_dof <= 5 and RANGES.noise_log_sigma[0] <= c.pixel_noise_log_sigma <= RANGES.noise_log_sigma[1]
+    assert {family_config("edge_bleed", s)[1].edge_bleed_px for s in range(30)} == {1, 2, 3, 4, 5}
+    # presets draw nothing; 'random' draws a family per seed and reports which
+    assert family_config("smooth", 7) == ("smooth", SimulatorConfig())
+    drawn = {family_config("random", s)[0] for s in range(30)}
+    assert drawn <= set(DRAWN) and len(drawn) >= 4
+    name, cfg = family_config("random", 5)
+    assert family_config(name, 5) == (name, cfg)
+    with pytest.raises(InputError, match="unknown simulator family 'bogus'"):
+        family_config("bogus", 0)
+
+
+@pytest.mark.parametrize("name", DRAWN)
+def test_scene_scale_lies_in_range_on_top_of_the_pair_spread(scene, name):
+    """The measured scale of every pair's X_ii (against exact depth) is the scene scale times s_ij's spread."""
+    for seed in (0, 1):
+        cfg, sims = _family_sims(scene, name, seed)
+        measured = np.array([1.0 / true_scale(p.X_ii[..., 2], scene.views[p.i].depth) for p, _ in sims])
+        truth = np.array([t.scale for _, t in sims])
+        # zero-median errors: true_scale still recovers s_ij (to 1 %: heavy tails and bleeding move the median)
+        assert np.allclose(measured, truth, rtol=1e-2)
+        scene_scale = np.exp(np.mean(np.log(measured)))
+        # geometric mean of 6 pairs: within 3 sigma of the pair spread around the drawn scene scale
+        assert abs(np.log(scene_scale) - cfg.scale_log_mean) < 3 * cfg.scale_log_sigma / np.sqrt(len(sims))
+        assert 0.5 * np.exp(-0.2) < scene_scale < 2.0 * np.exp(0.2)
+
+
+def test_flat_descriptors_are_flat_around_the_true_match(full_res_scene):
+    """Locally flat: 1-2 px off the true match the cosine is (nearly) the cosine at the match, unlike smooth."""
+    sc = full_res_scene
+    H, W = sc.hw
+    uv = pixel_grid(H, W)[4:-4:3, 4:-4:3].reshape(-1, 2)
+    uv_j, _, vis = true_correspondence(sc, 0, 1, uv)
+    uv, uv_j = uv[vis], uv_j[vis]
+    ang = np.random.default_rng(1).uniform(0, 2 * np.pi, len(uv))
+    direction = np.stack([np.cos(ang), np.sin(ang)], 1)
+
+    def shares(cfg):
+        (p01, _), (p10, _) = simulate_predictions_with_truth(sc, [(0, 1), (1, 0)], cfg, 0)
+        Di = p01.D_ii[uv[:, 1].astype(int), uv[:, 0].astype(int)]
+
+        def cos(shift):
+            Dj = sample_bilinear(p10.D_ii, uv_j + shift * direction)
+            return np.sum(Di * Dj, 1) / np.linalg.norm(Dj, axis=1)
+        c0 = cos(0)
+        return [np.mean(cos(s) > c0 - 0.05) for s in (1, 2, 3)], np.median(c0 - cos(1))
+
+    smooth, _ = shares(CFG)
+    assert smooth[0] < 0.15 and smooth[1] < 0.05  # smooth: the cosine peaks sharply at the match
+    for seed in (0, 1, 2):
+        cfg = family_config("flat_descriptors", seed)[1]
+        (s1, s2, s3), gap1 = shares(cfg)
+        # measured 0.55-0.73 / 0.37-0.58 / 0.26-0.46 over seeds 0-4 (cells 9-19 mm, SNR 2.1-4.6)
+        assert s1 > 0.5 and s2 > 0.3 and s3 > 0.2 and gap1 < 0.05, (seed, s1, s2, s3, gap1)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_heavy_tail_noise_is_student_t(scene, seed):
+    cfg, sims = _family_sims(scene, "heavy_tail", seed)
+    for pred, t in sims:
+        r = _noise_residual(scene, pred, t) / cfg.pixel_noise_log_sigma
+        # excess kurtosis: Gaussian 0, Student-t with 2-5 dof >= 6 (infinite <= 4); measured 10-18
+        assert kurtosis(r) > 5
+        # the scale is the configured one: the median |r| is the t quantile
+        assert abs(np.median(np.abs(r)) / student_t.ppf(0.75, cfg.pixel_noise_dof) - 1) < 0.05
+    for pred, t in _family_sims(scene, "smooth", seed)[1]:
+        assert abs(kurtosis(_noise_residual(scene, pred, t))) < 0.3
+
+
+def test_warp_bias_adds_an_affine_offset_and_a_radial_warp(scene):
+    """The extra log distortion of warp_bias is exactly log(1 + b medZ / Z) + k r^2 (+ const) per pair image."""
+    cfg, sims = _family_sims(scene, "warp_bias", 0)
+    base = replace(cfg, affine_offset_rel_sigma=0.0, radial_warp_log_sigma=0.0, descriptors=False)
+    plain = simulate_predictions_with_truth(scene, all_ordered_pairs(3), base, 0)
+    H, W = scene.hw
+    vv, uu = np.mgrid[0:H, 0:W]
+    r2 = ((uu - (W - 1) / 2) ** 2 + (vv - (H - 1) / 2) ** 2) / ((W / 2) ** 2 + (H / 2) ** 2)
+    bs, ks, rms_w, rms_p = [], [], [], []
+    for (_, t), (_, t0) in zip(sims, plain):
+        Z = scene.views[t.i].depth.astype(np.float64)
+        extra = (t.log_distortion_ii - t0.log_distortion_ii).astype(np.float64).ravel()
+        A = np.stack([np.ones(Z.size), np.median(Z) / Z.ravel(), r2.ravel()], 1)
+        # log(1 + b x) is nearly b x for |b| of a few %; fit and check the residual is second order
+        coef, *_ = np.linalg.lstsq(A, extra, rcond=None)
+        assert np.sqrt(np.mean((A @ coef - extra) ** 2)) < 0.1 * np.sqrt(np.mean((extra - extra.mean()) ** 2)) + 1e-5
+        bs.append(coef[1])
+        ks.append(coef[2])
+        rms_w.append(np.sqrt(np.mean(t.log_distortion_ii ** 2)))
+        rms_p.append(np.sqrt(np.mean(t0.log_distortion_ii ** 2)))
+    assert 0.2 * cfg.affine_offset_rel_sigma < np.sqrt(np.mean(np.square(bs))) < 3 * cfg.affine_offset_rel_sigma
+    assert 0.2 * cfg.radial_warp_log_sigma < np.sqrt(np.mean(np.square(ks))) < 3 * cfg.radial_warp_log_sigma
+    assert np.mean(rms_w) > 1.1 * np.mean(rms_p)  # measured 1.54 % vs 1.22 %
+
+
+def test_edge_bleeding_gives_background_pixels_the_foreground_depth(scene):
+    for seed in (0, 1):
+        cfg, sims = _family_sims(scene, "edge_bleed", seed)
+        w = cfg.edge_bleed_px
+        for pred, t in sims:
+            Z = scene.views[pred.i].depth
+            fg = cv2.erode(Z, np.ones((2 * w + 1,) * 2, np.uint8))
+            b = t.bleed_ii
+            assert 0.005 < b.mean() < 0.15  # measured 3-7 % at 256x144
+            assert np.all(Z[b] > fg[b] * np.exp(cfg.edge_log_jump))  # on the far side of an edge
+            z = pred.X_ii[..., 2][b] / t.scale / np.exp(t.log_distortion_ii[b])
+            noise = 6 * cfg.pixel_noise_log_sigma * np.exp(cfg.difficulty_log_max)
+            assert np.all(np.abs(np.log(z / fg[b])) < noise)  # took the foreground depth
+            assert np.median(np.abs(np.log(z / Z[b]))) > 0.04  # far from its own depth
+    assert not _family_sims(scene, "smooth", 0)[1][0][1].bleed_ii.any()
+
+
+def _conf_error_rho(scene, sims):
+    rho = []
+    for pred, t in sims:
+        err = np.abs(np.log(pred.X_ii[..., 2] / scene.views[pred.i].depth / t.scale) - t.log_distortion_ii)
+        rho.append(spearmanr(pred.C_ii.ravel(), err.ravel())[0])
+    return np.array(rho)
+
+
+def test_weak_confidences_barely_follow_the_error(scene):
+    assert np.all(_conf_error_rho(scene, _family_sims(scene, "smooth", 0)[1]) < -0.3)  # measured -0.44
+    for seed in (0, 1, 2):
+        rho = _conf_error_rho(scene, _family_sims(scene, "weak_conf", seed)[1])
+        assert np.all(rho > -0.2) and np.all(rho < 0.05), rho  # measured -0.06 .. -0.12
+
+
+def test_mixed_carries_every_error_kind(scene):
+    cfg, sims = _family_sims(scene, "mixed", 0)
+    assert cfg.descriptor_cell_m > 0 and np.isfinite(cfg.pixel_noise_dof) and cfg.edge_bleed_px >= 1
+    assert cfg.affine_offset_rel_sigma > 0 and cfg.radial_warp_log_sigma > 0 and cfg.conf_gain < 0.5
+    assert all(t.bleed_ii.any() for _, t in sims)
+    assert all(kurtosis(_noise_residual(scene, p, t)) > 5 for p, t in sims)
+    assert np.all(_conf_error_rho(scene, sims) > -0.2)
+
+
+def test_defaults_are_unchanged_by_the_family_fields(scene):
+    """New error kinds are off by default and draw after the original terms: smooth is bit-identical to a
+    config that spells the old fields out."""
+    a = simulate_predictions(scene, [(0, 1)], NODESC, 3)[0]
+    b = simulate_predictions(scene, [(0, 1)], replace(NODESC, affine_offset_rel_sigma=0.0, edge_bleed_px=0,
+                                                      pixel_noise_dof=float("inf")), 3)[0]
+    assert np.array_equal(a.X_ii, b.X_ii) and np.array_equal(a.C_ii, b.C_ii)

@@ -64,6 +64,10 @@ class SimulatorConfig:
     pixel_noise_log_sigma: float = 0.002
     """Std of the per-pixel log-depth noise at an easy pixel (difficulty 1); scales with difficulty.
     Default 0.002 (0.2 %)."""
+    pixel_noise_dof: float = float("inf")
+    """Degrees of freedom of the per-pixel log-depth noise: inf = Gaussian (default); a finite value draws
+    Student-t noise with that many dof and scale ``pixel_noise_log_sigma * u`` (heavy tails; the variance
+    is infinite for dof <= 2). Families draw 2-5."""
     edge_log_jump: float = 0.04
     """A depth discontinuity is a 4-neighbour |log Z jump| above this. Default 0.04."""
     flying_band_px: int = 2
@@ -71,6 +75,18 @@ class SimulatorConfig:
     flying_fraction: float = 0.6
     """Share of band pixels that fly; a flying pixel at distance r px from the edge moves a share
     U(0, 1) * (1 - r / (flying_band_px + 1)) of the way to the other side's depth. Default 0.6."""
+    edge_bleed_px: int = 0
+    """Edge bleeding (foreground fattening): background pixels within this many pixels of a discontinuity
+    take the nearby foreground depth, with the confidence of their neighbourhood (no extra drop), as
+    network heads smear depth across edges. 0 = off (default); families draw 1-5 px."""
+    # ---- per-pair affine bias and radial warp (part of the log distortion, so still zero median)
+    affine_offset_rel_sigma: float = 0.0
+    """Std of the per-(pair, image) additive depth offset b / median(Z): depth Z -> Z + b before the pair
+    scale, so near and far surfaces are scaled differently (an affine depth bias; the multiplicative part
+    is s_ij). Unitless (0.02 = 2 % of the median depth). Default 0; families draw 1-4 %."""
+    radial_warp_log_sigma: float = 0.0
+    """Std of k in the per-(pair, image) radial warp k * (r / r_corner)^2 added to the log distortion,
+    r = distance to the image centre in pixels (lens-like bowl / dome). Default 0; families draw 1-4 %."""
     # ---- difficulty: log u = sum of the terms below, clipped to [-0.5, difficulty_log_max]
     edge_weight: float = 2.0
     """log-difficulty added at a discontinuity, decaying as exp(-dist / edge_falloff_px). Default 2.0."""
@@ -113,6 +129,12 @@ class SimulatorConfig:
     (at 512x288 and 0.6 m: median cosine similarity 0.92 at the true match, 0.83 / 0.63 / 0.37 at 1 / 2 / 3 px off). Default (0.004, 0.03)."""
     descriptor_noise_sigma: float = 0.04
     """Std per component of the noise added before re-normalising (x difficulty, capped at 4). Default 0.04."""
+    descriptor_cell_m: float = 0.0
+    """> 0: locally flat descriptors, a random unit vector per cubic world cell of this side (metres; a
+    random grid offset per descriptor_seed) instead of the Fourier features, so the descriptor 1-3 px off
+    the true match equals the one at the match (argmax in a window picks noise). 0 = off (default);
+    families draw 5-20 mm. The signal-to-noise ratio at an easy pixel is
+    1 / (descriptor_noise_sigma * sqrt(descriptor_dim)) (0.04: 5.1; families draw it down to 2)."""
     descriptor_seed: int = 0
     """Seed of the (scene-wide) Fourier features; the same for every pair so descriptors match. Default 0."""
     # ---- relative pose error of X_ij
@@ -145,6 +167,89 @@ class SimulatorConfig:
         return cls(distortion_log_rms=0.004, depth_warp_log_sigma=0.001, pixel_noise_log_sigma=0.01)
 
 
+# --------------------------------------------------------------------------- error families
+@dataclass(frozen=True)
+class FamilyRanges:
+    """Ranges the error families draw their parameters from, once per scene (seeded).
+
+    Each (lo, hi) is sampled uniformly unless the field says log-uniform. Every family draws the scene
+    scale; each adds its own error kind on top of the default (smooth) model. See docs/simulator.md.
+    """
+
+    scene_scale: tuple[float, float] = (0.5, 2.0)
+    """exp(scale_log_mean), the scene-wide metric scale error common to all pairs (unitless, log-uniform);
+    the per-pair spread scale_log_sigma stays on top. Default (0.5, 2)."""
+    descriptor_cell_m: tuple[float, float] = (0.005, 0.02)
+    """Side of the world cells of the locally flat descriptors, metres (log-uniform). Default (5, 20) mm."""
+    descriptor_snr: tuple[float, float] = (2.0, 5.0)
+    """Descriptor signal-to-noise ratio at an easy pixel, 1 / (descriptor_noise_sigma sqrt(dim)); the noise
+    still grows with the difficulty (x up to 4). Default (2, 5)."""
+    noise_dof: tuple[float, float] = (2.0, 5.0)
+    """Student-t degrees of freedom of the per-pixel log-depth noise. Default (2, 5)."""
+    noise_log_sigma: tuple[float, float] = (0.003, 0.008)
+    """Scale of that Student-t noise at an easy pixel (log depth; 0.005 = 0.5 %). Default (0.003, 0.008)."""
+    affine_offset_rel_sigma: tuple[float, float] = (0.01, 0.04)
+    """Std of the per-(pair, image) depth offset relative to the median depth. Default (1, 4) %."""
+    radial_warp_log_sigma: tuple[float, float] = (0.01, 0.04)
+    """Std of the per-(pair, image) radial warp coefficient (log depth at the image corner). Default (1, 4) %."""
+    edge_bleed_px: tuple[int, int] = (1, 5)
+    """Edge bleeding width, pixels (integer, inclusive). Default (1, 5)."""
+    weak_conf_gain: tuple[float, float] = (0.0, 0.3)
+    """conf_gain = q_gain of the weak-confidence family (default model: 1): how strongly C and Q follow the
+    difficulty. Default (0, 0.3)."""
+    weak_conf_jitter_log_sigma: tuple[float, float] = (0.6, 1.0)
+    """Log-normal jitter of C - 1 and of Q in the weak-confidence family (default model: 0.25 / 0.3).
+    Default (0.6, 1.0)."""
+
+
+FAMILIES = ("smooth", "pixel_noise", "flat_descriptors", "heavy_tail", "warp_bias", "edge_bleed", "weak_conf",
+            "mixed")
+"""Named front-end error families; ``random`` (see family_config) draws one of the last six per scene."""
+_DRAWN_FAMILIES = FAMILIES[2:]
+
+
+def _uniform(rng: np.random.Generator, r, log: bool = False) -> float:
+    lo, hi = float(r[0]), float(r[1])
+    return float(np.exp(rng.uniform(np.log(lo), np.log(hi)))) if log else float(rng.uniform(lo, hi))
+
+
+def family_config(name: str, seed: int, ranges: FamilyRanges = FamilyRanges()) -> tuple[str, SimulatorConfig]:
+    """(family name, SimulatorConfig) of ``name`` for scene ``seed``; parameters drawn from ``ranges``.
+
+    ``smooth`` and ``pixel_noise`` are the fixed presets (nothing drawn). ``random`` first draws one of
+    flat_descriptors / heavy_tail / warp_bias / edge_bleed / weak_conf / mixed from the seed, and the
+    returned name is the drawn family. ``mixed`` draws every error kind at once. The draws come from
+    ``default_rng([seed, 0xFA11, family index])``: the same seed gives the same parameters.
+    """
+    if name == "random":
+        name = _DRAWN_FAMILIES[int(np.random.default_rng([int(seed), 0xFA11]).integers(len(_DRAWN_FAMILIES)))]
+    if name not in FAMILIES:
+        raise InputError(f"unknown simulator family '{name}', choose from {', '.join(FAMILIES + ('random',))}")
+    if name == "smooth":
+        return name, SimulatorConfig.smooth()
+    if name == "pixel_noise":
+        return name, SimulatorConfig.pixel_noise()
+    rng = np.random.default_rng([int(seed), 0xFA11, FAMILIES.index(name)])
+    r = ranges
+    kw: dict = {"scale_log_mean": float(np.log(_uniform(rng, r.scene_scale, log=True)))}
+    every = name == "mixed"
+    if every or name == "flat_descriptors":
+        snr = _uniform(rng, r.descriptor_snr)
+        kw.update(descriptor_cell_m=_uniform(rng, r.descriptor_cell_m, log=True),
+                  descriptor_noise_sigma=1.0 / (snr * np.sqrt(SimulatorConfig.descriptor_dim)))
+    if every or name == "heavy_tail":
+        kw.update(pixel_noise_dof=_uniform(rng, r.noise_dof), pixel_noise_log_sigma=_uniform(rng, r.noise_log_sigma))
+    if every or name == "warp_bias":
+        kw.update(affine_offset_rel_sigma=_uniform(rng, r.affine_offset_rel_sigma),
+                  radial_warp_log_sigma=_uniform(rng, r.radial_warp_log_sigma))
+    if every or name == "edge_bleed":
+        kw.update(edge_bleed_px=int(rng.integers(r.edge_bleed_px[0], r.edge_bleed_px[1] + 1)))
+    if every or name == "weak_conf":
+        gain, jit = _uniform(rng, r.weak_conf_gain), _uniform(rng, r.weak_conf_jitter_log_sigma)
+        kw.update(conf_gain=gain, q_gain=gain, conf_jitter_log_sigma=jit, q_jitter_log_sigma=jit)
+    return name, SimulatorConfig(**kw)
+
+
 @dataclass(frozen=True)
 class PairTruth:
     """Ground truth of one simulated pair.
@@ -156,7 +261,8 @@ class PairTruth:
         flying_ii, flying_ij: H x W bool, pixels replaced by flying depth.
         R_err, t_err: relative-pose error applied to X_ij in camera i (X = s (R_err p + t_err)).
         log_difficulty_ii, log_difficulty_ij: H x W log u; per-pixel log-depth noise std is
-            pixel_noise_log_sigma * u (flying pixels excluded).
+            pixel_noise_log_sigma * u (flying and bleeding pixels excluded).
+        bleed_ii, bleed_ij: H x W bool, background pixels that took the foreground depth (edge bleeding).
     """
 
     i: int
@@ -170,6 +276,8 @@ class PairTruth:
     t_err: np.ndarray
     log_difficulty_ii: np.ndarray
     log_difficulty_ij: np.ndarray
+    bleed_ii: np.ndarray
+    bleed_ij: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -253,6 +361,7 @@ def true_correspondence(scene: Scene, i: int, j: int, uv_i: np.ndarray,
 
 
 # --------------------------------------------------------------------------- internals
+_MAX_LOG_NOISE = float(np.log(2.0))
 _S_SCALE, _S_DIST_I, _S_DIST_J, _S_NOISE_I, _S_NOISE_J, _S_CONF, _S_Q, _S_DESC, _S_POSE, _S_MATCH = range(10)
 
 
@@ -355,8 +464,16 @@ class _GroundTruth:
         zmax = cv2.dilate(Z.astype(np.float32), win).astype(np.float64)
         other = np.where(Z - zmin < zmax - Z, zmax, zmin)
         reach = np.clip(1.0 - dist / (c.flying_band_px + 1.0), 0.0, 1.0)
-        return {"Z": Z, "logZ": logZ, "P_world": _tf(v.T_world_cam, P), "dist": dist, "logu": logu,
-                "band": dist <= c.flying_band_px, "other": other, "reach": reach}
+        terms = {"Z": Z, "logZ": logZ, "P_world": _tf(v.T_world_cam, P), "dist": dist, "logu": logu,
+                 "band": dist <= c.flying_band_px, "other": other, "reach": reach,
+                 "bleed": np.zeros(Z.shape, bool), "fg": Z}
+        if c.edge_bleed_px > 0:
+            # Background pixels near an edge take the depth of the nearest-in-window foreground.
+            w = int(c.edge_bleed_px)
+            fg = cv2.erode(Z.astype(np.float32), np.ones((2 * w + 1,) * 2, np.uint8)).astype(np.float64)
+            terms["bleed"] = (dist <= w) & (logZ - np.log(fg) > c.edge_log_jump)
+            terms["fg"] = fg
+        return terms
 
     def covis(self, a: int, b: int) -> np.ndarray:
         """H x W bool: pixel of view a is seen by view b (inside, in front, depth test)."""
@@ -380,16 +497,46 @@ class _GroundTruth:
                 wl = np.exp(rng.uniform(*np.log(c.descriptor_wavelengths_m), c.descriptor_dim))
                 self._desc_W = d * (2 * np.pi / wl)[:, None]
                 self._desc_b = rng.uniform(0, 2 * np.pi, c.descriptor_dim)
-            P = t["P_world"].astype(np.float32)
-            Wd = self._desc_W.astype(np.float32)
-            D = np.cos(P[..., :1] * Wd[:, 0] + P[..., 1:2] * Wd[:, 1] + P[..., 2:] * Wd[:, 2]
-                       + self._desc_b.astype(np.float32))
+            if c.descriptor_cell_m > 0:
+                D = _cell_descriptors(t["P_world"], c)
+            else:
+                P = t["P_world"].astype(np.float32)
+                Wd = self._desc_W.astype(np.float32)
+                D = np.cos(P[..., :1] * Wd[:, 0] + P[..., 1:2] * Wd[:, 1] + P[..., 2:] * Wd[:, 2]
+                           + self._desc_b.astype(np.float32))
             t["D"] = D / np.sqrt(np.einsum("hwk,hwk->hw", D, D))[..., None]
         return t["D"]
 
 
+def _splitmix64(x: np.ndarray) -> np.ndarray:
+    """A well-mixed 64-bit hash of uint64 ``x`` (SplitMix64's finaliser; wraps modulo 2^64 by design)."""
+    x = x + np.uint64(0x9E3779B97F4A7C15)
+    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return x ^ (x >> np.uint64(31))
+
+
+def _cell_descriptors(P_world: np.ndarray, c: SimulatorConfig) -> np.ndarray:
+    """Locally flat descriptors: one pseudo-random vector per world cell, the same in every view.
+
+    The vector is a hash of the integer cell index (not a draw in visiting order), so every view and pair
+    agrees on it without shared state.
+    """
+    off = np.random.default_rng([c.descriptor_seed, 0xCE11]).uniform(0, c.descriptor_cell_m, 3)
+    idx = np.floor((P_world - off) / c.descriptor_cell_m).astype(np.int64)
+    key = (idx[..., 0] * 73856093) ^ (idx[..., 1] * 19349663) ^ (idx[..., 2] * 83492791)
+    key = key.astype(np.uint64) ^ (np.uint64(c.descriptor_seed) << np.uint64(40))
+    with np.errstate(over="ignore"):
+        comp = [_splitmix64(key * np.uint64(c.descriptor_dim) + np.uint64(k)) for k in range(c.descriptor_dim)]
+    # top 24 bits -> uniform in [-0.5, 0.5)
+    D = np.stack([(h >> np.uint64(40)).astype(np.float32) / np.float32(2 ** 24) - np.float32(0.5) for h in comp],
+                 axis=-1)
+    return D
+
+
 def _log_distortion(rng: np.random.Generator, logZ: np.ndarray, c: SimulatorConfig) -> np.ndarray:
-    """Smooth log-depth distortion field: random cosines (exact RMS) + depth warp, zero median."""
+    """Log-depth distortion field: random cosines (exact RMS) + depth warp + affine offset + radial warp,
+    shifted to zero median."""
     H, W = logZ.shape
     field = np.zeros((H, W))
     u = np.arange(W) / W
@@ -407,6 +554,16 @@ def _log_distortion(rng: np.random.Generator, logZ: np.ndarray, c: SimulatorConf
         field *= c.distortion_log_rms / rms
     g = c.depth_warp_log_sigma * rng.standard_normal()
     field += g * (logZ - np.median(logZ))
+    # Drawn after the original terms, so configs without these parts reproduce earlier outputs exactly.
+    b_rel = c.affine_offset_rel_sigma * rng.standard_normal()
+    k_rad = c.radial_warp_log_sigma * rng.standard_normal()
+    if b_rel != 0.0:
+        # Z -> Z + b with b relative to the median depth; keep 1 + b / Z > 0.5 (no sign flips).
+        Z = np.exp(logZ)
+        field += np.log(np.maximum(1.0 + b_rel * np.median(Z) / Z, 0.5))
+    if k_rad != 0.0:
+        r2 = ((u * W - (W - 1) / 2)[None, :] ** 2 + (v * H - (H - 1) / 2)[:, None] ** 2) / ((W / 2) ** 2 + (H / 2) ** 2)
+        field += k_rad * r2
     return field - np.median(field)
 
 
@@ -423,10 +580,18 @@ def _predicted_depth(gt: _GroundTruth, a: int, b: int, scale: float, rng_dist, r
     fly = t["band"] & (rng_noise.random((H, W)) < c.flying_fraction)
     w = rng_noise.random((H, W)) * t["reach"]
     Z = np.where(fly, Z + w * (t["other"] * np.exp(d) - Z), Z)
-    noise = rng_noise.standard_normal((H, W)) * (c.pixel_noise_log_sigma * np.exp(logu))
+    bleed = t["bleed"]
+    if bleed.any():
+        Z = np.where(bleed, t["fg"] * np.exp(d), Z)
+        fly = fly & ~bleed
+    shape = (H, W)
+    unit = rng_noise.standard_normal(shape) if not np.isfinite(c.pixel_noise_dof) \
+        else rng_noise.standard_t(c.pixel_noise_dof, shape)
+    # Clipped at a factor of 2 (never reached by Gaussian noise; keeps Student-t draws finite and positive).
+    noise = np.clip(unit * (c.pixel_noise_log_sigma * np.exp(logu)), -_MAX_LOG_NOISE, _MAX_LOG_NOISE)
     Z = scale * Z * np.exp(noise)
     logu_c = np.clip(logu + c.flying_weight * fly, -0.5, c.difficulty_log_max)
-    return Z, d, fly, logu, logu_c
+    return Z, d, fly, bleed, logu, logu_c
 
 
 def _q_map(gt: _GroundTruth, a: int, b: int, rng: np.random.Generator, c: SimulatorConfig) -> np.ndarray:
@@ -453,10 +618,10 @@ def _simulate_pair(gt: _GroundTruth, i: int, j: int, c: SimulatorConfig, seed: i
     scene = gt.scene
     vi, vj = scene.views[i], scene.views[j]
     s = true_pair_scale(i, j, c, seed)
-    Zi, d_i, fly_i, lu_i, lu_ci = _predicted_depth(gt, i, j, 1.0, _rng(seed, i, j, _S_DIST_I),
-                                                _rng(seed, i, j, _S_NOISE_I), c)
-    Zj, d_j, fly_j, lu_j, lu_cj = _predicted_depth(gt, j, i, 1.0, _rng(seed, i, j, _S_DIST_J),
-                                                _rng(seed, i, j, _S_NOISE_J), c)
+    Zi, d_i, fly_i, bl_i, lu_i, lu_ci = _predicted_depth(gt, i, j, 1.0, _rng(seed, i, j, _S_DIST_I),
+                                                         _rng(seed, i, j, _S_NOISE_I), c)
+    Zj, d_j, fly_j, bl_j, lu_j, lu_cj = _predicted_depth(gt, j, i, 1.0, _rng(seed, i, j, _S_DIST_J),
+                                                         _rng(seed, i, j, _S_NOISE_J), c)
     X_ii = (s * backproject(gt.uv, Zi, vi.K)).astype(np.float32)
     rng_pose = _rng(seed, i, j, _S_POSE)
     R_err = _small_rotation(rng_pose, c.relpose_rot_sigma_deg)
@@ -476,7 +641,7 @@ def _simulate_pair(gt: _GroundTruth, i: int, j: int, c: SimulatorConfig, seed: i
         D_ij = _noisy_descriptors(gt.descriptors(j), gt.view(j)["logu"], rng_d, c)
     pred = PairPrediction(i, j, X_ii, X_ij, C_ii, C_ij, Q_ii, Q_ij, D_ii, D_ij)
     truth = PairTruth(i, j, s, d_i.astype(np.float32), d_j.astype(np.float32), fly_i, fly_j, R_err, t_err,
-                      lu_i.astype(np.float32), lu_j.astype(np.float32))
+                      lu_i.astype(np.float32), lu_j.astype(np.float32), bl_i, bl_j)
     return pred, truth
 
 
