@@ -1,0 +1,332 @@
+"""Weight-free antipodal grasp generator on a fused cloud (``mg-factor grasps``).
+
+1. The cloud is thinned on a ``voxel_m`` grid (one representative point per cell) and Open3D estimates
+   normals, oriented towards the camera that observed each point (``camera_centers``) or, without cameras,
+   away from the point's object centroid.
+2. Per object (segmentation ids per point; without them Open3D DBSCAN clusters stand in), seed points p1
+   are drawn and the ray p1 - s n1 is followed through the object: the nearest point p2 of the same object
+   within ``line_radius_m`` of the ray whose contact angles -- between the closing axis a = (p2 - p1)/|.|
+   and the inward normal -n1 at p1, and between a and the outward normal n2 at p2 -- are both within the
+   friction cone arctan(``friction_mu``) forms an antipodal pair.
+3. Each pair gives ``n_approach`` approach directions around its axis; for each, the smallest GraspNet depth
+   (0.01-0.04 m) whose fingers and palm (graspnetAPI's boxes, ``mg_factor.grasping.gripper``) hold no cloud
+   point and stay above the support plane, and whose closing region holds at least ``min_points`` points,
+   is kept. The jaws' fingertip line passes through the pair's midpoint (``t = c - depth * x``), where
+   graspnetAPI's evaluation closes dex-net's jaws. Width = contact distance + 2 ``clearance_m`` (<= 0.1 m).
+4. NMS as graspnetAPI's ``GraspGroup.nms`` (0.03 m, 30 degrees).
+
+``score`` (column 0) = (1 - tan(alpha)/mu) * (1 - w_a (1 + x.up) / 2): alpha is the larger contact angle
+measured on the cloud's normals, so tan(alpha) is the friction coefficient the grasp needs and the first
+factor is the share of the cone left unused (1 = perfectly antipodal, 0 = on the cone's edge); the second
+factor (``approach_weight`` w_a = 0.1, only with a support plane) prefers approaching from above, so that
+ties between approach directions of one pair resolve towards the robot-friendly one. The per-point sigma
+does **not** enter ``score``; ``mg_factor.grasping.selection`` ranks or filters by it separately.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+from mg_factor.errors import InputError
+from mg_factor.grasping.gripper import EMPTY, GripperGeometry, box_corners, grasp_rows, nms
+
+
+@dataclass(frozen=True)
+class AntipodalConfig:
+    """Antipodal generator settings (lengths in metres)."""
+
+    voxel_m: float = 0.004
+    """Working-cloud voxel for normals, pairing and the collision check (default 0.004)."""
+    normal_radius_m: float = 0.01
+    """Open3D hybrid normal search radius (default 0.01)."""
+    normal_max_nn: int = 30
+    """Open3D hybrid normal search neighbour cap (default 30)."""
+    friction_mu: float = 0.5
+    """Friction cone of the pair test: both contact angles <= arctan(mu) (default 0.5, 26.6 degrees)."""
+    line_radius_m: float = 0.004
+    """Largest distance of p2 from the ray through p1 along -n1 (default 0.004)."""
+    min_contact_distance_m: float = 0.004
+    """Smallest contact distance |p2 - p1| (default 0.004)."""
+    clearance_m: float = 0.01
+    """Finger clearance each side: width = |p2 - p1| + 2 clearance, capped at the maximum width (default 0.01)."""
+    min_clearance_m: float = 0.003
+    """Smallest clearance each side when the cap bites (default 0.003)."""
+    n_seeds: int = 2000
+    """Seed contacts per scene, shared among objects by point count, at least 30 each (default 2000)."""
+    n_approach: int = 12
+    """Approach directions per pair, evenly around the closing axis (default 12)."""
+    max_pairs_per_object: int = 120
+    """Pairs kept per object (lowest contact angle first, one per ``pair_voxel_m`` cell) (default 120)."""
+    pair_voxel_m: float = 0.004
+    """Cell on which near-duplicate pair midpoints are merged (default 0.004)."""
+    min_points: int = 10
+    """Working-cloud points required in the closing region (graspnetAPI's empty threshold, default 10)."""
+    collision_points: int = 1
+    """Working-cloud points inside a finger or the palm that make a collision (default 1)."""
+    plane_margin_m: float = 0.0
+    """Boxes may reach this far below the support plane (default 0)."""
+    approach_weight: float = 0.1
+    """w_a in the score: preference for approaching from above, only with a support plane (default 0.1)."""
+    nms_translation_m: float = 0.03
+    """NMS translation threshold (graspnetAPI: 0.03)."""
+    nms_rotation_deg: float = 30.0
+    """NMS rotation threshold, degrees (graspnetAPI: 30)."""
+    max_grasps: int = 1000
+    """Grasps returned at most, best first (default 1000)."""
+    min_object_points: int = 20
+    """Objects with fewer working-cloud points get no grasps (a message says so) (default 20)."""
+    seed: int = 0
+    """Seed of the seed-point draw (deterministic output)."""
+    gripper: GripperGeometry = field(default_factory=GripperGeometry)
+    """GraspNet gripper geometry."""
+
+
+@dataclass(frozen=True)
+class GraspSet:
+    """Generated grasps and what happened.
+
+    Attributes:
+        grasps: N x 17 GraspGroup array in the cloud's (world) frame, best first (empty when none).
+        messages: human-readable notes (too few points, objects without a valid grasp, ...).
+        stats: counts per stage and timings (JSON-ready).
+    """
+
+    grasps: np.ndarray
+    messages: tuple[str, ...] = ()
+    stats: dict = field(default_factory=dict)
+
+
+def _check(config: AntipodalConfig) -> None:
+    c = config
+    if not (c.voxel_m > 0 and c.normal_radius_m > 0 and c.friction_mu > 0 and c.line_radius_m > 0):
+        raise InputError("AntipodalConfig: voxel_m, normal_radius_m, friction_mu, line_radius_m must be > 0")
+    if c.n_seeds < 1 or c.n_approach < 1 or c.max_pairs_per_object < 1 or c.max_grasps < 1:
+        raise InputError("AntipodalConfig: n_seeds, n_approach, max_pairs_per_object, max_grasps must be >= 1")
+    if not 0 <= c.approach_weight < 1 or c.clearance_m < c.min_clearance_m or c.min_clearance_m < 0:
+        raise InputError("AntipodalConfig: 0 <= approach_weight < 1 and clearance_m >= min_clearance_m >= 0 required")
+
+
+def voxel_representatives(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """Index of one point (the first) per occupied ``voxel_m`` cell, sorted."""
+    key = np.floor((points - points.min(axis=0)) / voxel_m).astype(np.int64)
+    _, first = np.unique(key, axis=0, return_index=True)
+    return np.sort(first)
+
+
+def estimate_normals(points: np.ndarray, radius: float, max_nn: int) -> np.ndarray:
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn))
+    return np.asarray(pcd.normals).copy()
+
+
+def cluster_objects(points: np.ndarray, eps: float = 0.01, min_points: int = 10) -> np.ndarray:
+    """Object ids 1..K from Open3D DBSCAN (0 = noise), for clouds without segmentation."""
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    return np.asarray(pcd.cluster_dbscan(eps=eps, min_points=min_points), np.int64) + 1
+
+
+def _find_pairs(P: np.ndarray, N: np.ndarray, seeds: np.ndarray, config: AntipodalConfig, smax: float):
+    """(i, j, alpha) of antipodal pairs with seed i, for one object's points P and outward normals N.
+
+    The ray p1 - s n1 is sampled every ``line_radius_m``; the nearest object point of each sample (within
+    ``line_radius_m``) is a candidate p2, and the first candidate along the ray inside the cone wins."""
+    tree = cKDTree(P)
+    step = config.line_radius_m
+    s = np.arange(config.min_contact_distance_m, smax + 1e-9, step)
+    a0 = -N[seeds]                                                            # S x 3 inward
+    samples = P[seeds][:, None, :] + s[None, :, None] * a0[:, None, :]        # S x L x 3
+    dist, j = tree.query(samples.reshape(-1, 3), k=1, distance_upper_bound=step, workers=-1)
+    j = j.reshape(len(seeds), len(s))
+    found = np.isfinite(dist.reshape(len(seeds), len(s)))
+    j = np.where(found, j, 0)
+    v = P[j] - P[seeds][:, None, :]
+    nv = np.linalg.norm(v, axis=2)
+    ok = found & (nv > config.min_contact_distance_m)
+    axis = v / np.maximum(nv, 1e-12)[..., None]
+    cos1 = np.einsum("slk,sk->sl", axis, a0)
+    cos2 = np.einsum("slk,slk->sl", N[j], axis)
+    alpha = np.arccos(np.clip(np.minimum(cos1, cos2), -1, 1))
+    ok &= alpha <= np.arctan(config.friction_mu)
+    has = ok.any(axis=1)
+    first = np.argmax(ok, axis=1)
+    r = np.flatnonzero(has)
+    return [(int(seeds[k]), int(j[k, first[k]]), float(alpha[k, first[k]])) for k in r]
+
+
+def _thin_pairs(P: np.ndarray, pairs: list, config: AntipodalConfig) -> list:
+    """Best pair (lowest alpha) per ``pair_voxel_m`` cell of the midpoint and axis half-space, capped."""
+    if not pairs:
+        return []
+    i = np.array([p[0] for p in pairs])
+    j = np.array([p[1] for p in pairs])
+    alpha = np.array([p[2] for p in pairs])
+    mid = (P[i] + P[j]) / 2
+    axis = P[j] - P[i]
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    # axis direction up to sign, coarsely binned, so crossing pairs through one midpoint both survive
+    sgn = np.where(axis[np.arange(len(axis)), np.argmax(np.abs(axis), axis=1)] < 0, -1.0, 1.0)
+    abin = np.floor((axis * sgn[:, None] + 1) * 2).astype(np.int64)
+    key = np.concatenate([np.floor(mid / config.pair_voxel_m).astype(np.int64), abin], axis=1)
+    order = np.lexsort((alpha,) + tuple(key.T[::-1]))
+    ks = key[order]
+    first = np.r_[True, np.any(ks[1:] != ks[:-1], axis=1)]
+    best = order[first]
+    best = best[np.argsort(alpha[best], kind="stable")][: config.max_pairs_per_object]
+    return [pairs[b] for b in best]
+
+
+def _orthonormal(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    ref = np.array([0.0, 0.0, 1.0]) if abs(y[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    u = np.cross(y, ref)
+    u /= np.linalg.norm(u)
+    return u, np.cross(y, u)
+
+
+def _grasps_for_pair(p1, p2, alpha, obj_id, tree_all: cKDTree, P_all: np.ndarray, plane, config: AntipodalConfig):
+    """Best collision-free depth per approach direction of one antipodal pair -> rows (may be empty)."""
+    geom = config.gripper
+    c = (p1 + p2) / 2
+    dist = float(np.linalg.norm(p2 - p1))
+    y = (p2 - p1) / dist
+    width = min(geom.max_width, dist + 2 * config.clearance_m)
+    if width < dist + 2 * config.min_clearance_m:
+        return []
+    u, v = _orthonormal(y)
+    th = 2 * np.pi * np.arange(config.n_approach) / config.n_approach
+    X = np.cos(th)[:, None] * u + np.sin(th)[:, None] * v                    # K x 3 approach directions
+    up = None if plane is None else np.asarray(plane[:3], float)
+    if up is not None:
+        X = X[X @ up < 0.5]                                                   # from below: always in the table
+        if len(X) == 0:
+            return []
+    Z = np.cross(X, y)
+    R = np.stack([X, np.broadcast_to(y, X.shape), Z], axis=2)                # K x 3 x 3, columns x, y, z
+    dmax = max(geom.depths)
+    reach = np.sqrt((dmax + geom.depth_base + geom.finger_width) ** 2 + (width / 2 + geom.finger_width) ** 2
+                    + (geom.height / 2) ** 2)
+    idx = tree_all.query_ball_point(c, reach + 1e-6)
+    # gripper axes, origin c; float32 halves the memory traffic of the K x D x L tests below
+    Q = np.matmul((P_all[idx] - c).astype(np.float32)[None], R.astype(np.float32))  # K x L x 3
+    # With t = c - d x the gripper x coordinate is x' + d, so every box is an interval of x' that depends on
+    # d alone: evaluate all depths at once (K approaches x D depths x L points).
+    fw, db, w2 = geom.finger_width, geom.depth_base, width / 2
+    xq, yq, zq = Q[..., 0], Q[..., 1], Q[..., 2]
+    zin = np.abs(zq) < geom.height / 2
+    finger = zin & (np.abs(yq) > w2) & (np.abs(yq) < w2 + fw)
+    band = zin & (np.abs(yq) < w2 + fw)
+    inner_band = zin & (np.abs(yq) <= w2)
+    depths = np.asarray(sorted(geom.depths))
+    lo = -(depths + db)[None, :, None]                                        # 1 x D x 1
+    xa = xq[:, None, :]
+    lo = lo.astype(np.float32)
+    in_x = (xa > lo) & (xa < 0)
+    n_col = (np.count_nonzero(in_x & finger[:, None, :], axis=2)
+             + np.count_nonzero((xa > lo - fw) & (xa < lo) & band[:, None, :], axis=2))
+    n_in = np.count_nonzero(in_x & inner_band[:, None, :], axis=2)
+    ok = (n_col < config.collision_points) & (n_in >= config.min_points)     # K x D
+    if up is not None:
+        corners = np.stack([box_corners(width, d, geom) for d in depths])    # D x 24 x 3 (gripper frame)
+        # world corner = R (corner) + c - d x  ->  height above the plane
+        h = (np.einsum("dnj,kij,i->kdn", corners, R, up) + (c @ up + plane[3])
+             - depths[None, :, None] * (R[:, :, 0] @ up)[:, None, None])
+        ok &= h.min(axis=2) >= -config.plane_margin_m
+    rows = []
+    base_score = 1.0 - np.tan(alpha) / config.friction_mu
+    for k in np.flatnonzero(ok.any(axis=1)):
+        d = depths[np.argmax(ok[k])]
+        score = base_score
+        if up is not None:
+            score *= 1.0 - config.approach_weight * (1.0 + float(R[k][:, 0] @ up)) / 2
+        rows.append(grasp_rows(score, width, d, R[k], c - d * R[k][:, 0], obj_id, geom.height)[0])
+    return rows
+
+
+def generate_grasps(points: np.ndarray, object_ids: Optional[np.ndarray] = None,
+                    view: Optional[np.ndarray] = None, camera_centers: Optional[np.ndarray] = None,
+                    support_plane: Optional[np.ndarray] = None,
+                    config: AntipodalConfig = AntipodalConfig()) -> GraspSet:
+    """Antipodal grasps on a world-frame cloud.
+
+    Args:
+        points: N x 3 world points (e.g. ``FusedCloud.points``).
+        object_ids: N int object id per point (0 = background: no grasps, still an obstacle); None:
+            DBSCAN clusters.
+        view: N source view index per point (``FusedCloud.view``), to orient normals towards
+            ``camera_centers`` (V x 3 world camera centres).
+        support_plane: (n, d) of the table, n.p + d = 0 with n towards the objects; the gripper must stay
+            above it. None: no table (only cloud points are obstacles).
+        config: generator settings.
+    Returns:
+        ``GraspSet`` (an empty array with a message when the cloud or an object is too sparse).
+    """
+    _check(config)
+    t0 = time.perf_counter()
+    msgs: list[str] = []
+    P0 = np.asarray(points, np.float64).reshape(-1, 3)
+    stats: dict = {"n_points": len(P0)}
+    if len(P0) < config.min_object_points or not np.all(np.isfinite(P0)):
+        msgs.append(f"cloud has {len(P0)} points (need >= {config.min_object_points} finite points): no grasps")
+        return GraspSet(EMPTY.copy(), tuple(msgs), stats)
+    if object_ids is not None and np.shape(object_ids) != (len(P0),):
+        raise InputError(f"generate_grasps: object_ids has shape {np.shape(object_ids)}, expected ({len(P0)},)")
+    if support_plane is not None:
+        support_plane = np.asarray(support_plane, np.float64).reshape(4)
+        nn = np.linalg.norm(support_plane[:3])
+        if not nn > 0 or not np.all(np.isfinite(support_plane)):
+            raise InputError("generate_grasps: support_plane must be a finite (nx, ny, nz, d) with n != 0")
+        support_plane = support_plane / nn
+    keep = voxel_representatives(P0, config.voxel_m)
+    P = P0[keep]
+    ids = (cluster_objects(P) if object_ids is None else np.asarray(object_ids, np.int64)[keep])
+    N = estimate_normals(P, config.normal_radius_m, config.normal_max_nn)
+    stats["n_working"] = len(P)
+    t_norm = time.perf_counter()
+
+    tree_all = cKDTree(P)
+    rng = np.random.default_rng(config.seed)
+    geom = config.gripper
+    smax = geom.max_width - 2 * config.min_clearance_m
+    objects = [o for o in np.unique(ids) if o > 0]
+    counts = {o: int(np.count_nonzero(ids == o)) for o in objects}
+    total = max(1, sum(counts.values()))
+    rows, n_pairs = [], 0
+    for o in objects:
+        sel = np.flatnonzero(ids == o)
+        if len(sel) < config.min_object_points:
+            msgs.append(f"object {o}: {len(sel)} points (need >= {config.min_object_points}): no grasps")
+            continue
+        Po, No = P[sel], N[sel].copy()
+        if camera_centers is not None and view is not None:
+            cams = np.asarray(camera_centers, float)[np.asarray(view)[keep][sel]]
+            flip = np.einsum("ij,ij->i", No, cams - Po) < 0
+        else:
+            flip = np.einsum("ij,ij->i", No, Po - Po.mean(axis=0)) < 0
+        No[flip] *= -1
+        n_seed = min(len(sel), max(30, int(round(config.n_seeds * counts[o] / total))))
+        seeds = np.sort(rng.choice(len(sel), n_seed, replace=False))
+        pairs = _thin_pairs(Po, _find_pairs(Po, No, seeds, config, smax), config)
+        n_pairs += len(pairs)
+        obj_rows = []
+        for i, j, alpha in pairs:
+            obj_rows += _grasps_for_pair(Po[i], Po[j], alpha, o, tree_all, P, support_plane, config)
+        if not obj_rows:
+            msgs.append(f"object {o}: no valid grasp ({len(pairs)} antipodal pairs, none collision-free)")
+        rows += obj_rows
+    t_pairs = time.perf_counter()
+    if not rows:
+        if not objects:
+            msgs.append("no object points (all object ids are 0): no grasps")
+        stats.update(n_pairs=n_pairs, n_candidates=0, n_grasps=0, seconds=time.perf_counter() - t0)
+        return GraspSet(EMPTY.copy(), tuple(msgs), stats)
+    G = np.stack(rows)
+    kept = nms(G, config.nms_translation_m, np.deg2rad(config.nms_rotation_deg))[: config.max_grasps]
+    out = G[kept]
+    stats.update(n_objects=len(objects), n_pairs=n_pairs, n_candidates=len(G), n_grasps=len(out),
+                 seconds_normals=t_norm - t0, seconds_pairs_and_collision=t_pairs - t_norm,
+                 seconds=time.perf_counter() - t0)
+    return GraspSet(out, tuple(msgs), stats)
