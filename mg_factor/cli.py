@@ -19,7 +19,10 @@ from mg_factor.errors import MGFactorError
 def _cmd_demo(args) -> int:
     from dataclasses import replace
 
-    from mg_factor.demo import DemoConfig, run_demo, write_demo_outputs
+    from mg_factor.apps.run_files import RunFiles
+
+    files = RunFiles.from_args(args)  # --out / --rerun checked before the heavy imports and any work
+    from mg_factor.demo import DemoConfig, run_demo
     from mg_factor.progress import Progress
 
     cfg = DemoConfig(seed=args.seed, n_views=args.views, preset=args.preset, family=args.family,
@@ -28,8 +31,9 @@ def _cmd_demo(args) -> int:
         cfg = replace(cfg, pipeline=replace(cfg.pipeline, scale=replace(cfg.pipeline.scale, estimator=args.scale_estimator)))
     progress = Progress(quiet=args.quiet)
     _check_demo_work(cfg, args.force)
-    result = run_demo(cfg, progress)
-    write_demo_outputs(result, Path(args.out))
+    with files:  # locks --out and writes into a staging folder swapped in at the end
+        result = run_demo(cfg, progress)
+        files.write(result)
     progress.log(f"wrote {Path(args.out) / 'report.json'}")
     print(json.dumps(_summary(result.report), indent=2))
     return 0
@@ -189,6 +193,8 @@ def _cmd_mast3r_infer(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from mg_factor.apps.run_files import add_output_options
+
     p = OneLineParser(prog="mg-factor", description=__doc__.splitlines()[0])
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = p.add_subparsers(dest="command", required=True)
@@ -213,6 +219,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="per-view scale estimator (default: median)")
     d.add_argument("--quiet", action="store_true", help="no progress lines")
     _add_pose_sigma(d)
+    add_output_options(d)
     d.set_defaults(func=_cmd_demo)
 
     b = sub.add_parser("bench", help="benchmarks (refinement, variances, matching, per-stage runtime) with ratios "

@@ -12,7 +12,6 @@ from mg_factor.errors import InputError
 from mg_factor.frontends.matching import MatchingConfig, match_predictions, matching_accuracy
 from mg_factor.frontends.simulator import SimulatorConfig, all_ordered_pairs, family_config, \
     simulate_correspondences, simulate_predictions
-from mg_factor.io.atomic import write_json
 from mg_factor.pipeline import PipelineResult, run_pipeline
 from mg_factor.progress import Progress
 
@@ -112,28 +111,11 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: Progress | None = None
 
 
 def write_demo_outputs(result: PipelineResult, out_dir: Path) -> None:
-    """Write plots, then report.json (atomically, last, so its presence means the run completed)."""
-    from mg_factor.evaluation.plots import plot_consistency, plot_depth_errors
-    from mg_factor.io.outputs import write_depth_maps, write_fused
+    """Write all result files with the figures into ``out_dir`` (staged, swapped in whole; report.json last).
 
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    # A report from an earlier run must not vouch for files this run is about to replace.
-    (out_dir / "report.json").unlink(missing_ok=True)
-    outputs = result.report.setdefault("outputs", {})
-    if result.cloud is not None:
-        paths = write_fused(out_dir, result.cloud)
-        outputs.update({k: str(v.relative_to(out_dir)) for k, v in paths.items()})
-    if result.depth_refined is not None:
-        scene = result.scene_refined or result.scene
-        paths = write_depth_maps(out_dir, scene, result.depth_refined, result.fusion_masks, result.cov_world)
-        outputs["depth"] = [str(p.relative_to(out_dir)) for p in paths]
-    # The same pixel sets as report.json's metrics (fused V_i, matched, fused_propagated, gt_covered).
-    plot = plot_depth_errors(result.scene, result.depth_stages(), result.pixel_sets, out_dir / "depth_errors.png")
-    if plot is not None:
-        result.report.setdefault("plots", {})["depth_errors"] = plot.name
-    if result.depth_stage1 is not None:
-        plot = plot_consistency(result.scene, result.depth_scaled, result.depth_refined, result.matches,
-                                out_dir / "consistency.png")
-        result.report.setdefault("plots", {})["consistency"] = plot.name
-    write_json(out_dir / "report.json", result.report)
+    For callers that already hold a result; commands use ``mg_factor.apps.run_files.RunFiles`` so that a bad or
+    busy ``--out`` fails before the run.
+    """
+    from mg_factor.io.outputs import OutputConfig, write_result_folder
+
+    write_result_folder(result, out_dir, OutputConfig(plots=True))

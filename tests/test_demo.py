@@ -11,7 +11,7 @@ from mg_factor.demo import DemoConfig, run_demo
 @pytest.fixture(scope="module")
 def report_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo")
-    assert main(["demo", "--out", str(out), "--views", "3", "--seed", "1", "--quiet"]) == 0
+    assert main(["demo", "--out", str(out), "--views", "3", "--seed", "1", "--quiet", "--plots"]) == 0
     return out
 
 
@@ -43,13 +43,14 @@ def test_cli_bad_input_is_one_line(capsys):
     assert len(err) == 1 and "error" in err[0]
 
 
-def test_failed_write_leaves_no_stale_report(tmp_path, monkeypatch):
+def test_failed_write_keeps_the_previous_complete_result(tmp_path, monkeypatch):
     from mg_factor import demo as demo_mod
     from mg_factor.io import outputs
 
     res = run_demo(DemoConfig(seed=0, n_views=2))
     demo_mod.write_demo_outputs(res, tmp_path)
-    assert (tmp_path / "report.json").exists()
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    report = (tmp_path / "report.json").read_text()
 
     def boom(*a, **k):
         raise OSError("disk full")
@@ -57,5 +58,7 @@ def test_failed_write_leaves_no_stale_report(tmp_path, monkeypatch):
     monkeypatch.setattr(outputs, "write_depth_maps", boom)
     with pytest.raises(OSError):
         demo_mod.write_demo_outputs(res, tmp_path)
-    # The old report is gone, so the folder no longer claims a complete result.
-    assert not (tmp_path / "report.json").exists()
+    # The run was staged: the folder still holds the earlier run, whole, and its report still vouches for it.
+    assert sorted(p.name for p in tmp_path.rglob("*")) == before
+    assert (tmp_path / "report.json").read_text() == report
+    assert not [p for p in tmp_path.parent.iterdir() if p.name.startswith(f".{tmp_path.name}.")]
