@@ -13,6 +13,8 @@ and turns a selection of view ids into a :class:`mg_factor.types.Scene` at the w
 from __future__ import annotations
 
 import abc
+import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Sequence
@@ -88,17 +90,60 @@ def require_file(path: Path, what: str) -> Path:
     return path
 
 
-def read_rgb(path: Path) -> np.ndarray:
-    img = cv2.imread(str(require_file(path, "colour image")), cv2.IMREAD_COLOR)
+MAX_IMAGE_PIXELS = 64_000_000
+"""Largest image decoded, pixels (64 MP, e.g. 8000 x 8000): larger headers are refused before decoding."""
+
+
+def _decode_image(path: Path, what: str, flags: int) -> np.ndarray:
+    """Decode an image file with OpenCV, or InputError naming it. The decoder's own complaints (libpng
+    "Read Error", libjpeg warnings) are muted: the one-line error says what went wrong."""
+    path = require_file(path, what)
+    try:
+        buf = np.fromfile(path, dtype=np.uint8)
+    except OSError as e:
+        raise InputError(f"cannot read {what} {path}: {e.strerror or e}") from None
+    if buf.size == 0:
+        raise InputError(f"{what} {path} is empty")
+    with _muted_stderr():
+        try:
+            ok = cv2.haveImageReader(str(path))
+            img = cv2.imdecode(buf, flags) if ok else None
+        except cv2.error as e:
+            raise InputError(f"cannot decode {what} {path}: {' '.join(str(e).split())[:160]}") from None
     if img is None:
-        raise InputError(f"cannot decode colour image {path}")
+        raise InputError(f"cannot decode {what} {path}: not an image OpenCV reads, or truncated")
+    if img.shape[0] * img.shape[1] > MAX_IMAGE_PIXELS:
+        raise InputError(f"{what} {path} is {img.shape[1]}x{img.shape[0]}, above {MAX_IMAGE_PIXELS // 10**6} MP")
+    return img
+
+
+class _muted_stderr:
+    """Redirect file descriptor 2 to /dev/null inside the block (C libraries print there directly)."""
+
+    def __enter__(self):
+        try:
+            sys.stderr.flush()
+            self._saved = os.dup(2)
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, 2)
+            os.close(devnull)
+        except OSError:
+            self._saved = None
+        return self
+
+    def __exit__(self, *exc):
+        if self._saved is not None:
+            os.dup2(self._saved, 2)
+            os.close(self._saved)
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    img = _decode_image(path, "colour image", cv2.IMREAD_COLOR)
     return np.ascontiguousarray(img[..., ::-1])
 
 
 def read_uint16_depth(path: Path, metres_per_unit: float) -> np.ndarray:
-    raw = cv2.imread(str(require_file(path, "depth image")), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise InputError(f"cannot decode depth image {path}")
+    raw = _decode_image(path, "depth image", cv2.IMREAD_UNCHANGED)
     if raw.ndim != 2 or raw.dtype != np.uint16:
         raise InputError(f"depth image {path} is {raw.dtype} with shape {raw.shape}, expected single-channel uint16")
     return raw.astype(np.float32) * np.float32(metres_per_unit)
@@ -106,11 +151,12 @@ def read_uint16_depth(path: Path, metres_per_unit: float) -> np.ndarray:
 
 def load_matrix(path: Path, shape: tuple[int, ...], what: str) -> np.ndarray:
     """Load a .npy or whitespace text matrix and check its shape and finiteness."""
+    from mg_factor.io.safe_load import load_npy, text_matrix
+
     path = require_file(path, what)
-    try:
-        a = np.load(path) if path.suffix == ".npy" else np.loadtxt(path)
-    except Exception as e:  # noqa: BLE001 -- any parse failure is a bad input file
-        raise InputError(f"cannot read {what} {path}: {e}") from e
+    a = load_npy(path, what) if path.suffix == ".npy" else text_matrix(path, what)
+    if not (np.issubdtype(a.dtype, np.number) or a.dtype == bool) or np.iscomplexobj(a):
+        raise InputError(f"{what} {path} has dtype {a.dtype}, expected real numbers")
     a = np.asarray(a, dtype=np.float64)
     if a.shape != shape:
         raise InputError(f"{what} {path} has shape {a.shape}, expected {shape}")

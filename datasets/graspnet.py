@@ -88,6 +88,22 @@ def resolve_scene_dir(path) -> Path:
                      f"and no scenes/scene_XXXX inside (found: {', '.join(found) or 'nothing'})")
 
 
+def load_pose_stack(path: Path, what: str) -> np.ndarray:
+    """An N x 4 x 4 float pose array (.npy, no pickles, header checked before reading), finite."""
+    from mg_factor.io.safe_load import load_npy
+
+    a = load_npy(require_file(path, what), what)
+    if a.ndim != 3 or a.shape[1:] != (4, 4) or a.shape[0] < 1:
+        raise InputError(f"{what} {path} have shape {a.shape}, expected N x 4 x 4")
+    if not np.issubdtype(a.dtype, np.number) or np.iscomplexobj(a):
+        raise InputError(f"{what} {path} have dtype {a.dtype}, expected real numbers")
+    a = a.astype(np.float64)
+    bad = ~np.all(np.isfinite(a), axis=(1, 2))
+    if bad.any():
+        raise InputError(f"{what} {path}: pose(s) {np.flatnonzero(bad)[:5].tolist()} contain NaN/inf")
+    return a
+
+
 class _CameraFiles:
     """One camera folder of a scene: intrinsics, poses, image paths."""
 
@@ -98,16 +114,26 @@ class _CameraFiles:
             raise InputError(f"{scene_dir}: no {camera}/ folder (cameras present: {format_ids(have)})")
         self.camera = camera
         self.K = load_matrix(self.dir / "camK.npy", (3, 3), "intrinsics")
-        poses = np.load(require_file(self.dir / "camera_poses.npy", "camera poses"))
-        if poses.ndim != 3 or poses.shape[1:] != (4, 4):
-            raise InputError(f"camera poses {self.dir / 'camera_poses.npy'} have shape {poses.shape}, expected Nx4x4")
-        self.T_cam0_cam = poses.astype(np.float64)
+        self.T_cam0_cam = load_pose_stack(self.dir / "camera_poses.npy", "camera poses")
         self.T_table_cam0 = load_matrix(self.dir / "cam0_wrt_table.npy", (4, 4), "camera-0-to-table pose")
 
     @cached_property
-    def image_ids(self) -> list[int]:
+    def all_image_ids(self) -> list[int]:
+        """Ids of every rgb/NNNN.png, with or without a pose."""
         rgb = self.dir / "rgb"
-        ids = sorted(int(p.stem) for p in rgb.glob("*.png") if p.stem.isdigit()) if rgb.is_dir() else []
+        return sorted(int(p.stem) for p in rgb.glob("*.png") if p.stem.isdigit()) if rgb.is_dir() else []
+
+    @cached_property
+    def image_ids(self) -> list[int]:
+        """Ids of the images that have a pose in camera_poses.npy (a note is logged for those without)."""
+        ids = self.all_image_ids
+        unposed = [i for i in ids if i >= len(self.T_cam0_cam)]
+        if unposed:
+            import logging
+            logging.getLogger(__name__).warning(
+                "%s holds %d poses but rgb/ has %d image(s) beyond them (%s); those views are ignored",
+                self.dir / "camera_poses.npy", len(self.T_cam0_cam), len(unposed), format_ids(f"{i:04d}" for i in unposed[:5])
+                + (", ..." if len(unposed) > 5 else ""))
         return [i for i in ids if i < len(self.T_cam0_cam)]
 
     def T_table_cam(self, i: int) -> np.ndarray:
@@ -119,10 +145,13 @@ class _CameraFiles:
         meta = self.dir / "meta" / f"{i:04d}.mat"
         if not meta.is_file():
             return 1000.0  # GraspNet-1Billion stores millimetres everywhere; the .mat only confirms it
-        from scipy.io import loadmat
+        from mg_factor.io.safe_load import load_mat
 
-        f = float(np.asarray(loadmat(str(meta))["factor_depth"]).ravel()[0])
-        if not f > 0:
+        raw = np.asarray(load_mat(meta, ["factor_depth"], "GraspNet meta file")["factor_depth"])
+        if raw.size != 1 or not np.issubdtype(raw.dtype, np.number):
+            raise InputError(f"{meta}: factor_depth is a {raw.dtype} array of shape {raw.shape}, expected one number")
+        f = float(raw.ravel()[0])
+        if not (f > 0 and np.isfinite(f)):
             raise InputError(f"{meta}: factor_depth = {f}, expected > 0")
         return f
 
@@ -140,9 +169,7 @@ class GraspNetLoader(SceneLoader):
         self.cams = {c: _CameraFiles(self.root, c) for c in cams}
         self.T_kn_rs = None
         if config.camera == "both":
-            self.T_kn_rs = np.load(require_file(self.root / "rs_wrt_kn.npy", "RealSense-to-Kinect poses"))
-            if self.T_kn_rs.ndim != 3 or self.T_kn_rs.shape[1:] != (4, 4):
-                raise InputError(f"{self.root / 'rs_wrt_kn.npy'} has shape {self.T_kn_rs.shape}, expected Nx4x4")
+            self.T_kn_rs = load_pose_stack(self.root / "rs_wrt_kn.npy", "RealSense-to-Kinect poses")
 
     @property
     def name(self) -> str:
@@ -156,7 +183,13 @@ class GraspNetLoader(SceneLoader):
     def object_ids(self) -> list[int]:
         """0-based object ids from object_id_list.txt (label value = id + 1)."""
         path = require_file(self.root / "object_id_list.txt", "object id list")
-        return [int(x) for x in path.read_text().split()]
+        try:
+            ids = [int(x) for x in path.read_text().split()]
+        except (ValueError, UnicodeDecodeError) as e:
+            raise InputError(f"object id list {path}: expected whitespace-separated integers ({e})") from None
+        if any(i < 0 for i in ids):
+            raise InputError(f"object id list {path}: negative object ids {[i for i in ids if i < 0][:5]}")
+        return ids
 
     # ids ---------------------------------------------------------------
     def view_ids(self) -> list:
@@ -190,6 +223,12 @@ class GraspNetLoader(SceneLoader):
         missing = [v for v in ids if v not in have]
         if missing:
             show = sorted({(v[1] if isinstance(v, tuple) else v) for v in missing})
+            for cf in self.cams.values():
+                unposed = [i for i in show if i in cf.all_image_ids and i >= len(cf.T_cam0_cam)]
+                if unposed:
+                    raise InputError(f"{cf.dir / 'camera_poses.npy'} holds only {len(cf.T_cam0_cam)} poses (views "
+                                     f"0000-{len(cf.T_cam0_cam) - 1:04d}); requested view(s) "
+                                     f"{format_ids(f'{i:04d}' for i in unposed)} have an image but no pose")
             cams = ", ".join(f"{c}: {format_ids(f'{i:04d}' for i in cf.image_ids)}" for c, cf in self.cams.items())
             raise InputError(f"{self.root}: requested view(s) {format_ids(f'{i:04d}' for i in show)} have no "
                              f"images (rgb/NNNN.png); views with images -- {cams}")
