@@ -54,6 +54,28 @@ class RGBDSequenceLoader(SceneLoader):
             raise InputError(f"{root} is not an RGB-D sequence: no frame-NNNNNN.pose.txt files "
                              f"(found: {', '.join(found) or 'nothing'})")
         self.K = load_matrix(root / config.intrinsics_file, (3, 3), "intrinsics")
+        unposed = self._unposed_frames()
+        if unposed:
+            import logging
+            logging.getLogger(__name__).warning(
+                "%s: %d colour image(s) have no pose file and are ignored (frames %s)", root, len(unposed),
+                format_ids(unposed[:5]) + (", ..." if len(unposed) > 5 else ""))
+
+    def _unposed_frames(self) -> list[int]:
+        """Frame numbers with a colour image but no frame-NNNNNN.pose.txt."""
+        out = set()
+        for p in self.root.glob("frame-*.color.*"):
+            num = p.name[len("frame-"):].split(".", 1)[0]
+            if num.isdigit() and int(num) not in self._pose_files:
+                out.add(int(num))
+        return sorted(out)
+
+    def check_view_ids(self, view_ids: Sequence) -> list:
+        unposed = [v for v in view_ids if isinstance(v, int) and v in set(self._unposed_frames())]
+        if unposed:
+            raise InputError(f"{self.root}: frame(s) {format_ids(unposed)} have a colour image but no pose file "
+                             f"(frame-NNNNNN.pose.txt)")
+        return super().check_view_ids(view_ids)
 
     @property
     def name(self) -> str:
