@@ -213,7 +213,7 @@ def test_unreadable_and_missing_files(tmp_path):
     with pytest.raises(InputError, match=r"nope\.npz: prediction file not found"):
         load_predictions(tmp_path / "nope.npz")
     (tmp_path / "junk.npz").write_bytes(b"not a zip file")
-    with pytest.raises(InputError, match=r"junk\.npz: not a readable \.npz"):
+    with pytest.raises(InputError, match=r"junk\.npz' is a text file, not a \.npz archive"):
         load_predictions(tmp_path / "junk.npz")
     (tmp_path / "empty").mkdir()
     with pytest.raises(InputError, match="holds no .npz"):

@@ -11,7 +11,6 @@ unless asked to run the network. Tests pass a stand-in model with the same call 
 """
 from __future__ import annotations
 
-import zipfile
 from dataclasses import dataclass
 from itertools import permutations
 from pathlib import Path
@@ -238,16 +237,17 @@ _HEADER_KEYS = ("format", "format_version", "view_names", "orig_hw", "work_hw", 
 
 
 class _File:
-    """Key access to an opened ``.npz`` with errors naming the file and key."""
+    """Key access to an opened ``.npz`` with errors naming the file and key. Each array's header is checked
+    against the expected shape (sizes declared by the header keys) before the array is allocated, so a
+    forged or corrupt header is refused without reading it."""
 
     def __init__(self, path: Path):
+        from mg_factor.io.safe_load import NpzReader
+
         self.path = path
-        try:
-            self.z = np.load(path, allow_pickle=False)
-        except FileNotFoundError:
-            raise InputError(f"{path}: prediction file not found") from None
-        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
-            raise InputError(f"{path}: not a readable .npz prediction file ({e})") from None
+        if not Path(path).exists():
+            raise InputError(f"{path}: prediction file not found")
+        self.z = NpzReader(path, "prediction file")
         missing = [k for k in _HEADER_KEYS + _PER_PAIR if k not in self.z.files]
         if missing:
             raise InputError(f"{path}: missing key(s) {missing} (see docs/mast3r_format.md)")
@@ -256,10 +256,11 @@ class _File:
         return InputError(f"{self.path}: key '{key}' {msg}")
 
     def get(self, key: str, shape: Sequence[Optional[int]], kind: str = "f") -> np.ndarray:
-        try:
-            a = self.z[key]
-        except (ValueError, OSError, zipfile.BadZipFile) as e:
-            raise self.err(key, f"cannot be read ({e})") from None
+        hshape, hdtype = self.z.header(key)
+        if len(hshape) != len(shape) or any(s is not None and s != d for s, d in zip(shape, hshape)):
+            want = "x".join("*" if s is None else str(s) for s in shape)
+            raise self.err(key, f"has shape {hshape}, expected {want} (from the file's header keys)")
+        a = self.z.get(key)
         if a.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, a.shape)):
             want = "x".join("*" if s is None else str(s) for s in shape)
             raise self.err(key, f"has shape {a.shape}, expected {want}")
