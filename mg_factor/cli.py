@@ -34,6 +34,8 @@ def _cmd_demo(args) -> int:
     with files:  # locks --out and writes into a staging folder swapped in at the end
         result = run_demo(cfg, progress)
         files.write(result)
+        if args.grasps:
+            _grasps_into(files.staging, progress)
     progress.log(f"wrote {Path(args.out) / 'report.json'}")
     print(json.dumps(_summary(result.report), indent=2))
     return 0
@@ -112,6 +114,32 @@ def _cmd_filter_grasps(args) -> int:
     return 0
 
 
+def _grasps_into(folder, progress=None) -> dict:
+    """Antipodal grasps on a written output folder -> grasps.npy / grasps.json there (``mg-factor grasps``)."""
+    from mg_factor.grasping.files import grasps_for_folder, write_grasps
+
+    gs, plane = grasps_for_folder(folder)
+    info = write_grasps(folder, gs, plane)
+    for m in gs.messages:
+        print(f"mg-factor grasps: note: {m}", file=sys.stderr)
+    if progress is not None:
+        progress.log(f"{len(gs.grasps)} grasps -> grasps.npy")
+    return info
+
+
+def _cmd_grasps(args) -> int:
+    from mg_factor.grasping.files import summary_json, write_graspnet_dump
+
+    info = _grasps_into(Path(args.out_dir))
+    if args.dump_graspnet:
+        paths = write_graspnet_dump(args.out_dir, args.dump_graspnet, args.scene_id, args.camera)
+        info["graspnet_dump"] = [str(p) for p in paths]
+    print(summary_json(info))
+    if "graspnet_dump" in info:
+        print(f"wrote {len(info['graspnet_dump'])} graspnetAPI dump files under {args.dump_graspnet}")
+    return 0
+
+
 def _cmd_reconstruct(args) -> int:
     from mg_factor.apps.reconstruct import ReconstructConfig, reconstruct
     from mg_factor.frontends.stereo import StereoConfig
@@ -126,6 +154,8 @@ def _cmd_reconstruct(args) -> int:
                             long_side_px=args.long_side, frontend=args.frontend, predictions=args.predictions,
                             stereo=scfg, pipeline=_pipeline_config(args))
     result = reconstruct(args.scene, Path(args.out), cfg, progress)
+    if args.grasps:
+        _grasps_into(Path(args.out), progress)
     progress.log(f"wrote {Path(args.out) / 'report.json'}")
     print(json.dumps(_summary(result.report), indent=2))
     return 0
@@ -219,6 +249,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="per-view scale estimator (default: median)")
     d.add_argument("--quiet", action="store_true", help="no progress lines")
     _add_pose_sigma(d)
+    d.add_argument("--grasps", action="store_true", help="also write antipodal grasps (grasps.npy, grasps.json; "
+                   "see `mg-factor grasps`)")
     add_output_options(d)
     d.set_defaults(func=_cmd_demo)
 
@@ -249,6 +281,15 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--reject-unknown-sigma", action="store_true",
                    help="also remove grasps whose contacts have no known sigma")
     g.set_defaults(func=_cmd_filter_grasps)
+    gg = sub.add_parser("grasps", help="weight-free antipodal grasps (GraspNet gripper, graspnetAPI GraspGroup "
+                        "array) on a demo/reconstruct output folder -> OUT_DIR/grasps.npy, grasps.json")
+    gg.add_argument("out_dir", help="output folder of demo / reconstruct (fused.npz, depth/)")
+    gg.add_argument("--dump-graspnet", default=None, metavar="ROOT",
+                    help="also write graspnetAPI dump files ROOT/scene_XXXX/<camera>/<ann_id>.npy (camera frames)")
+    gg.add_argument("--scene-id", type=int, default=0, help="GraspNet scene id of the dump (default: %(default)s)")
+    gg.add_argument("--camera", default="realsense", choices=["realsense", "kinect"],
+                    help="camera folder of the dump for views named by a bare annotation id (default: %(default)s)")
+    gg.set_defaults(func=_cmd_grasps)
     r = sub.add_parser("reconstruct", help="posed RGB views of a real capture (GraspNet-1Billion scene or RGB-D "
                        "sequence) -> metric depth maps, fused cloud, report.json (sensor depth used only for metrics)")
     r.add_argument("scene", help="GraspNet scene folder (scenes/scene_XXXX, or a root holding one scene) or an "
@@ -284,6 +325,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run even when the up-front estimate exceeds 30 min or 75%% of the memory")
     r.add_argument("--quiet", action="store_true", help="no progress lines")
     _add_pose_sigma(r)
+    r.add_argument("--grasps", action="store_true", help="also write antipodal grasps (grasps.npy, grasps.json; "
+                   "see `mg-factor grasps`)")
     r.set_defaults(func=_cmd_reconstruct)
     e = sub.add_parser("evaluate", help="ablation (scale recovery x refinement), view-count sweep, runtime "
                        "breakdown and COLMAP comparison on synthetic scenes (+ real captures) -> report folder")

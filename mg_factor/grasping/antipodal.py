@@ -5,9 +5,9 @@
    away from the point's object centroid.
 2. Per object (segmentation ids per point; without them Open3D DBSCAN clusters stand in), seed points p1
    are drawn and the ray p1 - s n1 is followed through the object: the nearest point p2 of the same object
-   within ``line_radius_m`` of the ray whose contact angles -- between the closing axis a = (p2 - p1)/|.|
+   within ``line_radius_m`` of the ray (on the first surface it meets) with the smallest contact angles -- between the closing axis a = (p2 - p1)/|.|
    and the inward normal -n1 at p1, and between a and the outward normal n2 at p2 -- are both within the
-   friction cone arctan(``friction_mu``) forms an antipodal pair.
+   friction cone arctan(``friction_mu``), forms an antipodal pair.
 3. Each pair gives ``n_approach`` approach directions around its axis; for each, the smallest GraspNet depth
    (0.01-0.04 m) whose fingers and palm (graspnetAPI's boxes, ``mg_factor.grasping.gripper``) hold no cloud
    point and stay above the support plane, and whose closing region holds at least ``min_points`` points,
@@ -48,6 +48,9 @@ class AntipodalConfig:
     """Open3D hybrid normal search neighbour cap (default 30)."""
     friction_mu: float = 0.5
     """Friction cone of the pair test: both contact angles <= arctan(mu) (default 0.5, 26.6 degrees)."""
+    max_surface_variation: float = 0.05
+    """Contacts need a locally flat surface: lambda_min / sum(lambda) of the normal's neighbourhood at most
+    this (default 0.05; edges and corners score higher, and their normals point between the faces)."""
     line_radius_m: float = 0.004
     """Largest distance of p2 from the ray through p1 along -n1 (default 0.004)."""
     min_contact_distance_m: float = 0.004
@@ -68,8 +71,9 @@ class AntipodalConfig:
     """Working-cloud points required in the closing region (graspnetAPI's empty threshold, default 10)."""
     collision_points: int = 1
     """Working-cloud points inside a finger or the palm that make a collision (default 1)."""
-    plane_margin_m: float = 0.0
-    """Boxes may reach this far below the support plane (default 0)."""
+    plane_clearance_m: float = 0.003
+    """Fingers and palm must stay this far above the support plane (default 0.003: reconstructed tables are
+    a few mm off, and graspnetAPI's table block has points on its top face)."""
     approach_weight: float = 0.1
     """w_a in the score: preference for approaching from above, only with a support plane (default 0.1)."""
     nms_translation_m: float = 0.03
@@ -118,10 +122,16 @@ def voxel_representatives(points: np.ndarray, voxel_m: float) -> np.ndarray:
     return np.sort(first)
 
 
-def estimate_normals(points: np.ndarray, radius: float, max_nn: int) -> np.ndarray:
+def estimate_normals(points: np.ndarray, radius: float, max_nn: int) -> tuple[np.ndarray, np.ndarray]:
+    """Open3D normals and the surface variation lambda_min / sum(lambda) of the same neighbourhoods
+    (0 on a plane, about 0.1-0.3 at edges and corners, where a normal says little about the contact)."""
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn))
-    return np.asarray(pcd.normals).copy()
+    param = o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn)
+    pcd.estimate_covariances(param)
+    ev = np.linalg.eigvalsh(np.asarray(pcd.covariances))
+    variation = ev[:, 0] / np.maximum(ev.sum(axis=1), 1e-18)
+    pcd.estimate_normals(param)
+    return np.asarray(pcd.normals).copy(), variation
 
 
 def cluster_objects(points: np.ndarray, eps: float = 0.01, min_points: int = 10) -> np.ndarray:
@@ -134,7 +144,8 @@ def _find_pairs(P: np.ndarray, N: np.ndarray, seeds: np.ndarray, config: Antipod
     """(i, j, alpha) of antipodal pairs with seed i, for one object's points P and outward normals N.
 
     The ray p1 - s n1 is sampled every ``line_radius_m``; the nearest object point of each sample (within
-    ``line_radius_m``) is a candidate p2, and the first candidate along the ray inside the cone wins."""
+    ``line_radius_m``) is a candidate p2; of the candidates inside the cone on the first surface the ray
+    meets, the most antipodal one wins."""
     tree = cKDTree(P)
     step = config.line_radius_m
     s = np.arange(config.min_contact_distance_m, smax + 1e-9, step)
@@ -153,9 +164,12 @@ def _find_pairs(P: np.ndarray, N: np.ndarray, seeds: np.ndarray, config: Antipod
     alpha = np.arccos(np.clip(np.minimum(cos1, cos2), -1, 1))
     ok &= alpha <= np.arctan(config.friction_mu)
     has = ok.any(axis=1)
-    first = np.argmax(ok, axis=1)
+    # the most antipodal candidate of the first surface the ray meets (within 1 cm beyond its first hit)
+    first_s = s[np.argmax(ok, axis=1)]
+    ok &= s[None, :] <= first_s[:, None] + 0.01
+    best = np.argmin(np.where(ok, alpha, np.inf), axis=1)
     r = np.flatnonzero(has)
-    return [(int(seeds[k]), int(j[k, first[k]]), float(alpha[k, first[k]])) for k in r]
+    return [(int(seeds[k]), int(j[k, best[k]]), float(alpha[k, best[k]])) for k in r]
 
 
 def _thin_pairs(P: np.ndarray, pairs: list, config: AntipodalConfig) -> list:
@@ -234,7 +248,7 @@ def _grasps_for_pair(p1, p2, alpha, obj_id, tree_all: cKDTree, P_all: np.ndarray
         # world corner = R (corner) + c - d x  ->  height above the plane
         h = (np.einsum("dnj,kij,i->kdn", corners, R, up) + (c @ up + plane[3])
              - depths[None, :, None] * (R[:, :, 0] @ up)[:, None, None])
-        ok &= h.min(axis=2) >= -config.plane_margin_m
+        ok &= h.min(axis=2) >= config.plane_clearance_m
     rows = []
     base_score = 1.0 - np.tan(alpha) / config.friction_mu
     for k in np.flatnonzero(ok.any(axis=1)):
@@ -283,7 +297,8 @@ def generate_grasps(points: np.ndarray, object_ids: Optional[np.ndarray] = None,
     keep = voxel_representatives(P0, config.voxel_m)
     P = P0[keep]
     ids = (cluster_objects(P) if object_ids is None else np.asarray(object_ids, np.int64)[keep])
-    N = estimate_normals(P, config.normal_radius_m, config.normal_max_nn)
+    N, variation = estimate_normals(P, config.normal_radius_m, config.normal_max_nn)
+    flat = variation <= config.max_surface_variation
     stats["n_working"] = len(P)
     t_norm = time.perf_counter()
 
@@ -309,7 +324,9 @@ def generate_grasps(points: np.ndarray, object_ids: Optional[np.ndarray] = None,
         No[flip] *= -1
         n_seed = min(len(sel), max(30, int(round(config.n_seeds * counts[o] / total))))
         seeds = np.sort(rng.choice(len(sel), n_seed, replace=False))
-        pairs = _thin_pairs(Po, _find_pairs(Po, No, seeds, config, smax), config)
+        seeds = seeds[flat[sel][seeds]]
+        pairs = [p for p in _find_pairs(Po, No, seeds, config, smax) if flat[sel][p[1]]]
+        pairs = _thin_pairs(Po, pairs, config)
         n_pairs += len(pairs)
         obj_rows = []
         for i, j, alpha in pairs:

@@ -7,7 +7,8 @@
     DIR/fused.ply          x y z (double), red green blue (uchar), sigma (float, m), view (int)
     DIR/fused.npz          points N x 3 f8, colors N x 3 u1, sigma N f8, view N i4, pixel N x 2 i4, view_names
     DIR/depth/<view>.npz   depth H x W f4 (m, 0 = none), sigma H x W f4 (m, 0 = unknown), valid H x W bool,
-                           conf H x W f4 (C_hat), K 3 x 3, T_world_cam 4 x 4, name
+                           conf H x W f4 (C_hat), K 3 x 3, T_world_cam 4 x 4, name,
+                           instance_ids H x W i4 (when the views have labels; 0 = background)
     DIR/depth_errors.png, DIR/consistency.png   only with ``OutputConfig.plots`` (``--plots``)
 """
 from __future__ import annotations
@@ -93,6 +94,8 @@ def write_depth_maps(out_dir, scene, depth, valid: Optional[Sequence[np.ndarray]
             raise InputError(f"write_depth_maps: valid mask of view '{v.name}' is {ok.shape}, depth is {d.shape}")
         p = folder / f"{names[k]}.npz"
         more = dict(extra[k]) if extra is not None else {}
+        if v.instance_ids is not None:  # object id per pixel: `mg-factor grasps` labels cloud points with it
+            more.setdefault("instance_ids", v.instance_ids)
         write_npz(p, compresslevel, depth=d.astype(np.float32), sigma=np.asarray(s, np.float32), valid=ok,
                   conf=depth.conf[k].astype(np.float32), K=v.K, T_world_cam=v.T_world_cam, name=np.array(v.name),
                   **more)

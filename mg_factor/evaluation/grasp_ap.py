@@ -1,0 +1,95 @@
+"""Grasp AP of clouds on synthetic scenes (exact meshes): ground-truth depth cloud vs ours, selections.
+
+``clouds_grasp_ap`` generates antipodal grasps on each cloud (``mg_factor.grasping``), optionally filters
+or ranks them by sigma, and scores them with ``SceneGraspEvaluator`` (GraspNet-1Billion's procedure on the
+scene's object meshes). The synthetic world is the table frame, so the support plane is z = 0 for every
+cloud alike; object ids come from the scene's instance labels through each point's view and pixel.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Mapping, Optional
+
+import numpy as np
+
+from mg_factor.evaluation.grasp_quality import GraspEvalConfig, SceneGraspEvaluator
+from mg_factor.fuse import FuseConfig, FusedCloud, merge_duplicates, segmentation_masks, unproject_views
+from mg_factor.grasping.antipodal import AntipodalConfig
+from mg_factor.grasping.scene import grasps_for_views
+from mg_factor.grasping.selection import SigmaRankConfig, filter_by_sigma, rank_by_sigma
+from mg_factor.grasps import GraspFilterConfig
+from mg_factor.types import DepthMaps, Scene
+
+SELECTIONS = ("plain", "filtered", "ranked")
+"""How grasps are selected before evaluation: as generated, sigma-filtered, sigma-ranked."""
+TABLE_PLANE = np.array([0.0, 0.0, 1.0, 0.0])
+
+
+@dataclass(frozen=True)
+class GraspBenchConfig:
+    """Grasp AP settings."""
+
+    generator: AntipodalConfig = field(default_factory=AntipodalConfig)
+    """Antipodal generator."""
+    evaluation: GraspEvalConfig = field(default_factory=GraspEvalConfig)
+    """GraspNet evaluation."""
+    filter: GraspFilterConfig = field(default_factory=GraspFilterConfig)
+    """Sigma filter (``mg_factor.grasps``)."""
+    ranking: SigmaRankConfig = field(default_factory=SigmaRankConfig)
+    """Sigma ranking (``mg_factor.grasping.selection``)."""
+
+
+def gt_depth_cloud(scene: Scene, fuse: FuseConfig = FuseConfig()) -> FusedCloud:
+    """The cloud of the views' exact depth under the same segmentation, merged on the fusion voxel
+    (no correspondence mask, no radius filter): the upper bound on geometry the detector can get."""
+    S = segmentation_masks(scene, fuse)
+    ref = DepthMaps(tuple(v.depth for v in scene.views), tuple(np.ones(v.hw, np.float32) for v in scene.views))
+    cloud = unproject_views(scene, ref, [S[k] & (v.depth > fuse.min_depth_m) for k, v in enumerate(scene.views)])
+    return merge_duplicates(cloud, fuse.merge_voxel_m)
+
+
+def cloud_grasps(cloud: FusedCloud, scene: Scene, config: GraspBenchConfig = GraspBenchConfig()):
+    """``GraspSet`` on a cloud of ``scene`` (ids from its instance maps, table plane z = 0)."""
+    return grasps_for_views(cloud.points, cloud.view, cloud.pixel, [v.T_world_cam for v in scene.views],
+                            [v.instance_ids for v in scene.views], TABLE_PLANE, config.generator)
+
+
+def select(grasps: np.ndarray, cloud: FusedCloud, how: str, config: GraspBenchConfig) -> np.ndarray:
+    if how == "plain":
+        return grasps
+    if how == "filtered":
+        return filter_by_sigma(grasps, cloud, config.filter)
+    if how == "ranked":
+        return rank_by_sigma(grasps, cloud, config.ranking)
+    raise ValueError(f"unknown selection {how!r}, choose from {SELECTIONS}")
+
+
+def clouds_grasp_ap(clouds: Mapping[str, FusedCloud], scene: Scene, object_meshes,
+                    selections=SELECTIONS, config: GraspBenchConfig = GraspBenchConfig(),
+                    evaluator: Optional[SceneGraspEvaluator] = None) -> dict:
+    """AP / precision@10 (percent) of every cloud x selection: {cloud: {selection: {...}}}.
+
+    ``clouds`` maps names (e.g. 'gt', 'refined', 'unrefined') to FusedClouds of ``scene``; selections
+    other than 'plain' need sigma (clouds without any known sigma report them as None)."""
+    ev = evaluator or SceneGraspEvaluator(object_meshes, config.evaluation)
+    out: dict = {}
+    for name, cloud in clouds.items():
+        t0 = time.perf_counter()
+        gs = cloud_grasps(cloud, scene, config)
+        t_gen = time.perf_counter() - t0
+        cell = {}
+        for how in selections:
+            if how != "plain" and not np.any(cloud.sigma > 0):
+                cell[how] = None
+                continue
+            t1 = time.perf_counter()
+            g = select(gs.grasps, cloud, how, config)
+            r = ev.evaluate(g)
+            cell[how] = {"ap": r["ap"], "precision_at_10": r["precision_at_10"], "n_grasps": int(len(g)),
+                         "n_evaluated": int(len(r["scores"])), "n_success_1.2": int(np.sum(r["scores"] > 0)),
+                         "n_collision": int(r["collision"].sum()), "seconds_eval": time.perf_counter() - t1}
+        cell["seconds_generation"] = t_gen
+        cell["messages"] = list(gs.messages)
+        out[name] = cell
+    return out

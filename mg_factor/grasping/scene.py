@@ -1,0 +1,95 @@
+"""From a fused cloud and its views to generator inputs: object id per point, camera centres, table plane.
+
+The fused cloud keeps, per point, the view and pixel of its representative observation; the object id is
+that pixel's instance label (``View.instance_ids``, saved as ``instance_ids`` in ``depth/<view>.npz``).
+The support plane is fitted (Open3D RANSAC) to the background pixels of the views' depth maps.
+"""
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import numpy as np
+import open3d as o3d
+
+from mg_factor.errors import InputError
+from mg_factor.grasping.antipodal import AntipodalConfig, GraspSet, generate_grasps
+
+
+def cloud_object_ids(view: np.ndarray, pixel: np.ndarray, instance_maps: Sequence[Optional[np.ndarray]]) -> Optional[np.ndarray]:
+    """Object id per cloud point from its (view, pixel) and the views' H x W instance maps; None when any
+    view lacks a map."""
+    if len(instance_maps) == 0 or any(m is None for m in instance_maps):
+        return None
+    view = np.asarray(view, np.int64)
+    pixel = np.asarray(pixel, np.int64)
+    if len(view) and (view.min() < 0 or view.max() >= len(instance_maps)):
+        raise InputError(f"cloud_object_ids: view index {int(view.max())} beyond {len(instance_maps)} instance maps")
+    ids = np.zeros(len(view), np.int64)
+    for k, m in enumerate(instance_maps):
+        sel = view == k
+        if sel.any():
+            m = np.asarray(m)
+            u, v = pixel[sel, 0], pixel[sel, 1]
+            if u.max() >= m.shape[1] or v.max() >= m.shape[0] or u.min() < 0 or v.min() < 0:
+                raise InputError(f"cloud_object_ids: pixels of view {k} fall outside its {m.shape} instance map")
+            ids[sel] = m[v, u]
+    return ids
+
+
+def fit_support_plane(points: np.ndarray, objects: Optional[np.ndarray] = None, distance_m: float = 0.005,
+                      seed: int = 0) -> Optional[np.ndarray]:
+    """Dominant plane (n, d) of background points, n oriented towards ``objects`` (their median side);
+    None when fewer than 100 points or no plane holds 30 % of them."""
+    P = np.asarray(points, float)
+    P = P[np.all(np.isfinite(P), axis=1)]
+    if len(P) < 100:
+        return None
+    if objects is not None and len(objects):
+        # the table is what the objects stand on: keep background within 0.5 m of them
+        c = np.median(objects, axis=0)
+        P = P[np.linalg.norm(P - c, axis=1) < 0.5]
+        if len(P) < 100:
+            return None
+    if len(P) > 50000:
+        P = P[np.random.default_rng(seed).choice(len(P), 50000, replace=False)]
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+    o3d.utility.random.seed(seed)
+    plane, inl = pcd.segment_plane(distance_m, 3, 200)
+    if len(inl) < 0.3 * len(P):
+        return None
+    plane = np.asarray(plane, float)
+    plane /= np.linalg.norm(plane[:3])
+    if objects is not None and len(objects) and np.median(objects @ plane[:3] + plane[3]) < 0:
+        plane = -plane
+    return plane
+
+
+def background_points(depths: Sequence[np.ndarray], Ks: Sequence[np.ndarray], T_world_cams: Sequence[np.ndarray],
+                      masks: Sequence[np.ndarray], stride: int = 4) -> np.ndarray:
+    """World points of the masked pixels (every ``stride``-th row and column) of the depth maps."""
+    out = []
+    for d, K, T, m in zip(depths, Ks, T_world_cams, masks):
+        d = np.asarray(d, float)[::stride, ::stride]
+        m = np.asarray(m, bool)[::stride, ::stride] & (d > 0) & np.isfinite(d)
+        v, u = np.nonzero(m)
+        z = d[v, u]
+        uu, vv = u * stride, v * stride
+        x = (uu - K[0, 2] - K[0, 1] * (vv - K[1, 2]) / K[1, 1]) / K[0, 0] * z
+        y = (vv - K[1, 2]) / K[1, 1] * z
+        pc = np.stack([x, y, z], 1)
+        out.append(pc @ T[:3, :3].T + T[:3, 3])
+    return np.concatenate(out) if out else np.zeros((0, 3))
+
+
+def grasps_for_views(points: np.ndarray, view: np.ndarray, pixel: np.ndarray,
+                     T_world_cams: Sequence[np.ndarray], instance_maps: Sequence[Optional[np.ndarray]] = (),
+                     support_plane: Optional[np.ndarray] = None,
+                     config: AntipodalConfig = AntipodalConfig()) -> GraspSet:
+    """``generate_grasps`` with object ids from the instance maps and normals facing the cameras."""
+    ids = cloud_object_ids(view, pixel, instance_maps) if len(instance_maps) else None
+    cams = np.asarray([np.asarray(T)[:3, 3] for T in T_world_cams]) if len(T_world_cams) else None
+    gs = generate_grasps(points, ids, view if cams is not None else None, cams, support_plane, config)
+    if ids is None:
+        gs = GraspSet(gs.grasps, gs.messages + ("no instance labels: objects are DBSCAN clusters of the cloud",),
+                      gs.stats)
+    return gs

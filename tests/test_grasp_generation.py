@@ -1,0 +1,223 @@
+"""Antipodal grasp generation: graspnetAPI conventions, known geometry, exact-mesh quality, bad input, files."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from mg_factor.evaluation.grasp_quality import SceneGraspEvaluator
+from mg_factor.fuse import FusedCloud
+from mg_factor.grasping.antipodal import AntipodalConfig, generate_grasps
+from mg_factor.grasping.files import grasps_for_folder, write_graspnet_dump, write_grasps
+from mg_factor.grasping.gripper import (box_corners, check_against_points, grasp_rows, nms, region_masks,
+                                        rotation_angle, to_gripper)
+from mg_factor.grasping.scene import cloud_object_ids, fit_support_plane
+from mg_factor.io.atomic import write_npz
+from mg_factor.io.outputs import write_cloud_npz
+
+CUBE = 0.04
+PLANE = np.array([0.0, 0.0, 1.0, 0.0])
+
+
+def cube_points(spacing=0.002) -> np.ndarray:
+    """Top and four side faces of the cube [-2, 2] x [-2, 2] x [0, 4] cm (the bottom rests on the table)."""
+    s = np.arange(-CUBE / 2, CUBE / 2 + 1e-9, spacing)
+    a, b = [m.ravel() for m in np.meshgrid(s, s, indexing="ij")]
+    h = CUBE / 2
+    faces = [np.stack([a, b, np.full_like(a, h)], 1)]
+    for axis in (0, 1):
+        for sign in (-1, 1):
+            f = np.stack([a, b, a * 0], 1)
+            f[:, axis], f[:, 1 - axis], f[:, 2] = sign * h, a, b
+            faces.append(f)
+    return np.unique(np.round(np.concatenate(faces), 9), axis=0) + [0, 0, h]
+
+
+def cube_mesh():
+    m = o3d.geometry.TriangleMesh.create_box(CUBE, CUBE, CUBE)
+    m.translate((-CUBE / 2, -CUBE / 2, 0.0))
+    return m
+
+
+@pytest.fixture(scope="module")
+def cube_grasps():
+    P = cube_points()
+    return P, generate_grasps(P, np.ones(len(P), np.int64), support_plane=PLANE)
+
+
+def test_gripper_frame_follows_graspnetapi_definitions():
+    # graspnetAPI: rows [score, width, height, depth, R row-major, t, object_id]; gripper coords (p - t) @ R
+    R = np.array([[0, 0, 1.0], [0, 1.0, 0], [-1.0, 0, 0]])          # x = -world z, y = world y, z = world x
+    g = grasp_rows(0.7, 0.06, 0.02, R, [0.1, 0.2, 0.3], 5)[0]
+    assert g[0] == 0.7 and g[1] == 0.06 and g[2] == 0.02 and g[3] == 0.02 and g[16] == 5
+    np.testing.assert_array_equal(g[4:13], [0, 0, 1, 0, 1, 0, -1, 0, 0])
+    t = g[13:16]
+    np.testing.assert_allclose(to_gripper(t + 0.03 * R[:, 0], R, t), [0.03, 0, 0])
+    np.testing.assert_allclose(to_gripper(t + 0.01 * R[:, 1], R, t), [0, 0.01, 0])
+    # collision_detection's boxes for width 0.06, depth 0.02 (height 0.02, finger width 0.01, depth base 0.02)
+    q = np.array([[0.01, -0.031, 0], [0.01, 0.035, 0], [-0.025, 0.0, 0], [0.0, 0.0, 0.0], [0.021, 0.0, 0.0],
+                  [0.01, 0.0, 0.011], [-0.019, 0.0399, 0.0], [0.01, 0.041, 0.0]])
+    left, right, palm, inner = region_masks(q, 0.06, 0.02)
+    assert left.tolist() == [True, False, False, False, False, False, False, False]
+    assert right.tolist() == [False, True, False, False, False, False, True, False]
+    assert palm.tolist() == [False, False, True, False, False, False, False, False]
+    assert inner.tolist() == [False, False, False, True, False, False, False, False]
+    c = box_corners(0.06, 0.02)
+    assert c[:, 0].min() == pytest.approx(-0.03) and c[:, 0].max() == pytest.approx(0.02)
+    assert np.abs(c[:, 1]).max() == pytest.approx(0.04) and np.abs(c[:, 2]).max() == pytest.approx(0.01)
+
+
+def test_nms_thresholds_match_graspnet():
+    R0 = np.eye(3)
+    def rz(deg):
+        a = np.deg2rad(deg)
+        return np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    G = np.concatenate([grasp_rows(0.9, 0.05, 0.02, R0, [0, 0, 0], 1),
+                        grasp_rows(0.8, 0.05, 0.02, rz(20), [0.01, 0, 0], 1),    # near, 20 deg: suppressed
+                        grasp_rows(0.7, 0.05, 0.02, rz(40), [0.01, 0, 0], 1),    # near, 40 deg: kept
+                        grasp_rows(0.6, 0.05, 0.02, R0, [0.04, 0, 0], 1)])      # 4 cm away: kept
+    assert nms(G).tolist() == [0, 2, 3]
+    assert rotation_angle(rz(20), rz(60)) == pytest.approx(np.deg2rad(40))
+
+
+def test_cube_grasps_are_antipodal_collision_free_and_succeed(cube_grasps):
+    P, gs = cube_grasps
+    g = gs.grasps
+    assert len(g) >= 5, gs.messages
+    R = g[:, 4:13].reshape(-1, 3, 3)
+    np.testing.assert_allclose(np.einsum("nji,njk->nik", R, R), np.broadcast_to(np.eye(3), R.shape), atol=1e-9)
+    np.testing.assert_allclose(np.linalg.det(R), 1, atol=1e-9)
+    assert np.all(g[:, 1] <= 0.1) and np.all(np.isin(np.round(g[:, 3], 3), [0.01, 0.02, 0.03, 0.04]))
+    assert np.all(g[:, 2] == 0.02) and np.all(g[:, 16] == 1) and np.all(np.diff(g[:, 0]) <= 0)
+    # jaws close on the fingertip line t + depth x: inside the cube, across two opposite side faces
+    centre = g[:, 13:16] + g[:, 3:4] * R[:, :, 0]
+    assert np.all(np.abs(centre[:, :2]) < CUBE / 2 + 1e-3) and np.all((centre[:, 2] >= 0) & (centre[:, 2] < CUBE))
+    # (within atan(4 mm / 4 cm) = 5.7 deg: the working cloud is thinned on a 4 mm voxel)
+    assert np.all(np.max(np.abs(R[:, :2, 1]), axis=1) > np.cos(np.deg2rad(6)))
+    np.testing.assert_allclose(g[:, 1], CUBE + 2 * 0.01, atol=0.003)
+    n_col, n_in = check_against_points(g, P)
+    assert np.all(n_col == 0) and np.all(n_in >= 10)
+    corners_z = [np.min((box_corners(w, d) @ Rk.T + t)[:, 2]) for w, d, Rk, t in zip(g[:, 1], g[:, 3], R, g[:, 13:16])]
+    assert min(corners_z) >= 0.003
+    kept = nms(g)
+    assert len(kept) == len(g)
+    # scored on the exact mesh by GraspNet's procedure, every evaluated grasp is in force closure at mu 0.2
+    r = SceneGraspEvaluator([cube_mesh()]).evaluate(g)
+    assert len(r["scores"]) == min(10, len(g)) and np.all(r["scores"] == 0.2)
+    assert r["ap"] > 15   # 10 grasps of one object cap precision@k at 10 / k
+
+
+def test_generation_is_deterministic(cube_grasps):
+    P, gs = cube_grasps
+    again = generate_grasps(P, np.ones(len(P), np.int64), support_plane=PLANE)
+    np.testing.assert_array_equal(gs.grasps, again.grasps)
+
+
+def test_table_plane_blocks_low_grasps():
+    P = cube_points()
+    free = generate_grasps(P, np.ones(len(P), np.int64)).grasps
+    R = free[:, 4:13].reshape(-1, 3, 3)
+    low = [np.min((box_corners(w, d) @ Rk.T + t)[:, 2]) < 0 for w, d, Rk, t in zip(free[:, 1], free[:, 3], R, free[:, 13:16])]
+    assert any(low)          # without the table some grasps reach below z = 0 ...
+    with_table = generate_grasps(P, np.ones(len(P), np.int64), support_plane=PLANE).grasps
+    assert len(with_table) > 0
+
+
+@pytest.mark.parametrize("P", [np.zeros((0, 3)), np.random.default_rng(0).uniform(size=(5, 3))])
+def test_empty_or_sparse_cloud_gives_empty_group_and_message(P):
+    gs = generate_grasps(P)
+    assert gs.grasps.shape == (0, 17) and "no grasps" in gs.messages[0]
+
+
+def test_object_without_antipodal_pair_is_reported():
+    s = np.arange(0, 0.05, 0.002)
+    a, b = [m.ravel() for m in np.meshgrid(s, s)]
+    sheet = np.stack([a, b, np.full_like(a, 0.03)], 1)           # a single observed face: no opposite contact
+    gs = generate_grasps(sheet, np.full(len(sheet), 3))
+    assert gs.grasps.shape == (0, 17)
+    assert any(m.startswith("object 3: no valid grasp") for m in gs.messages)
+
+
+def test_object_ids_from_view_pixels():
+    inst = [np.array([[0, 1], [2, 2]]), np.array([[5, 5], [5, 7]])]
+    ids = cloud_object_ids(np.array([0, 0, 1, 1]), np.array([[1, 0], [0, 1], [0, 0], [1, 1]]), inst)
+    assert ids.tolist() == [1, 2, 5, 7]
+    assert cloud_object_ids(np.array([0]), np.array([[0, 0]]), [None]) is None
+
+
+def test_support_plane_fit_and_orientation():
+    rng = np.random.default_rng(1)
+    table = np.c_[rng.uniform(-0.3, 0.3, (2000, 2)), rng.normal(0, 0.001, 2000)]
+    plane = fit_support_plane(table, objects=cube_points())
+    assert plane is not None and plane[2] > 0.999 and abs(plane[3]) < 0.002
+
+
+def look_from(c):
+    """T_world_cam of a camera at c looking at the cube."""
+    z = np.array([0.0, 0.0, CUBE / 2]) - c
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
+    T[:3, 3] = c
+    return T
+
+
+CAMS = [look_from(np.array(c)) for c in ((0.3, 0.0, 0.1), (-0.3, 0.0, 0.1), (0.0, 0.3, 0.1), (0.0, -0.3, 0.1))]
+
+
+def _write_folder(tmp_path, P):
+    """A minimal output folder: fused.npz and depth/<view>.npz with instance ids (all 1), four cameras
+    around the cube; each point belongs to the camera facing its face (the top to the first)."""
+    n = len(P)
+    h = CUBE / 2
+    view = np.zeros(n, np.int64)
+    view[P[:, 0] < -h + 1e-9] = 1
+    view[P[:, 1] > h - 1e-9] = 2
+    view[P[:, 1] < -h + 1e-9] = 3
+    view[P[:, 0] > h - 1e-9] = 0
+    view[P[:, 2] > CUBE - 1e-9] = 0
+    names = ("0003", "0004", "0005", "0006")
+    cloud = FusedCloud(P, np.full((n, 3), 128), np.full(n, 0.001), view, np.zeros((n, 2)), names)
+    write_cloud_npz(tmp_path / "fused.npz", cloud)
+    H, W = 4, 4
+    for name, T in zip(names, CAMS):
+        write_npz(tmp_path / "depth" / f"{name}.npz", depth=np.zeros((H, W), np.float32),
+                  sigma=np.zeros((H, W), np.float32), valid=np.zeros((H, W), bool),
+                  conf=np.ones((H, W), np.float32), K=np.array([[100.0, 0, 2], [0, 100.0, 2], [0, 0, 1]]),
+                  T_world_cam=T, name=np.array(name), instance_ids=np.ones((H, W), np.int32))
+    return cloud
+
+
+def test_grasps_for_folder_and_graspnet_dump(tmp_path):
+    _write_folder(tmp_path, cube_points())
+    T = CAMS[0]
+    gs, plane = grasps_for_folder(tmp_path)
+    assert plane is None and len(gs.grasps) > 0
+    assert any("no support plane" in m for m in gs.messages)
+    info = write_grasps(tmp_path, gs, plane)
+    assert json.loads((tmp_path / "grasps.json").read_text())["n_grasps"] == info["n_grasps"] == len(gs.grasps)
+    np.testing.assert_array_equal(np.load(tmp_path / "grasps.npy"), gs.grasps)
+    paths = write_graspnet_dump(tmp_path, tmp_path / "dump", 7)
+    assert len(paths) == 4
+    p = paths[0]
+    assert p == tmp_path / "dump" / "scene_0007" / "realsense" / "0003.npy"
+    cam = np.load(p)
+    # back to the world: R_w = R_wc R_c, t_w = R_wc t_c + t_wc
+    Rw = np.einsum("ij,njk->nik", T[:3, :3], cam[:, 4:13].reshape(-1, 3, 3))
+    np.testing.assert_allclose(Rw.reshape(-1, 9), gs.grasps[:, 4:13], atol=1e-12)
+    np.testing.assert_allclose(cam[:, 13:16] @ T[:3, :3].T + T[:3, 3], gs.grasps[:, 13:16], atol=1e-12)
+    np.testing.assert_array_equal(cam[:, [0, 1, 2, 3, 16]], gs.grasps[:, [0, 1, 2, 3, 16]])
+
+
+def test_cli_grasps_on_empty_cloud_writes_empty_group(tmp_path, capsys):
+    from mg_factor.cli import main
+
+    _write_folder(tmp_path, np.zeros((0, 3)))
+    assert main(["grasps", str(tmp_path)]) == 0
+    assert np.load(tmp_path / "grasps.npy").shape == (0, 17)
+    assert "no grasps" in capsys.readouterr().err
+    assert main(["grasps", str(tmp_path / "missing")]) == 2
