@@ -7,49 +7,58 @@ It returns the intermediate depth maps and a JSON-ready report; writing files is
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Optional, Sequence
 
 import numpy as np
-
-from dataclasses import replace
 
 from mg_factor.aggregate import aggregate_depths, filter_correspondences
 from mg_factor.config import PipelineConfig
 from mg_factor.errors import DegenerateError
 from mg_factor.evaluation.cloud_metrics import evaluate_fused, sigma_calibration
-from mg_factor.evaluation.metrics import consistency_mm, depth_metrics, match_masks, true_scales
-from mg_factor.fuse import FusedCloud, fuse, valid_masks
+from mg_factor.evaluation.metrics import (PIXEL_SET_DOC, PixelSets, consistency_mm, match_masks, pixel_set_metrics,
+                                          pixel_sets, true_scales)
+from mg_factor.fuse import FusedCloud, fuse, segmentation_masks, valid_masks
 from mg_factor.progress import Progress
-from mg_factor.refine import refine_depths
-from mg_factor.scale import pose_alignment_scales, recover_scales, typical_depth
+from mg_factor.refine import RefineResult, refine_depths
+from mg_factor.scale import ScaleResult, pose_alignment_scales, recover_scales, typical_depth
 from mg_factor.types import Correspondences, DepthMaps, PairPrediction, Scene
-from mg_factor.uncertainty import depth_sigmas
+from mg_factor.uncertainty import DepthUncertainty, depth_sigmas
 
 
 @dataclass
 class PipelineResult:
-    """Outputs of every stage (depth maps are per view, in metres)."""
+    """Outputs of every stage (depth maps are per view, in metres; masks are per view H x W bool)."""
 
     scene: Scene
     matches: list                      # tau_Q-filtered correspondences
     depth_hat: DepthMaps               # aggregated, up to scale
     depth_scaled: DepthMaps            # Z_tilde = s_i * Z_hat
     scales: tuple
+    scale_result: Optional[ScaleResult] = None      # triangulation-based scale recovery (diagnostics)
+    matched_masks: Optional[list] = None       # pixels holding a depth variable (rounded match pixels)
     depth_stage1: Optional[DepthMaps] = None   # after Stage I (None when refinement is off)
     depth_refined: Optional[DepthMaps] = None  # Z* with sigma (metres along the ray); = depth_scaled when off
     scene_refined: Optional[Scene] = None      # the scene with refined poses (same as scene when poses fixed)
+    refine_result: Optional[RefineResult] = None    # graph, theta, stats (None when refinement is off)
+    uncertainty: Optional[DepthUncertainty] = None  # marginal sigmas (None when refinement is off)
+    propagated_masks: Optional[list] = None    # pixels whose Z* is a propagated correction (no variable)
+    cov_world: Optional[list] = None           # free poses: per view {"cov_pixel", "cov_world"} of the variables
+    segmentation: Optional[list] = None        # S_i used by the fusion
     cloud: Optional[FusedCloud] = None         # fused, filtered cloud with per-point sigma
+    fusion_masks: Optional[list] = None        # V_i per view (of the final depth)
+    pixel_sets: Optional[PixelSets] = None     # the named sets of the final cloud (report.json metrics)
     cloud_unrefined: Optional[FusedCloud] = None  # the same fusion of depth_scaled (with a reference, when refining)
-    fusion_masks: Optional[list] = None        # V_i per view
+    fusion_masks_unrefined: Optional[list] = None  # V_i of depth_scaled (when cloud_unrefined was fused)
+    pixel_sets_unrefined: Optional[PixelSets] = None  # the named sets of cloud_unrefined
     report: dict = field(default_factory=dict)
-    extras: dict = field(default_factory=dict)
 
-
-def _metrics(scene: Scene, depth: DepthMaps, matches, masks) -> Optional[dict]:
-    if all(v.depth is None for v in scene.views):
-        return None
-    return depth_metrics(scene, depth, matches, masks)
+    def depth_stages(self) -> dict:
+        """{'scaled', 'stage1', 'refined'}: the depth after each stage that ran."""
+        out = {"scaled": self.depth_scaled}
+        if self.depth_stage1 is not None:
+            out.update(stage1=self.depth_stage1, refined=self.depth_refined)
+        return out
 
 
 def run_pipeline(scene: Scene, predictions: Sequence[PairPrediction], matches: Sequence[Correspondences],
@@ -62,16 +71,13 @@ def run_pipeline(scene: Scene, predictions: Sequence[PairPrediction], matches: S
     agg, valid = _aggregate_stage(scene, predictions, matches, config, progress, report)
     sres, scales = _scale_stage(scene, predictions, agg, valid, config, progress, report)
     depth_scaled = agg.depth.scaled(scales)
-    masks = match_masks(valid, len(scene), scene.hw)
-    m = _metrics(scene, depth_scaled, valid, masks)
-    if m is not None:
-        report["metrics"]["scaled"] = m
-    result = PipelineResult(scene, valid, agg.depth, depth_scaled, tuple(scales), report=report,
-                            extras={"masks": masks, "scale": sres, "depth_stages": {}})
+    result = PipelineResult(scene, valid, agg.depth, depth_scaled, tuple(scales), scale_result=sres,
+                            matched_masks=match_masks(valid, len(scene), scene.hw), report=report)
     result.depth_refined, result.scene_refined = depth_scaled, scene
     if config.run_refinement:
         _refine_stage(result, config, progress)
     _fuse_stage(result, config, progress)
+    _depth_metrics_stage(result)
     return result
 
 
@@ -150,18 +156,27 @@ def _refine_stage(result: PipelineResult, config: PipelineConfig, progress: Prog
     if unc.cov_world is not None:  # free poses: full 3x3 world covariance of every variable's point
         V = rres.graph.vars
         W = scene.hw[1]
-        result.extras["cov_world"] = [
+        result.cov_world = [
             {"cov_pixel": np.stack([V.pix_of_var[s] % W, V.pix_of_var[s] // W], 1).astype(np.int32),
              "cov_world": unc.cov_world[s].astype(np.float32)}
             for s in (np.flatnonzero(V.view_of_var == k) for k in range(len(scene)))]
     result.depth_stage1, result.depth_refined, result.scene_refined = rres.depth_stage1, depth_out, scene_out
-    result.extras.update(refine=rres, uncertainty=unc, depth_stages={"stage1": rres.depth_stage1, "refined": depth_out})
-    poses = [v.T_world_cam for v in scene_out.views]
-    for name, dm in (("stage1", rres.depth_stage1), ("refined", depth_out)):
-        m = _metrics(scene_out, dm, valid, result.extras["masks"])
-        if m is not None:
-            m["consistency_mm"] = consistency_mm(scene, dm, valid, poses)
-            report["metrics"][name] = m
+    result.refine_result, result.uncertainty = rres, unc
+    result.matched_masks = _variable_masks(rres, scene) or result.matched_masks
+    if rres.propagation is not None:
+        result.propagated_masks = [np.asarray(m, bool) for m in rres.propagation.mask]
+
+
+def _variable_masks(rres: RefineResult, scene: Scene) -> Optional[list]:
+    """Per view, the pixels of the per-pixel depth variables (None for other variable kinds)."""
+    V = getattr(rres.graph, "vars", None)
+    if V is None or getattr(V, "mode", None) != "pixel":
+        return None
+    H, W = scene.hw
+    masks = [np.zeros(H * W, bool) for _ in range(len(scene))]
+    for k in range(len(scene)):
+        masks[k][V.pix_of_var[V.view_of_var == k]] = True
+    return [m.reshape(H, W) for m in masks]
 
 
 def _fuse_stage(result: PipelineResult, config: PipelineConfig, progress: Progress) -> None:
@@ -169,17 +184,46 @@ def _fuse_stage(result: PipelineResult, config: PipelineConfig, progress: Progre
     scene, scene_out, depth_out, valid, report = (result.scene, result.scene_refined, result.depth_refined,
                                                   result.matches, result.report)
     with progress.stage("fusion", report["timings_s"]):
-        result.fusion_masks = valid_masks(scene_out, depth_out, valid, config.fuse)
-        result.cloud = fuse(scene_out, depth_out, valid, config.fuse)
+        # S_i once (MobileSAM is expensive), shared by the masks, the clouds and the pixel sets.
+        result.segmentation = segmentation_masks(scene, config.fuse)
+        result.fusion_masks = valid_masks(scene_out, depth_out, valid, config.fuse, result.segmentation)
+        result.cloud = fuse(scene_out, depth_out, valid, config.fuse, result.segmentation)
     progress.log(f"fused cloud: {len(result.cloud.points)} points")
+    result.pixel_sets = pixel_sets(scene, result.matched_masks, result.fusion_masks, result.segmentation,
+                                   result.propagated_masks)
     # Reference clouds always come from the input scene: with free poses the refined poses are estimates.
     fm = evaluate_fused(result.cloud, scene, config.fuse)
     if fm is None:
         return
     report["metrics"]["fused"] = fm
     if config.fuse_unrefined and config.run_refinement:
-        result.cloud_unrefined = fuse(scene, result.depth_scaled, valid, config.fuse)
+        result.fusion_masks_unrefined = valid_masks(scene, result.depth_scaled, valid, config.fuse,
+                                                    result.segmentation)
+        result.cloud_unrefined = fuse(scene, result.depth_scaled, valid, config.fuse, result.segmentation)
+        result.pixel_sets_unrefined = pixel_sets(scene, match_masks(valid, len(scene), scene.hw),
+                                                 result.fusion_masks_unrefined, result.segmentation)
         report["metrics"]["fused_unrefined"] = evaluate_fused(result.cloud_unrefined, scene, config.fuse)
     cal = sigma_calibration(result.cloud, scene) if config.run_refinement else None
     if cal is not None:
         report.setdefault("uncertainty", {}).update(cal)
+
+
+def _depth_metrics_stage(result: PipelineResult) -> None:
+    """Depth metrics of every stage on the named pixel sets of the output cloud (the same pixels for every
+    stage, so the stages compare like for like); the sets' meaning and sizes go to ``report['pixel_sets']``."""
+    scene, sets, report = result.scene, result.pixel_sets, result.report
+    report["pixel_sets"] = {**PIXEL_SET_DOC, "n_matched": _count(sets.matched), "n_fused": _count(sets.fused),
+                            "n_fused_propagated": _count(sets.propagated),
+                            "scored_on": "every stage on the sets of the output cloud"}
+    poses = [v.T_world_cam for v in result.scene_refined.views]
+    for name, dm in result.depth_stages().items():
+        m = pixel_set_metrics(scene, dm, sets)
+        if m is None:
+            return
+        # The scaled depth sits on the input poses, the refined stages on the refined ones.
+        c = consistency_mm(scene, dm, result.matches, None if name == "scaled" else poses)
+        report["metrics"][name] = {"consistency_mm": c, **m}
+
+
+def _count(masks) -> int:
+    return int(sum(int(np.count_nonzero(m)) for m in masks))

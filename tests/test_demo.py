@@ -22,8 +22,9 @@ def test_demo_report_has_scale_and_metrics(report_dir):
     assert max(rep["scale"]["per_view_rel_error"]) < 0.01
     assert len(rep["scale"]["baseline_rel_error"]) == 3
     m = rep["metrics"]["scaled"]
-    assert set(m) >= {"abs_rel", "median_abs_mm", "acc_1cm", "consistency_mm", "n_pixels"}
-    assert m["n_pixels"] > 1000 and m["median_abs_mm"] < 10 and m["acc_1cm"] > 0.8
+    assert set(m) >= {"consistency_mm", "matched", "fused", "fused_propagated", "gt_covered"}
+    assert set(m["matched"]) >= {"abs_rel", "median_abs_mm", "acc_1cm", "n_pixels"}
+    assert m["matched"]["n_pixels"] > 1000 and m["matched"]["median_abs_mm"] < 10 and m["matched"]["acc_1cm"] > 0.8
     assert rep["timings_s"]["scale_recovery"] > 0
     assert (report_dir / "depth_errors.png").stat().st_size > 1000
     assert not list(report_dir.rglob(".*"))  # atomic writes leave no hidden temporaries
@@ -32,7 +33,7 @@ def test_demo_report_has_scale_and_metrics(report_dir):
 def test_scaled_depth_really_is_metric():
     res = run_demo(DemoConfig(seed=2, n_views=3))
     for k, v in enumerate(res.scene.views):
-        ok = (v.depth > 0) & res.extras["masks"][k]
+        ok = (v.depth > 0) & res.matched_masks[k]
         ratio = np.median(res.depth_scaled.depth[k][ok] / v.depth[ok])
         assert abs(ratio - 1) < 0.01
 

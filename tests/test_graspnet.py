@@ -143,4 +143,5 @@ def test_reconstruct_cli_end_to_end(tmp_path):
     rep = json.loads((out / "report.json").read_text())
     assert len(rep["frontend"]["pairs"]) == 2 and len(rep["frontend"]["dropped_pairs"]) == 4
     assert all(abs(s - 1) < 0.01 for s in rep["scale"]["per_view"])  # stereo on metric poses is metric
-    assert rep["metrics"]["scaled"]["median_abs_mm"] < 8 and rep["metrics"]["scaled"]["acc_1cm"] > 0.6
+    scaled = rep["metrics"]["scaled"]["matched"]
+    assert scaled["median_abs_mm"] < 8 and scaled["acc_1cm"] > 0.6

@@ -32,12 +32,12 @@ def reconstruct(tmp_path, *args) -> dict:
 
 def assert_refinement_improves(report, max_refined_mm, min_refined_acc):
     m = report["metrics"]
-    before, after = m["scaled"], m["refined"]
+    before, after = m["scaled"]["matched"], m["refined"]["matched"]
     assert before["n_pixels"] == after["n_pixels"] > 5000
     assert after["median_abs_mm"] < before["median_abs_mm"] - 0.1, (before, after)
     assert after["acc_1cm"] > before["acc_1cm"] + 0.02, (before, after)
     assert after["median_abs_mm"] < max_refined_mm and after["acc_1cm"] > min_refined_acc
-    assert after["consistency_mm"] < before["consistency_mm"]
+    assert m["refined"]["consistency_mm"] < m["scaled"]["consistency_mm"]
     # Stereo depth is metric already (metric poses): triangulation scales stay within 2 % of 1.
     assert np.allclose(report["scale"]["per_view"], 1.0, atol=0.02)
 

@@ -53,9 +53,9 @@ def test_reconstruct_from_prediction_file(capture, tmp_path):
     m = rep["metrics"]
     # Scale recovery makes the simulated (roughly metric, 15 % spread) predictions metric, and refinement
     # makes the views consistent, measured against the exact depth stored in the sequence (1 mm quantised).
-    assert m["scaled"]["median_abs_mm"] < 6
+    assert m["scaled"]["matched"]["median_abs_mm"] < 6
     assert m["refined"]["consistency_mm"] < m["scaled"]["consistency_mm"] / 2
-    assert m["refined"]["median_abs_mm"] < m["scaled"]["median_abs_mm"]
+    assert m["refined"]["matched"]["median_abs_mm"] < m["scaled"]["matched"]["median_abs_mm"]
     assert (out / "fused.ply").exists()
 
 

@@ -9,7 +9,8 @@ import pytest
 
 from mg_factor.datasets.synthetic import SyntheticSceneConfig, make_tabletop_scene
 from mg_factor.errors import InputError
-from mg_factor.evaluation import report as rp
+from mg_factor.apps import compare as cmp
+from mg_factor.apps import evaluate as rp
 from mg_factor.io import colmap as cio
 from mg_factor.progress import Progress
 
@@ -68,10 +69,10 @@ def test_compare_colmap_on_an_exported_workspace(tmp_path):
     syn = make_tabletop_scene(3, SyntheticSceneConfig(n_views=3, width=256, height=144, azimuth_spread_deg=40.0,
                                                       elevation_range_deg=(45.0, 55.0)))
     cio.write_sparse_workspace(syn.scene, tmp_path / "ws")
-    assert rp.is_colmap_workspace(tmp_path / "ws")
-    scene = rp.load_colmap_workspace(tmp_path / "ws")
+    assert cmp.is_colmap_workspace(tmp_path / "ws")
+    scene = cmp.load_colmap_workspace(tmp_path / "ws")
     assert all(v.depth is None for v in scene.views)  # a COLMAP workspace has no reference depth
-    out = rp.compare_colmap(scene, tmp_path / "out", progress=Progress(quiet=True))
+    out = cmp.compare_colmap(scene, tmp_path / "out", progress=Progress(quiet=True))
     assert (tmp_path / "out" / "compare.json").exists() and (tmp_path / "out" / "compare.md").exists()
     assert out["ours"]["n_points"] > 10 * max(out["colmap_sparse"]["n_points"], 1)
     assert out["agreement"]["colmap_sparse_to_ours_median_mm"] < 10.0
@@ -82,6 +83,6 @@ def test_compare_colmap_on_an_exported_workspace(tmp_path):
 
 def test_not_a_workspace_is_input_error(tmp_path):
     with pytest.raises(InputError, match="not a COLMAP workspace"):
-        rp.load_colmap_workspace(tmp_path)
+        cmp.load_colmap_workspace(tmp_path)
     with pytest.raises(InputError, match="at least one synthetic seed"):
         rp.run_evaluation(tmp_path, rp.EvaluateConfig(seeds=()), Progress(quiet=True))

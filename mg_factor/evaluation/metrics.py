@@ -1,17 +1,24 @@
 """Depth and multi-view consistency metrics against ground truth (or sensor reference) depth.
 
 Evaluation pixels: a pixel counts when its estimated depth is > 0, its reference depth is > 0, and it is
-inside ``masks`` when given. The pipeline passes the valid-match masks (pixels with a tau_Q-filtered
-correspondence in another view), i.e. exactly the pixels that are unprojected into the fused cloud
-(paper eq. 13), so the numbers describe the geometry the grasp detector receives.
+inside the mask of a named pixel set (``PixelSets``). Every depth metric of report.json is given on:
+
+* ``matched``: pixels holding a depth variable (the rounded correspondence pixels; with per-pixel
+  refinement exactly the variables' pixels);
+* ``fused``: the fusion mask V_i, the pixels unprojected into the cloud (paper eq. 14), with
+  ``fused_propagated`` the part of it that holds no variable, whose depth comes from mask dilation and
+  propagated corrections (``FuseConfig.match_dilate_px``, ``RefineConfig.propagate_px``);
+* ``gt_covered``: the share of ground-truth pixels (reference depth inside the segmentation, plus the
+  table) that V_i covers.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Optional, Sequence
 
 import numpy as np
 
-from mg_factor.types import Correspondences, DepthMaps, Scene, backproject, transform
+from mg_factor.types import Correspondences, DepthMaps, Scene, backproject, depth_to_world, transform
 
 
 def match_masks(matches: Sequence[Correspondences], n_views: int, hw: tuple[int, int]) -> list[np.ndarray]:
@@ -63,15 +70,14 @@ def depth_errors(scene: Scene, depth: DepthMaps, masks: Optional[Sequence[np.nda
     return np.concatenate(est), np.concatenate(ref)
 
 
-def depth_metrics(scene: Scene, depth: DepthMaps, matches: Sequence[Correspondences],
-                  masks: Optional[Sequence[np.ndarray]] = None) -> dict:
-    """{abs_rel, median_abs_mm, acc_1cm, consistency_mm, n_pixels} (paper-style depth metrics).
+def depth_error_stats(scene: Scene, depth: DepthMaps, masks: Optional[Sequence[np.ndarray]] = None) -> dict:
+    """{n_pixels, abs_rel, median_abs_mm, acc_1cm} over the evaluation pixels inside ``masks``.
 
     abs_rel = mean |Z - Z_ref| / Z_ref; median_abs_mm = median |Z - Z_ref| in mm; acc_1cm = share of
-    pixels with |Z - Z_ref| < 1 cm; consistency_mm = median distance between matched 3D points.
+    pixels with |Z - Z_ref| < 1 cm (NaN without pixels).
     """
     est, ref = depth_errors(scene, depth, masks)
-    out = {"consistency_mm": consistency_mm(scene, depth, matches), "n_pixels": int(len(est))}
+    out = {"n_pixels": int(len(est))}
     if len(est):
         err = np.abs(est - ref)
         out.update(abs_rel=float(np.mean(err / ref)), median_abs_mm=float(np.median(err) * 1000),
@@ -79,6 +85,124 @@ def depth_metrics(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
     else:
         out.update(abs_rel=float("nan"), median_abs_mm=float("nan"), acc_1cm=float("nan"))
     return out
+
+
+def depth_metrics(scene: Scene, depth: DepthMaps, matches: Sequence[Correspondences],
+                  masks: Optional[Sequence[np.ndarray]] = None) -> dict:
+    """``depth_error_stats`` on ``masks`` plus consistency_mm (median distance between matched 3D points)."""
+    return {"consistency_mm": consistency_mm(scene, depth, matches), **depth_error_stats(scene, depth, masks)}
+
+
+# --------------------------------------------------------------------------- named pixel sets
+TABLE_BAND_M = 0.02
+"""Table pixels of labelled scenes: label 0 with the reference point within this of the world plane z = 0, m."""
+
+COVERED_TOL_M = 0.005
+"""``gt_covered.share_within_5mm``: a covered pixel also counts as accurate when |Z - Z_ref| is below this."""
+
+PIXEL_SET_DOC = {
+    "matched": "pixels holding a depth variable (rounded correspondence pixels; the refinement's variables)",
+    "fused": "V_i: the pixels unprojected into the cloud (before the radius filter and voxel merging)",
+    "fused_propagated": "V_i pixels holding no variable: depth from mask dilation / propagated corrections",
+    "gt_covered": "ground-truth pixels (reference depth in the segmentation, plus the table of labelled "
+                  f"scenes: label 0 within {TABLE_BAND_M * 100:g} cm of z = 0) that V_i covers",
+}
+"""What each set of ``pixel_set_metrics`` means (copied into report.json as ``pixel_sets``)."""
+
+
+@dataclass(frozen=True)
+class PixelSets:
+    """Per-view H x W bool masks of the named pixel sets (see module docstring).
+
+    Attributes:
+        matched: pixels holding a depth variable.
+        fused: V_i, the pixels that enter the cloud.
+        propagated: ``fused & ~matched``, fused pixels whose depth did not come from a variable.
+        reference: ground-truth pixels of the segmented objects and the table (None without reference depth).
+        segmented: the segmentation S_i (the part of ``reference`` the fusion is asked to cover).
+        corrected: the pixels that received a propagated refinement correction (None without refinement).
+    """
+
+    matched: tuple
+    fused: tuple
+    propagated: tuple
+    reference: Optional[tuple]
+    segmented: tuple
+    corrected: Optional[tuple] = None
+
+
+def table_pixels(scene: Scene, band_m: float = TABLE_BAND_M) -> Optional[list[np.ndarray]]:
+    """Table pixels of labelled scenes whose world frame is the table (synthetic scenes, GraspNet): label 0
+    with the *reference* point within ``band_m`` of z = 0. None when a view lacks labels or reference depth."""
+    if any(v.instance_ids is None or v.depth is None for v in scene.views):
+        return None
+    out = []
+    for v in scene.views:
+        z = depth_to_world(v.depth, v.K, v.T_world_cam)[..., 2]
+        out.append((v.instance_ids == 0) & (v.depth > 0) & (np.abs(z) < band_m))
+    return out
+
+
+def pixel_sets(scene: Scene, matched: Sequence[np.ndarray], fused: Sequence[np.ndarray],
+               segmented: Sequence[np.ndarray], corrected: Optional[Sequence[np.ndarray]] = None,
+               table_band_m: float = TABLE_BAND_M) -> PixelSets:
+    """The named sets from masks the pipeline has: matched (variables), fused (V_i), the segmentation S_i and
+    optionally the propagation mask; ``reference`` = (reference depth > 0) & (S_i | table)."""
+    matched = tuple(np.asarray(m, bool) for m in matched)
+    fused = tuple(np.asarray(m, bool) for m in fused)
+    segmented = tuple(np.asarray(m, bool) for m in segmented)
+    reference = None
+    if all(v.depth is not None for v in scene.views):
+        table = table_pixels(scene, table_band_m)
+        reference = tuple((v.depth > 0) & (segmented[k] | (table[k] if table is not None else False))
+                          for k, v in enumerate(scene.views))
+    return PixelSets(matched, fused, tuple(f & ~m for f, m in zip(fused, matched)), reference, segmented,
+                     None if corrected is None else tuple(np.asarray(c, bool) for c in corrected))
+
+
+def gt_coverage(scene: Scene, depth: DepthMaps, sets: PixelSets) -> Optional[dict]:
+    """``gt_covered``: share of the reference pixels that V_i covers (with an estimate > 0), also split into
+    the segmented part and the table, and the share covered with |Z - Z_ref| < 5 mm. None without reference."""
+    if sets.reference is None:
+        return None
+    table = table_pixels(scene)
+    n_ref = n_cov = n_acc = 0
+    n_seg = n_seg_cov = n_tab = n_tab_cov = 0
+    for k, v in enumerate(scene.views):
+        ref = sets.reference[k]
+        cov = ref & sets.fused[k] & (depth.depth[k] > 0)
+        acc = cov & (np.abs(depth.depth[k].astype(np.float64) - v.depth) < COVERED_TOL_M)
+        seg = ref & sets.segmented[k]
+        n_ref, n_cov, n_acc = n_ref + int(ref.sum()), n_cov + int(cov.sum()), n_acc + int(acc.sum())
+        n_seg, n_seg_cov = n_seg + int(seg.sum()), n_seg_cov + int((cov & seg).sum())
+        if table is not None:
+            tab = ref & table[k] & ~sets.segmented[k]
+            n_tab, n_tab_cov = n_tab + int(tab.sum()), n_tab_cov + int((cov & tab).sum())
+
+    def share(a, b):
+        return a / b if b else float("nan")
+
+    out = {"share": share(n_cov, n_ref), "share_within_5mm": share(n_acc, n_ref), "n_gt_pixels": n_ref,
+           "n_pixels": n_cov, "segmented_share": share(n_seg_cov, n_seg), "n_segmented_gt_pixels": n_seg}
+    if table is not None:
+        out.update(table_share=share(n_tab_cov, n_tab), n_table_gt_pixels=n_tab)
+    return out
+
+
+def pixel_set_metrics(scene: Scene, depth: DepthMaps, sets: PixelSets) -> Optional[dict]:
+    """Depth error statistics of ``depth`` on every named set; None without reference depth.
+
+    Returns {matched, fused (+ share_propagated), fused_propagated (+ n_corrected), gt_covered}.
+    """
+    if all(v.depth is None for v in scene.views):
+        return None
+    fused = depth_error_stats(scene, depth, sets.fused)
+    prop = depth_error_stats(scene, depth, sets.propagated)
+    fused["share_propagated"] = prop["n_pixels"] / fused["n_pixels"] if fused["n_pixels"] else float("nan")
+    if sets.corrected is not None:
+        prop["n_corrected"] = int(sum(int((p & c).sum()) for p, c in zip(sets.propagated, sets.corrected)))
+    return {"matched": depth_error_stats(scene, depth, sets.matched), "fused": fused, "fused_propagated": prop,
+            "gt_covered": gt_coverage(scene, depth, sets)}
 
 
 def true_scales(scene: Scene, zhat: DepthMaps) -> Optional[list[float]]:

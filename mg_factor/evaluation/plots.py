@@ -1,8 +1,9 @@
-"""Figures written next to the numbers: per-view depth error maps per stage, before/after consistency."""
+"""Figures written next to the numbers: per-view depth error maps per stage on the report's pixel sets,
+before/after consistency."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Mapping, Optional, Sequence
+from typing import Mapping, Optional
 
 import matplotlib
 
@@ -10,34 +11,57 @@ matplotlib.use("Agg")  # headless: never needs a display
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from mg_factor.evaluation.metrics import PixelSets  # noqa: E402
 from mg_factor.io.atomic import atomic_path  # noqa: E402
 from mg_factor.types import DepthMaps, Scene, backproject, transform  # noqa: E402
 
 
-def plot_depth_errors(scene: Scene, stages: Mapping[str, DepthMaps], path, masks: Optional[Sequence[np.ndarray]] = None,
+def _median_abs_mm(est: np.ndarray, ref: np.ndarray, mask: np.ndarray) -> float:
+    ok = mask & (est > 0) & (ref > 0)  # the evaluation-pixel rule of mg_factor.evaluation.metrics
+    return float(np.median(np.abs(est[ok].astype(np.float64) - ref[ok])) * 1000) if ok.any() else float("nan")
+
+
+def plot_depth_errors(scene: Scene, stages: Mapping[str, DepthMaps], sets: PixelSets, path,
                       vmax_mm: float = 10.0) -> Optional[Path]:
-    """Grid of |Z - Z_ref| maps (mm), one row per view, one column per stage. None without reference depth."""
-    if all(v.depth is None for v in scene.views):
+    """Grid of |Z - Z_ref| maps (mm) on the fused pixels V_i, one row per view, one column per stage.
+
+    The same pixel sets as report.json (``sets``): the map shows ``fused``; each panel lists the median on
+    ``matched``, ``fused`` and ``fused_propagated``; reference pixels the cloud does not cover (the complement
+    of ``gt_covered``) are grey. None without reference depth.
+    """
+    if sets.reference is None or all(v.depth is None for v in scene.views):
         return None
     n, m = len(scene), len(stages)
-    fig, axes = plt.subplots(n, m + 1, figsize=(3.2 * (m + 1), 1.9 * n), squeeze=False)
+    fig, axes = plt.subplots(n, m + 1, figsize=(3.4 * (m + 1), 2.3 * n), squeeze=False)
+    grey = np.array([0.72, 0.72, 0.72, 1.0])
+    cmap = plt.get_cmap("magma").with_extremes(bad=(1, 1, 1, 0))
     for k, v in enumerate(scene.views):
+        ref = v.depth if v.depth is not None else np.zeros(v.hw, np.float32)
+        gt = sets.reference[k]
         axes[k, 0].imshow(v.rgb)
         axes[k, 0].set_ylabel(v.name)
+        cov = gt & sets.fused[k]
+        axes[k, 0].set_xlabel(f"gt_covered {cov.sum() / max(gt.sum(), 1):.0%} of {int(gt.sum())} px", fontsize=7)
         for c, (name, dm) in enumerate(stages.items(), start=1):
-            ok = (dm.depth[k] > 0) & (v.depth is not None) & (v.depth > 0 if v.depth is not None else False)
-            if masks is not None:
-                ok &= masks[k]
+            est = dm.depth[k]
+            ok = sets.fused[k] & (est > 0) & (ref > 0)
             err = np.full(v.hw, np.nan)
-            err[ok] = np.abs(dm.depth[k][ok] - v.depth[ok]) * 1000
-            im = axes[k, c].imshow(err, vmin=0, vmax=vmax_mm, cmap="magma")
-            med = np.nanmedian(err) if ok.any() else np.nan
+            err[ok] = np.abs(est[ok].astype(np.float64) - ref[ok]) * 1000
+            ax = axes[k, c]
+            back = np.ones(v.hw + (4,))
+            back[gt & ~ok] = grey
+            ax.imshow(back)
+            im = ax.imshow(np.ma.masked_invalid(err), vmin=0, vmax=vmax_mm, cmap=cmap)
             if k == 0:
-                axes[k, c].set_title(name)
-            axes[k, c].set_xlabel(f"median {med:.1f} mm", fontsize=8)
+                ax.set_title(f"{name}: fused pixels V_i", fontsize=9)
+            meds = [_median_abs_mm(est, ref, msk[k]) for msk in (sets.matched, sets.fused, sets.propagated)]
+            ax.set_xlabel("median mm: matched {:.2f}\nfused {:.2f}, fused_propagated {:.2f}".format(*meds),
+                          fontsize=6.5)
     for ax in axes.ravel():
         ax.set_xticks([])
         ax.set_yticks([])
+    fig.suptitle("|Z - Z_ref| on the report.json pixel sets (fused = V_i, the pixels in the cloud); "
+                 "grey: ground-truth pixels not covered (gt_covered)", fontsize=9)
     fig.colorbar(im, ax=axes[:, 1:].ravel().tolist(), shrink=0.6, label="|depth error| (mm)")
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=90, format="png")

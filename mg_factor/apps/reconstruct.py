@@ -1,0 +1,144 @@
+"""``mg-factor reconstruct``: a real capture (GraspNet scene or RGB-D sequence) -> depth maps, fused cloud,
+report.json.
+
+Sensor depth, when the capture has it, is used only for the metrics (never by the estimator).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Optional
+
+from mg_factor.config import PipelineConfig
+from mg_factor.errors import InputError
+from mg_factor.frontends.stereo import StereoConfig
+from mg_factor.pipeline import PipelineResult
+from mg_factor.progress import Progress
+from mg_factor.types import Scene
+
+
+@dataclass(frozen=True)
+class ReconstructConfig:
+    """What ``mg-factor reconstruct`` loads and runs (the CLI options, one field each)."""
+
+    format: str = "auto"
+    """Capture layout: 'auto' (detect, default), 'graspnet' or 'rgbd-sequence'."""
+    camera: str = "realsense"
+    """GraspNet camera: 'realsense' (default), 'kinect' or 'both'."""
+    view_ids: Optional[tuple] = None
+    """View / frame ids to load; None (default): ``n_views`` coverage-sampled views."""
+    n_views: int = 5
+    """Number of coverage-sampled views when ``view_ids`` is None (default 5)."""
+    seed: int = 0
+    """View-sampling seed (default 0)."""
+    long_side_px: Optional[int] = 512
+    """Working resolution, long side in pixels (default 512)."""
+    frontend: str = "stereo"
+    """'stereo' (rectified SGBM, default) or 'mast3r' (a prediction file, ``predictions``)."""
+    predictions: Optional[str] = None
+    """MASt3R prediction file or folder for frontend 'mast3r' (docs/mast3r_format.md). Default None."""
+    stereo: StereoConfig = field(default_factory=StereoConfig)
+    """Stereo front-end settings."""
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    """Everything after the front end."""
+
+
+def run_reconstruct(scene_path, config: ReconstructConfig = ReconstructConfig(),
+                    progress: Optional[Progress] = None) -> PipelineResult:
+    """Load the capture, run the front end and the pipeline; the report gains capture / front-end metrics."""
+    from mg_factor.datasets.base import LoaderConfig, open_capture
+    from mg_factor.datasets.sampling import choose_view_ids
+    from mg_factor.frontends.stereo import run_stereo_frontend, stereo_report
+    from mg_factor.pipeline import run_pipeline
+
+    t0 = time.perf_counter()
+    progress = progress or Progress(quiet=True)
+    loader = open_capture(scene_path, config.format, config.camera, LoaderConfig(long_side_px=config.long_side_px))
+    ids = None if config.view_ids is None else list(config.view_ids)
+    ids = choose_view_ids(loader, ids, config.n_views, config.seed)
+    scene = loader.load(ids)
+    progress.log(f"loaded {len(scene)} views of {scene.name} at {scene.hw[1]}x{scene.hw[0]}: "
+                 f"{', '.join(v.name for v in scene.views)}")
+    timings = {}
+    pcfg = config.pipeline
+    if config.frontend == "mast3r":
+        preds, matches, frontend_report = _mast3r_frontend(config, scene, pcfg, progress, timings)
+    else:
+        with progress.stage("stereo_frontend", timings):
+            fr = run_stereo_frontend(scene, config.stereo, progress)
+        preds, matches, frontend_report = fr.predictions, fr.correspondences, stereo_report(scene, fr)
+    result = run_pipeline(scene, preds, matches, pcfg, progress=progress)
+    table_world = type(loader).__name__ == "GraspNetLoader"  # GraspNet's world is the table frame
+    real_capture_metrics(result, pcfg, table_world)
+    from mg_factor.demo import exact_truth_report
+
+    exact_truth_report(result)  # exact depth (sequence.json): matching accuracy as in the demo report
+    exact = all(v.depth is not None and v.depth_is_exact for v in scene.views)
+    result.report["timings_s"] = {**timings, **result.report["timings_s"], "total": time.perf_counter() - t0}
+    result.report["capture"] = {"path": str(loader.root), "format": type(loader).__name__, "camera": config.camera,
+                                "view_ids": [str(i) for i in ids], "depth_reference": "exact" if exact else "sensor depth (not exact)",
+                                "world_frame": "table (z up, table top at z = 0)" if table_world else "capture"}
+    result.report["frontend"] = frontend_report
+    return result
+
+
+def reconstruct(scene_path, out_dir, config: ReconstructConfig = ReconstructConfig(),
+                progress: Optional[Progress] = None) -> PipelineResult:
+    """``run_reconstruct``, then write the output folder (report.json last)."""
+    from mg_factor.demo import write_demo_outputs
+
+    result = run_reconstruct(scene_path, config, progress)
+    write_demo_outputs(result, Path(out_dir))
+    return result
+
+
+def _mast3r_frontend(config: ReconstructConfig, scene: Scene, pcfg: PipelineConfig, progress: Progress,
+                     timings: dict):
+    """Predictions from a MASt3R prediction file (docs/mast3r_format.md), matched by the dense matcher."""
+    from mg_factor.frontends.mast3r import load_predictions
+    from mg_factor.frontends.matching import MatchingConfig, match_predictions
+
+    if not config.predictions:
+        raise InputError("--frontend mast3r needs --predictions FILE (written by 'mg-factor mast3r-infer')")
+    pset = load_predictions(config.predictions, scene)
+    if tuple(pset.spec.work_hw) != tuple(scene.hw):
+        raise InputError(f"{config.predictions}: predictions are at {pset.spec.work_hw[1]}x{pset.spec.work_hw[0]} "
+                         f"but the views were loaded at {scene.hw[1]}x{scene.hw[0]}; pass --long-side to match")
+    with progress.stage("matching", timings):
+        matches = match_predictions(pset.predictions, MatchingConfig(tau_Q=pcfg.aggregate.tau_q))
+    return list(pset.predictions), matches, {"frontend": "mast3r", "predictions": str(config.predictions),
+                                              "n_pairs": len(pset.predictions)}
+
+
+def real_capture_metrics(result: PipelineResult, config: PipelineConfig, table_world: bool) -> None:
+    """Add to ``report['metrics']`` what sensor depth and labels allow beyond the pipeline's metrics:
+
+    * ``confident_pixels``: depth metrics of the scaled / Stage I / refined depth on the matched pixels whose
+      aggregated stereo confidence passes tau_C (the fusion pixels before segmentation); the default metrics
+      use every matched pixel, including ones where the stereo depth is only a hole-filled placeholder.
+    * ``table_plane`` (labelled captures with the table as world frame, i.e. GraspNet): distance to z = 0 of
+      the refined depth's points on table pixels of the fusion mask with segmentation 'all' (fusion's default
+      keeps objects only); see ``table_plane_residual``. ``table_plane_scaled``: the same before refinement.
+    """
+    from mg_factor.evaluation.metrics import depth_metrics, table_plane_residual
+    from mg_factor.fuse import valid_masks
+
+    scene, metrics = result.scene, result.report["metrics"]
+    if all(v.depth is None for v in scene.views):
+        return
+    conf_masks = [m & (c > config.fuse.tau_c) for m, c in zip(result.matched_masks, result.depth_scaled.conf)]
+    stages = {"scaled": result.depth_scaled, "stage1": result.depth_stage1, "refined": result.depth_refined}
+    metrics["confident_pixels"] = {k: depth_metrics(scene, d, result.matches, conf_masks)
+                                   for k, d in stages.items() if d is not None}
+    metrics["confident_pixels"]["pixels"] = f"matched and C_hat > tau_C = {config.fuse.tau_c:g}"
+    labelled = all(v.instance_ids is not None for v in scene.views)
+    if labelled and table_world:
+        fmask = valid_masks(result.scene_refined, result.depth_refined, result.matches,
+                            replace(config.fuse, segmentation="all"))
+        poses = [v.T_world_cam for v in result.scene_refined.views]
+        metrics["table_plane"] = table_plane_residual(scene, result.depth_refined, fmask, T_world_cam=poses)
+        metrics["table_plane_scaled"] = table_plane_residual(scene, result.depth_scaled, fmask)
+        if metrics["table_plane"] is not None:
+            metrics["table_plane"]["pixels"] = ("label 0 with sensor point within 3 cm of z = 0, in the fusion mask "
+                                                "with segmentation 'all'; refined depth")
