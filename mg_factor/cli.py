@@ -141,7 +141,10 @@ def _cmd_grasps(args) -> int:
 
 
 def _cmd_reconstruct(args) -> int:
-    from mg_factor.apps.reconstruct import ReconstructConfig, reconstruct
+    from mg_factor.apps.run_files import RunFiles
+
+    files = RunFiles.from_args(args)  # --out / --rerun checked before the heavy imports and any work
+    from mg_factor.apps.reconstruct import ReconstructConfig, run_reconstruct
     from mg_factor.frontends.stereo import StereoConfig
     from mg_factor.progress import Progress
 
@@ -153,9 +156,11 @@ def _cmd_reconstruct(args) -> int:
     cfg = ReconstructConfig(format=args.format, camera=args.camera, view_ids=ids, n_views=args.views, seed=args.seed,
                             long_side_px=args.long_side, frontend=args.frontend, predictions=args.predictions,
                             stereo=scfg, pipeline=_pipeline_config(args))
-    result = reconstruct(args.scene, Path(args.out), cfg, progress)
-    if args.grasps:
-        _grasps_into(Path(args.out), progress)
+    with files:  # locks --out and writes into a staging folder swapped in at the end
+        result = run_reconstruct(args.scene, cfg, progress)
+        files.write(result)
+        if args.grasps:
+            _grasps_into(files.staging, progress)
     progress.log(f"wrote {Path(args.out) / 'report.json'}")
     print(json.dumps(_summary(result.report), indent=2))
     return 0
@@ -327,6 +332,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_pose_sigma(r)
     r.add_argument("--grasps", action="store_true", help="also write antipodal grasps (grasps.npy, grasps.json; "
                    "see `mg-factor grasps`)")
+    add_output_options(r)
     r.set_defaults(func=_cmd_reconstruct)
     e = sub.add_parser("evaluate", help="ablation (scale recovery x refinement), view-count sweep, runtime "
                        "breakdown and COLMAP comparison on synthetic scenes (+ real captures) -> report folder")
@@ -374,6 +380,9 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--long-edge", type=int_in(*LONG_SIDE_PX), default=512, help="working long edge px (default: %(default)s)")
     m.add_argument("--quiet", action="store_true", help="no progress lines")
     m.set_defaults(func=_cmd_mast3r_infer)
+    from mg_factor.apps.batch import add_batch_parser
+
+    add_batch_parser(sub)
     return p
 
 

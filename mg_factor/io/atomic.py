@@ -118,13 +118,13 @@ def _sibling(out: Path, kind: str, tag: str = "") -> Path:
     return out.parent / f".{out.name}.mg-{kind}{('-' + tag) if tag else ''}"
 
 
-def check_output_dir(path) -> Path:
+def check_output_dir(path, markers: tuple = ("report.json",)) -> Path:
     """Validate an output folder before any work; return it as an absolute path.
 
     Refuses (``InputError``, one line naming the path) when the path or a parent is a file, when the folder
     (or the nearest existing parent, where it would be created) is not writable, or when it is an existing
-    non-empty folder that does not hold an mg-factor result (no ``report.json``), whose files a swap would
-    otherwise replace.
+    non-empty folder that holds none of ``markers`` (default ``report.json``: not an mg-factor result), whose
+    files a swap would otherwise replace.
     """
     out = Path(path).expanduser().absolute()
     if out.exists() and not out.is_dir():
@@ -142,9 +142,9 @@ def check_output_dir(path) -> Path:
         if not os.access(out, os.R_OK | os.W_OK | os.X_OK):
             raise InputError(f"output folder '{path}' is not writable")
         visible = [p.name for p in out.iterdir() if not p.name.startswith(".")]
-        if visible and "report.json" not in visible:
-            raise InputError(f"output folder '{path}' is not empty and holds no mg-factor result (no report.json); "
-                             "give a new or empty folder")
+        if visible and not set(markers) & set(visible):
+            raise InputError(f"output folder '{path}' is not empty and holds no mg-factor result (no "
+                             f"{' or '.join(markers)}); give a new or empty folder")
     return out
 
 
