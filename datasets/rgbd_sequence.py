@@ -5,19 +5,28 @@ Layout::
     intrinsics.K.txt                 3x3 colour intrinsics (depth registered to colour)
     frame-NNNNNN.color.png|.jpg      colour image
     frame-NNNNNN.depth.png           uint16 depth, ``depth_unit_m`` metres per unit (default mm), 0 = invalid
+    frame-NNNNNN.depth.npy           optional float depth in metres (0 or NaN = invalid); used instead of
+                                     the .png when present (no 1 mm quantisation)
+    frame-NNNNNN.label.png           optional uint8/uint16 instance ids (0 = table/background, k > 0 = object)
     frame-NNNNNN.pose.txt            4x4 camera -> world (T_world_cam), metres
+    sequence.json                    optional: {"depth_is_exact": true} marks the depth as exact ground
+                                     truth (synthetic scenes written by ``write_rgbd_sequence``)
 
 The world frame is the one of ``pose.txt``. View ids are the frame numbers (ints); view names are the
-six-digit frame strings. Sensor depth is attached as an evaluation reference only.
+six-digit frame strings. Depth is attached as an evaluation reference only; it is sensor depth unless
+``sequence.json`` declares it exact, in which case reports also carry the scale truth and the matching
+accuracy (as ``mg-factor demo`` does).
 """
 from __future__ import annotations
 
+import json
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
 from typing import Optional, Sequence
 
+import cv2
 import numpy as np
 
 from mg_factor.datasets.base import LoaderConfig, SceneLoader, format_ids, load_matrix, read_rgb, \
@@ -54,6 +63,7 @@ class RGBDSequenceLoader(SceneLoader):
             raise InputError(f"{root} is not an RGB-D sequence: no frame-NNNNNN.pose.txt files "
                              f"(found: {', '.join(found) or 'nothing'})")
         self.K = load_matrix(root / config.intrinsics_file, (3, 3), "intrinsics")
+        self.depth_is_exact = _read_metadata(root).get("depth_is_exact", False) is True
         unposed = self._unposed_frames()
         if unposed:
             import logging
@@ -119,11 +129,88 @@ class RGBDSequenceLoader(SceneLoader):
         if color is None:
             raise InputError(f"{self.root}: frame {i} has no colour image {stem}.color.png")
         rgb = read_rgb(color)
-        depth = None
+        depth = labels = None
         if self.config.load_depth:
-            dpath = self.root / f"{stem}.depth.png"
-            depth = read_uint16_depth(dpath, self.sconfig.depth_unit_m) if dpath.is_file() else None
-        return self._finish_view(stem[len("frame-"):], rgb, self.K, self.T_world_cam(i), depth, None)
+            fpath, dpath = self.root / f"{stem}.depth.npy", self.root / f"{stem}.depth.png"
+            if fpath.is_file():
+                depth = read_float_depth(fpath)
+            elif dpath.is_file():
+                depth = read_uint16_depth(dpath, self.sconfig.depth_unit_m)
+        lpath = self.root / f"{stem}.label.png"
+        if self.config.load_labels and lpath.is_file():
+            labels = read_labels(lpath)
+        view = self._finish_view(stem[len("frame-"):], rgb, self.K, self.T_world_cam(i), depth, labels)
+        return replace(view, depth_is_exact=True) if self.depth_is_exact and depth is not None else view
+
+
+def _read_metadata(root: Path) -> dict:
+    path = root / "sequence.json"
+    if not path.is_file():
+        return {}
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise InputError(f"cannot read {path}: {e}") from None
+    if not isinstance(meta, dict):
+        raise InputError(f"{path}: expected a JSON object such as {{\"depth_is_exact\": true}}")
+    return meta
+
+
+def read_float_depth(path: Path) -> np.ndarray:
+    """H x W float depth in metres from a .npy file; NaN -> 0 (invalid); negative or inf is an error."""
+    try:
+        a = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise InputError(f"cannot read float depth {path}: {e}") from None
+    if a.ndim != 2 or a.dtype.kind != "f":
+        raise InputError(f"float depth {path} is {a.dtype} with shape {a.shape}, expected H x W float metres")
+    a = np.nan_to_num(a.astype(np.float32), nan=0.0, posinf=-1.0, neginf=-1.0)
+    if np.any(a < 0):
+        raise InputError(f"float depth {path} has negative or infinite values (expected metres, 0/NaN = invalid)")
+    return a
+
+
+def read_labels(path: Path) -> np.ndarray:
+    """Single-channel instance-id image (uint8 / uint16) as int32."""
+    lab = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if lab is None or lab.ndim != 2 or lab.dtype not in (np.uint8, np.uint16):
+        raise InputError(f"label image {path} is not a single-channel uint8/uint16 image")
+    return lab.astype(np.int32)
+
+
+def write_rgbd_sequence(scene, folder, exact_depth: bool = True) -> Path:
+    """Write ``scene`` (views with depth) as a sequence folder: colour PNG, float depth .npy (metres),
+    labels when present, poses and intrinsics in full float precision, and ``sequence.json``.
+
+    Reading it back with ``load_rgbd_sequence`` gives the same RGB, K, poses, depth and labels bit for bit
+    (at the scene's own resolution, i.e. ``LoaderConfig(long_side_px=None)`` or the same long side).
+    """
+    from mg_factor.io.atomic import atomic_write, write_json
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    K0 = scene.views[0].K
+    if any(not np.array_equal(v.K, K0) for v in scene.views):
+        raise InputError(f"scene '{scene.name}': the sequence layout has one intrinsics file; views differ in K")
+    with atomic_write(folder / "intrinsics.K.txt", "w") as f:
+        np.savetxt(f, K0, fmt="%.17g")
+    for k, v in enumerate(scene.views):
+        stem = f"frame-{k:06d}"
+        ok, png = cv2.imencode(".png", np.ascontiguousarray(v.rgb[..., ::-1]))
+        with atomic_write(folder / f"{stem}.color.png") as f:
+            f.write(png.tobytes())
+        if v.depth is not None:
+            with atomic_write(folder / f"{stem}.depth.npy") as f:
+                np.save(f, v.depth.astype(np.float32))
+        if v.instance_ids is not None:
+            ok, png = cv2.imencode(".png", v.instance_ids.astype(np.uint16))
+            with atomic_write(folder / f"{stem}.label.png") as f:
+                f.write(png.tobytes())
+        with atomic_write(folder / f"{stem}.pose.txt", "w") as f:
+            np.savetxt(f, v.T_world_cam, fmt="%.17g")
+    write_json(folder / "sequence.json", {"depth_is_exact": bool(exact_depth), "source": scene.source,
+                                         "views": [v.name for v in scene.views]})
+    return folder
 
 
 def load_rgbd_sequence(root, view_ids: Optional[Sequence[int]] = None,

@@ -6,6 +6,8 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Optional
 
+import numpy as np
+
 from mg_factor.config import PipelineConfig
 from mg_factor.datasets.synthetic import SyntheticSceneConfig, make_tabletop_scene
 from mg_factor.errors import InputError
@@ -108,6 +110,36 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: Progress | None = None
                              "simulator": simulator_overrides(sim), "matcher": config.matcher}
     result.report["timings_s"]["total"] = time.perf_counter() - t0
     return result
+
+
+def export_capture(config: DemoConfig, folder) -> dict:
+    """Write the demo's synthetic scene and its simulated predictions as files a user's capture would be:
+    ``folder/sequence/`` (RGB-D sequence layout with float depth in metres, labels and
+    ``sequence.json`` declaring the depth exact) and ``folder/predictions.npz`` (docs/mast3r_format.md,
+    float32 throughout, at the scene's resolution).
+
+    ``mg-factor reconstruct folder/sequence --frontend mast3r --predictions folder/predictions.npz
+    --long-side <scene width>`` then runs on exactly the demo's inputs and reports the same numbers.
+    Returns the two paths and the reconstruct options to use.
+    """
+    from mg_factor.datasets.base import LoaderConfig
+    from mg_factor.datasets.rgbd_sequence import RGBDSequenceConfig, load_rgbd_sequence, write_rgbd_sequence
+    from mg_factor.frontends.mast3r import PredictionSet, ResizeSpec, write_predictions
+
+    if config.matcher != "dense":
+        raise InputError("export_capture: a prediction file is matched densely; use matcher 'dense'")
+    folder = Path(folder)
+    syn = make_tabletop_scene(config.seed, replace(config.scene, n_views=config.n_views))
+    _, sim = demo_simulator(config)
+    preds = simulate_predictions(syn.scene, all_ordered_pairs(len(syn.scene)), sim, config.seed)
+    seq = write_rgbd_sequence(syn.scene, folder / "sequence", exact_depth=True)
+    loaded = load_rgbd_sequence(seq, config=RGBDSequenceConfig(loader=LoaderConfig(long_side_px=None)))
+    H, W = syn.scene.hw
+    K = np.stack([v.K for v in loaded.views])
+    pset = PredictionSet(tuple(preds), ResizeSpec((H, W), (H, W), (1.0, 1.0), (0.0, 0.0)), K, K,
+                         tuple(v.name for v in loaded.views), source=f"mg-factor simulator ({syn.scene.source})")
+    path = write_predictions(folder / "predictions.npz", pset, descriptor_dtype="float32")
+    return {"sequence": str(seq), "predictions": str(path), "long_side": max(H, W)}
 
 
 def write_demo_outputs(result: PipelineResult, out_dir: Path) -> None:

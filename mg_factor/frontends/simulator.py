@@ -633,6 +633,8 @@ def _simulate_pair(gt: _GroundTruth, i: int, j: int, c: SimulatorConfig, seed: i
     rng_c = _rng(seed, i, j, _S_CONF)
     C_ii = 1.0 + c.conf_easy * np.exp(-c.conf_gain * lu_ci + c.conf_jitter_log_sigma * rng_c.standard_normal(Zi.shape))
     C_ij = 1.0 + c.conf_easy * np.exp(-c.conf_gain * lu_cj + c.conf_jitter_log_sigma * rng_c.standard_normal(Zj.shape))
+    # float32 like a network's output (and the prediction file), so a written scene reloads bit for bit
+    C_ii, C_ij = C_ii.astype(np.float32), C_ij.astype(np.float32)
     Q_ii, Q_ij = _pair_q(gt, i, j, seed, c)
     D_ii = D_ij = None
     if c.descriptors:
