@@ -179,7 +179,7 @@ def _cmd_evaluate(args) -> int:
     d = EvaluateConfig()
     cfg = EvaluateConfig(
         seeds=tuple(args.seeds) if args.seeds else d.seeds, n_views=args.views,
-        width=args.width, height=args.height, preset=args.preset,
+        width=args.width, height=args.height, preset=args.preset, families=_families(args.families),
         sweep_views=() if args.no_sweep else tuple(range(args.sweep_min, args.sweep_max + 1)),
         real_data=_default_real_data() if args.real_data is None else tuple(args.real_data),
         colmap=not args.no_colmap)
@@ -187,6 +187,15 @@ def _cmd_evaluate(args) -> int:
     keys = ("ablation", "ours", "colmap_sparse", "checks")
     print(json.dumps({k: summary.get(k) for k in keys}, indent=2, default=str))
     return 0
+
+
+def _families(names) -> tuple:
+    """--families: the listed simulator families, 'all' = every named family (random draws stay explicit)."""
+    from mg_factor.frontends.simulator import FAMILIES
+
+    if not names:
+        return ()
+    return tuple(dict.fromkeys(f for n in names for f in (FAMILIES if n == "all" else (n,))))
 
 
 def _cmd_compare_colmap(args) -> int:
@@ -343,6 +352,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--height", type=int_in(*LONG_SIDE_PX), default=288, help="synthetic image height px (default: %(default)s)")
     e.add_argument("--preset", default="smooth", choices=["smooth", "pixel_noise"],
                    help="simulator error preset (default: %(default)s)")
+    e.add_argument("--families", nargs="+", default=None, choices=[*FAMILIES, "random", "all"], metavar="FAMILY",
+                   help="front-end error families, each with its own ablation and pixel-set tables "
+                        f"({', '.join(FAMILIES)}, random, or all); the first gives the headline tables. "
+                        "Default: --preset only")
     e.add_argument("--sweep-min", type=int_in(2, 50), default=2, help="fewest views in the sweep (default: %(default)s)")
     e.add_argument("--sweep-max", type=int_in(2, 50), default=9, help="most views in the sweep (default: %(default)s)")
     e.add_argument("--no-sweep", action="store_true", help="skip the view-count sweep")
