@@ -6,7 +6,8 @@ Writes into one folder:
   ``colmap_dense`` or the reason it was skipped), each {chamfer_mm, fscore_5mm, completeness_5mm, ...}
   averaged over the synthetic scenes; ``view_sweep``; ``runtime_breakdown_s`` (median over runs);
   ``real`` (per real capture); ``checks`` (the claims below, measured); ``per_scene``.
-* ``ablation.csv``, ``view_sweep.csv``, ``runtime.csv``, ``per_scene.csv``.
+* ``families`` (per simulator family: ablation incl. the pixel-set depth metrics, checks).
+* ``ablation.csv``, ``families.csv``, ``view_sweep.csv``, ``runtime.csv``, ``per_scene.csv``.
 * ``report.md`` with the tables and the figures (PNG): ablation bars, view-count sweep, runtime breakdown,
   ours vs COLMAP (metrics and clouds), per-view depth error maps, before/after-refinement consistency.
 
@@ -59,7 +60,12 @@ class EvaluateConfig:
     height: int = 288
     """Synthetic image height, pixels (default 288)."""
     preset: str = "smooth"
-    """Simulator preset: 'smooth' or 'pixel_noise' (default 'smooth')."""
+    """Simulator preset: 'smooth' or 'pixel_noise' (default 'smooth'). Used when ``families`` is empty."""
+    families: tuple = ()
+    """Front-end error families (``mg_factor.frontends.simulator.FAMILIES`` or 'random', parameters drawn per
+    seed as in ``mg-factor demo --family``), each run on every seed with its own ablation and pixel-set table
+    (``summary['families']``); the first one also gives the headline tables, the sweep and the COLMAP
+    comparison. Default () = ``preset`` only."""
     sweep_views: tuple = (2, 3, 4, 5, 6, 7, 8, 9)
     """View counts of the sweep (default 2..9)."""
     sweep_seeds: tuple = (0,)
@@ -82,10 +88,14 @@ class EvaluateConfig:
 
 
 # --------------------------------------------------------------------------- stage helpers
-def _simulate(scene: Scene, preset: str, seed: int):
-    from mg_factor.demo import simulator_preset, synthetic_frontend
-    # The same front end as ``mg-factor demo``: simulated predictions + the dense matcher.
-    return synthetic_frontend(scene, simulator_preset(preset), seed)
+def _simulate(scene: Scene, family: str, seed: int):
+    """(drawn family name, predictions, correspondences): the front end of ``mg-factor demo --family``,
+    simulated predictions + the dense matcher; 'smooth' / 'pixel_noise' are the fixed presets."""
+    from mg_factor.demo import synthetic_frontend
+    from mg_factor.frontends.simulator import family_config
+
+    name, sim = family_config(family, seed)
+    return (name, *synthetic_frontend(scene, sim, seed))
 
 
 def stereo_frontend(scene: Scene, progress: Progress):
@@ -177,6 +187,16 @@ def evaluate_scene(scene: Scene, predictions, matches, front_end_s: float, confi
 
 
 # --------------------------------------------------------------------------- aggregation of runs
+def _family_summary(rows: Sequence[dict]) -> dict:
+    """Ablation (cloud metrics and the pixel-set depth metrics, mean over the family's scenes) and its checks."""
+    ablation = {c: mean_metrics([r["cells"][c] for r in rows if c in r["cells"]], PIXEL_SET_KEYS) for c in CELLS}
+    return {"ablation": ablation, "seeds": [r["seed"] for r in rows], "drawn": [r["family"] for r in rows],
+            "checks": _checks({"ablation": ablation}, []),
+            "refined_chamfer_below_unrefined_every_seed": bool(all(
+                r["cells"]["AB"]["chamfer_mm"] < r["cells"]["A"]["chamfer_mm"] for r in rows
+                if "AB" in r["cells"] and "A" in r["cells"]))}
+
+
 def _checks(summary: dict, sweep: list) -> dict:
     ab = summary["ablation"]
     c = {}
@@ -288,6 +308,19 @@ def _plots(out_dir: Path, summary: dict, sweep: list, first: Optional[dict], pro
     return figs
 
 
+def _ablation_table(ablation: dict) -> list:
+    """Markdown rows: per ablation cell, the cloud metrics and the correspondence consistency."""
+    L = ["| | scale recovery (A) | refinement (B) | Chamfer mm | F 5 mm | compl. 5 mm | compl. 1 cm | "
+         "median acc. mm | consistency mm |", "|---|---|---|---|---|---|---|---|---|"]
+    for c in CELLS:
+        m = ablation.get(c, {})
+        L.append(f"| {c} | {'x' if 'A' in c else '-'} | {'x' if 'B' in c else '-'} | {fmt(m.get('chamfer_mm'))} | "
+                 f"{fmt(m.get('fscore_5mm'), 3)} | {fmt(m.get('completeness_5mm'), 3)} | "
+                 f"{fmt(m.get('completeness_1cm'), 3)} | {fmt(m.get('median_accuracy_mm'))} | "
+                 f"{fmt(m.get('consistency_mm'))} |")
+    return L
+
+
 def _pixel_set_table(ablation: dict, title: str = "Depth error on the pixel sets (mean over synthetic scenes)") -> list:
     """Markdown rows: per ablation cell, depth error on matched / fused / fused_propagated and gt_covered."""
     L = [f"### {title}", "",
@@ -309,20 +342,25 @@ def _pixel_set_table(ablation: dict, title: str = "Depth error on the pixel sets
 def _markdown(summary: dict, figs: dict) -> str:
     L = ["# mg-factor evaluation", ""]
     cfg = summary["config"]
+    fams = list(summary["families"])
     L += [f"Synthetic scenes: seeds {cfg['seeds']}, {cfg['n_views']} views at {cfg['width']}x{cfg['height']}, "
-          f"simulator preset '{cfg['preset']}'. Metrics against exact depth under the fusion segmentation; "
+          f"simulator {'families' if cfg['families'] else 'preset'} {', '.join(repr(f) for f in fams)} (headline "
+          f"tables: '{fams[0]}'). Metrics against exact depth under the fusion segmentation; "
           "accuracy = distance of estimated points to the reference, completeness = share of reference "
           "points within 5 mm / 1 cm of the estimate.", ""]
-    L += ["## Ablation (mean over synthetic scenes)", "",
-          "| | scale recovery (A) | refinement (B) | Chamfer mm | F 5 mm | compl. 5 mm | compl. 1 cm | median acc. mm | consistency mm |",
-          "|---|---|---|---|---|---|---|---|---|"]
-    for c in CELLS:
-        m = summary["ablation"].get(c, {})
-        L.append(f"| {c} | {'x' if 'A' in c else '-'} | {'x' if 'B' in c else '-'} | {fmt(m.get('chamfer_mm'))} | "
-                 f"{fmt(m.get('fscore_5mm'), 3)} | {fmt(m.get('completeness_5mm'), 3)} | "
-                 f"{fmt(m.get('completeness_1cm'), 3)} | {fmt(m.get('median_accuracy_mm'))} | {fmt(m.get('consistency_mm'))} |")
+    L += [f"## Ablation (mean over synthetic scenes, family '{fams[0]}')", ""] + _ablation_table(summary["ablation"])
     L += ["", "Without (A) the per-view scale comes from the pose-alignment baseline.", ""]
     L += _pixel_set_table(summary["ablation"])
+    if len(fams) > 1:
+        L += ["## Simulator families", "",
+              "Each family on the same seeds and scenes; where refinement (B) loses, the table shows it.", ""]
+        for f, fs in summary["families"].items():
+            drawn = sorted(set(fs["drawn"]))
+            L += [f"### {f}" + (f" (drawn: {', '.join(drawn)})" if drawn != [f] else ""), ""]
+            L += _ablation_table(fs["ablation"])
+            L += ["", f"Refined Chamfer below unrefined (AB < A) on every seed: "
+                      f"{fmt(fs['refined_chamfer_below_unrefined_every_seed'])}.", ""]
+            L += _pixel_set_table(fs["ablation"], f"{f}: depth error on the pixel sets")
     if "ablation" in figs:
         L += ["![ablation](ablation.png)", ""]
     L += ["## Ours vs COLMAP (same views, same poses, same reference)", "",
@@ -398,23 +436,30 @@ def run_evaluation(out_dir, config: EvaluateConfig = EvaluateConfig(), progress:
     if not config.seeds:
         raise InputError("evaluate: at least one synthetic seed is needed")
     t_start = time.perf_counter()
-    per_scene, first = [], None
-    for k, seed in enumerate(config.seeds):
-        progress.log(f"ablation scene {k + 1}/{len(config.seeds)} (seed {seed})")
-        syn = _synthetic(seed, config.n_views, config)
-        t = time.perf_counter()
-        preds, matches = _simulate(syn.scene, config.preset, seed)
-        r = evaluate_scene(syn.scene, preds, matches, time.perf_counter() - t, config, progress,
-                           colmap=config.colmap, keep=(k == 0 and config.figures))
-        r["seed"] = seed
-        if "_arrays" in r:
-            r["_arrays"]["scene"] = syn.scene
-            first = r
-        per_scene.append(r)
+    groups = tuple(config.families) or (config.preset,)
+    # One rendering per seed: the families differ only in the front end's errors, not in the scene.
+    scenes = {seed: _synthetic(seed, config.n_views, config) for seed in config.seeds}
+    by_family, first = {}, None
+    for g, family in enumerate(groups):
+        rows = by_family.setdefault(family, [])
+        for k, seed in enumerate(config.seeds):
+            progress.log(f"ablation: family '{family}', scene {k + 1}/{len(config.seeds)} (seed {seed})")
+            syn = scenes[seed]
+            t = time.perf_counter()
+            drawn, preds, matches = _simulate(syn.scene, family, seed)
+            # COLMAP sees only the images, which every family shares: run it with the first family only.
+            r = evaluate_scene(syn.scene, preds, matches, time.perf_counter() - t, config, progress,
+                               colmap=config.colmap and g == 0, keep=(g == 0 and k == 0 and config.figures))
+            r.update(seed=seed, family=drawn)
+            if "_arrays" in r:
+                r["_arrays"]["scene"] = syn.scene
+                first = r
+            rows.append(r)
+    per_scene = by_family[groups[0]]
 
     summary: dict = {"config": {k: v for k, v in asdict(config).items() if k not in ("pipeline", "sparse")}}
-    summary["ablation"] = {c: mean_metrics([r["cells"][c] for r in per_scene if c in r["cells"]], PIXEL_SET_KEYS)
-                           for c in CELLS}
+    summary["families"] = {f: _family_summary(rows) for f, rows in by_family.items()}
+    summary["ablation"] = summary["families"][groups[0]]["ablation"]
     summary["ours"] = dict(summary["ablation"]["AB"])
     summary["ours"]["runtime_s"] = mean_of([r["timings_s"] for r in per_scene], "total_after_front_end")
     if config.colmap:
@@ -433,7 +478,7 @@ def run_evaluation(out_dir, config: EvaluateConfig = EvaluateConfig(), progress:
             progress.log(f"view sweep: seed {seed}, {n} views")
             sc = _subscene(syn.scene, n)
             t = time.perf_counter()
-            preds, matches = _simulate(sc, config.preset, seed)
+            _, preds, matches = _simulate(sc, groups[0], seed)
             r = evaluate_scene(sc, preds, matches, time.perf_counter() - t, config, progress, cells=("AB",),
                                colmap=False)
             runs_timings.append(r["timings_s"])
@@ -450,7 +495,8 @@ def run_evaluation(out_dir, config: EvaluateConfig = EvaluateConfig(), progress:
         summary["real"][Path(root).name] = _evaluate_real(Path(root), config, progress)
 
     summary["checks"] = _checks(summary, summary["view_sweep"])
-    summary["per_scene"] = [{k: v for k, v in r.items() if k != "_arrays"} for r in per_scene]
+    summary["per_scene"] = [{k: v for k, v in r.items() if k != "_arrays"} for rows in by_family.values()
+                            for r in rows]
     summary["wall_time_s"] = time.perf_counter() - t_start
 
     figs = _plots(out_dir, summary, summary["view_sweep"], first, progress) if config.figures else {}
@@ -458,9 +504,11 @@ def run_evaluation(out_dir, config: EvaluateConfig = EvaluateConfig(), progress:
     write_csv(out_dir / "ablation.csv", [{"cell": c, **summary["ablation"][c]} for c in CELLS])
     write_csv(out_dir / "view_sweep.csv", summary["view_sweep"])
     write_csv(out_dir / "runtime.csv", [{"stage": k, "median_s": v} for k, v in summary["runtime_breakdown_s"].items()])
-    write_csv(out_dir / "per_scene.csv", [{"scene": r["scene"], "cell": c, **_metric_row(m)}
+    write_csv(out_dir / "families.csv", [{"family": f, "cell": c, **fs["ablation"][c]}
+                                         for f, fs in summary["families"].items() for c in CELLS])
+    write_csv(out_dir / "per_scene.csv", [{"scene": r["scene"], "family": r["family"], "cell": c, **_metric_row(m)}
                                      for r in summary["per_scene"] for c, m in r["cells"].items()]
-         + [{"scene": r["scene"], "cell": "colmap_sparse", **_metric_row(r["colmap_sparse"])}
+         + [{"scene": r["scene"], "family": r["family"], "cell": "colmap_sparse", **_metric_row(r["colmap_sparse"])}
             for r in summary["per_scene"] if "colmap_sparse" in r])
     with atomic_write(out_dir / "report.md", "w") as f:
         f.write(_markdown(summary, figs))
