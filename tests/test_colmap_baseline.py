@@ -57,7 +57,6 @@ def test_scores_against_the_reference_cloud(scene, sparse):
     assert m["median_accuracy_mm"] < 1.0 and m["precision_5mm"] > 0.97
     # Sparse SIFT covers a small share of the surface: completeness is low, and higher at 1 cm than at 5 mm.
     assert m["completeness_5mm"] < 0.5 and m["completeness_1cm"] >= m["completeness_5mm"]
-    assert m["runtime_s"] == pytest.approx(sparse.runtime_s)
 
 
 def test_untextured_views_are_degenerate():

@@ -3,7 +3,6 @@ and the pieces that make it right and fast: the Stage II similarity gauge, the c
 onto the poses (Schur complement), the prior-optimal gauge alignment."""
 from __future__ import annotations
 
-import time
 from dataclasses import replace
 
 import gtsam
@@ -75,9 +74,7 @@ def tabletop():
 
 def test_noisy_poses_are_refined_towards_truth_and_depth_improves(tabletop):
     truth, noisy, depth, matches = tabletop
-    t = time.perf_counter()
     r = refine_depths(noisy, depth, matches, RefineConfig(pose_sigma=POSE_SIGMA))
-    seconds = time.perf_counter() - t
     before = _pose_errors([v.T_world_cam for v in noisy.views], truth)
     after = _pose_errors(r.T_world_cam_refined, truth)
     np.testing.assert_allclose(before, [[1.0, 10.0]] * len(truth), rtol=1e-6)
@@ -101,7 +98,6 @@ def test_noisy_poses_are_refined_towards_truth_and_depth_improves(tabletop):
     c2 = _consistency_mm(r.depth_refined, noisy, matches, r.T_world_cam_refined)
     c2_true = _consistency_mm(r.depth_refined, truth, matches, [v.T_world_cam for v in truth.views])
     assert c2 < c0 / 5 and c2_true < c0 / 2, (c0, c2, c2_true)
-    assert seconds < 20
 
 
 def test_stage2_cost_is_similarity_invariant():

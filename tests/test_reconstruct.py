@@ -58,7 +58,6 @@ def test_graspnet_both_cameras(tmp_path):
     assert r["metrics"]["table_plane_scaled"]["n_points"] == tp["n_points"]
     assert r["metrics"]["confident_pixels"]["refined"]["median_abs_mm"] < \
         r["metrics"]["confident_pixels"]["scaled"]["median_abs_mm"]
-    assert r["timings_s"]["total"] < 30
 
 
 @pytest.mark.realdata
@@ -69,8 +68,8 @@ def test_tabletop_box_five_sampled_views(tmp_path):
     assert_refinement_improves(r, max_refined_mm=5.0, min_refined_acc=0.74)
     assert "table_plane" not in r["metrics"]  # no labels, world frame is not the table
     # Correspondence budget: was ~1M raw matches and 160 s of refinement at a 1 px grid (124k now).
-    assert r["correspondences"]["n_raw"] < 200000 and r["timings_s"]["refinement"] < 10
-    assert r["timings_s"]["total"] < 60
+    # (the wall-time goals of these two runs are in bench/bench_walltime.py)
+    assert r["correspondences"]["n_raw"] < 200000
 
 
 def test_table_plane_residual_on_a_tilted_plane():

@@ -45,7 +45,8 @@ def test_summary_json_schema_and_values(evaluated):
             assert isinstance(v, float) and math.isfinite(v), (cell, k, v)
     for key in ("ours", "colmap_sparse"):
         assert all(isinstance(js[key][k], float) for k in rp.HEADLINE)
-    assert js["ours"] == pytest.approx({**js["ablation"]["AB"], "runtime_s": js["ours"]["runtime_s"]})
+    # "ours" is the AB cell (both parts on); its runtime is timed separately, so it is not compared here
+    assert {k: js["ours"][k] for k in rp.HEADLINE} == pytest.approx({k: js["ablation"]["AB"][k] for k in rp.HEADLINE})
     assert "skipped" in js["colmap_dense"] or js["colmap_dense"]["n_scenes"] == 1
     assert [r["n_views"] for r in js["view_sweep"]] == [2, 3]
     assert {"aggregation", "scale_recovery", "refinement", "fusion"} <= set(js["runtime_breakdown_s"])

@@ -1,7 +1,6 @@
 """Synthetic tabletop scenes: exact depth, consistent poses, intrinsics, determinism."""
 from __future__ import annotations
 
-import time
 from dataclasses import replace
 
 import numpy as np
@@ -165,9 +164,7 @@ def test_bad_config_names_the_field():
         make_tabletop_scene(0, replace(SMALL, elevation_range_deg=(30, 95)))
 
 
-def test_default_scene_renders_fast():
-    t0 = time.perf_counter()
+def test_default_scene_size():
+    # its render time is a speed goal in bench/bench_walltime.py, not a unit test
     s = make_tabletop_scene(0)
-    dt = time.perf_counter() - t0
     assert s.scene.hw == (288, 512) and len(s.scene) == 5
-    assert dt < 10.0  # ~1 s on 2 idle cores; generous for loaded CI machines
