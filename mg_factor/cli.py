@@ -128,9 +128,15 @@ def _grasps_into(folder, progress=None) -> dict:
 
 
 def _cmd_grasps(args) -> int:
+    from mg_factor.apps.run_files import check_output_file
     from mg_factor.grasping.files import summary_json, write_graspnet_dump
 
+    rerun = check_output_file(args.rerun) if args.rerun else None  # before any work
     info = _grasps_into(Path(args.out_dir))
+    if rerun is not None:
+        from mg_factor.io.recording import write_folder_recording
+
+        info["rerun"] = str(write_folder_recording(args.out_dir, rerun))
     if args.dump_graspnet:
         paths = write_graspnet_dump(args.out_dir, args.dump_graspnet, args.scene_id, args.camera)
         info["graspnet_dump"] = [str(p) for p in paths]
@@ -303,6 +309,9 @@ def build_parser() -> argparse.ArgumentParser:
     gg.add_argument("--scene-id", type=int, default=0, help="GraspNet scene id of the dump (default: %(default)s)")
     gg.add_argument("--camera", default="realsense", choices=["realsense", "kinect"],
                     help="camera folder of the dump for views named by a bare annotation id (default: %(default)s)")
+    gg.add_argument("--rerun", default=None, metavar="FILE.rrd",
+                    help="also write a Rerun recording: cameras, refined depth, cloud by sigma, grasps kept vs "
+                         "rejected by the sigma filter")
     gg.set_defaults(func=_cmd_grasps)
     r = sub.add_parser("reconstruct", help="posed RGB views of a real capture (GraspNet-1Billion scene or RGB-D "
                        "sequence) -> metric depth maps, fused cloud, report.json (sensor depth used only for metrics)")

@@ -12,6 +12,7 @@ that is swapped in as ``--out`` when the command succeeds (``mg_factor.io.atomic
 from __future__ import annotations
 
 import os
+import sys
 import time
 from contextlib import ExitStack
 from dataclasses import dataclass
@@ -80,21 +81,32 @@ class RunFiles:
         self.staging = self._stack.enter_context(output_folder(self.out_dir))
         return self
 
-    def __exit__(self, *exc) -> bool:
-        return self._stack.__exit__(*exc)
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        try:
+            if exc_type is None and self.rerun_path is not None and self._result is not None:
+                self._record()
+        except BaseException:
+            self._stack.__exit__(*sys.exc_info())  # drop the staging folder, release the lock
+            raise
+        return self._stack.__exit__(exc_type, exc, tb)
 
-    def write(self, result, grasps=None) -> dict:
-        """Write the result files (and the recording) into the staging folder; report.json last.
+    _result = None
 
-        ``grasps``: optional ``mg_factor.grasps`` filter result, recorded as kept / rejected grasps.
-        """
+    def write(self, result) -> dict:
+        """Write the result files into the staging folder (report.json last); the ``--rerun`` recording is written
+        when the ``with`` block ends, so it also shows grasps written into the folder after this call."""
         if self.staging is None:
             raise RuntimeError("RunFiles.write outside its 'with' block")
+        self._result = result
         if self.rerun_path is not None:
-            from mg_factor.io.recording import write_recording
-
-            t = time.perf_counter()
-            write_recording(result, self.rerun_path, grasps=grasps)
-            result.report.setdefault("timings_s", {})["rerun"] = time.perf_counter() - t
             result.report.setdefault("outputs", {})["rerun"] = str(self.rerun_path)
         return write_result(result, self.staging, self.config, self.t_start)
+
+    def _record(self) -> None:
+        import numpy as np
+
+        from mg_factor.io.recording import write_recording
+
+        g = self.staging / "grasps.npy"
+        grasps = np.load(g, allow_pickle=False) if g.is_file() else None
+        write_recording(self._result, self.rerun_path, grasps=grasps)
