@@ -1,0 +1,200 @@
+"""Acceptance: every row of the README "Measured" table, asserted at its stated level, per preset and family.
+
+One test per README row, named after it (``test_<key>``, the key printed beside the row), parametrised by
+the table's columns. The demo runs once per (family, seed) and module; the quantities come from
+``bench/measure_families.py`` (``run_one`` / ``summarize``), the script that prints the README table, so
+the test and the table measure the same thing.
+
+* ``-m slow``: seeds 0-4, 5 views, 512x288, every column (``BOUNDS``; about 40 demo runs).
+* default suite: the fast subset, seed 0, 3 views, 256x144, the smooth preset and the mixed family
+  (``FAST_BOUNDS``).
+
+The bounds are measured values plus a margin in the direction the claim allows (worse by the margin; seed
+counts exact), written by ``measure_families.py`` into DIR/bounds.json: after an estimator change, rerun
+it, paste bounds.json here and the table into the README. Where the estimator loses today (refinement
+worse than unrefined on some seeds), the bound says so: the claim is the measured one, not the hoped one.
+"""
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+_spec = importlib.util.spec_from_file_location(
+    "measure_families", Path(__file__).resolve().parents[1] / "bench" / "measure_families.py")
+mf = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(mf)
+
+# ---------------------------------------------------------------------------------------------- bounds
+# README "Measured" (seeds 0-4, 5 views, 512x288, dense matcher). field_max: value <= bound; field_min: >=.
+BOUNDS = {
+    "smooth": {
+        "scale_error_median_max": 0.00145, "scale_error_worst_max": 0.0056,
+        "scale_over_baseline_median_max": 0.55, "scale_beats_baseline_seeds_min": 4,
+        "consistency_ratio_worst_max": 0.247, "abs_rel_ratio_worst_max": 0.294,
+        "median_abs_mm_refined_max": 0.48, "refined_depth_better_seeds_min": 5,
+        "fused_median_abs_mm_refined_max": 0.835, "gt_covered_share_min": 0.083,
+        "chamfer_mm_refined_max": 1.82, "chamfer_better_seeds_min": 5, "fscore_refined_min": 0.955,
+        "coverage_min_min": 0.877, "coverage_max_max": 0.946, "spearman_min_min": 0.38,
+        "variance_factor_min_min": 0.134, "variance_factor_max_max": 0.376, "within_2px_worst_min": 0.963,
+    },
+    "pixel_noise": {
+        "scale_error_median_max": 0.00101, "scale_error_worst_max": 0.00209,
+        "scale_over_baseline_median_max": 0.3, "scale_beats_baseline_seeds_min": 4,
+        "consistency_ratio_worst_max": 0.185, "abs_rel_ratio_worst_max": 0.218,
+        "median_abs_mm_refined_max": 0.517, "refined_depth_better_seeds_min": 4,
+        "fused_median_abs_mm_refined_max": 1.91, "gt_covered_share_min": 0.115,
+        "chamfer_mm_refined_max": 2.64, "chamfer_better_seeds_min": 4, "fscore_refined_min": 0.919,
+        "coverage_min_min": 0.909, "coverage_max_max": 0.975, "spearman_min_min": 0.42,
+        "variance_factor_min_min": 0.136, "variance_factor_max_max": 0.385, "within_2px_worst_min": 0.964,
+    },
+}
+SEEDS, N_VIEWS, HW = (0, 1, 2, 3, 4), 5, (288, 512)
+
+# The fast subset in the default suite (seed 0, 3 views, 256x144).
+FAST_BOUNDS = {
+    "smooth": {
+        "scale_error_median_max": 0.00296, "scale_error_worst_max": 0.00397,
+        "scale_over_baseline_median_max": 1.33, "scale_beats_baseline_seeds_min": 0,
+        "consistency_ratio_worst_max": 0.215, "abs_rel_ratio_worst_max": 0.248,
+        "median_abs_mm_refined_max": 0.638, "refined_depth_better_seeds_min": 1,
+        "fused_median_abs_mm_refined_max": 1.12, "gt_covered_share_min": 0.207, "chamfer_mm_refined_max": 4.48,
+        "chamfer_better_seeds_min": 1, "fscore_refined_min": 0.848, "coverage_min_min": 0.911,
+        "coverage_max_max": 0.961, "spearman_min_min": 0.3, "variance_factor_min_min": 0.138,
+        "variance_factor_max_max": 0.31, "within_2px_worst_min": 0.967,
+    },
+    "mixed": {
+        "scale_error_median_max": 0.00265, "scale_error_worst_max": 0.00415,
+        "scale_over_baseline_median_max": 1.07, "scale_beats_baseline_seeds_min": 1,
+        "consistency_ratio_worst_max": 0.317, "abs_rel_ratio_worst_max": 0.377,
+        "median_abs_mm_refined_max": 2.04, "refined_depth_better_seeds_min": 1,
+        "fused_median_abs_mm_refined_max": 3.43, "gt_covered_share_min": 0.264, "chamfer_mm_refined_max": 5.11,
+        "chamfer_better_seeds_min": 1, "fscore_refined_min": 0.81, "coverage_min_min": 0.86,
+        "coverage_max_max": 0.91, "spearman_min_min": 0.35, "variance_factor_min_min": 2.43,
+        "variance_factor_max_max": 5.47, "within_2px_worst_min": 0.853,
+    },
+}
+FAST_SEEDS, FAST_VIEWS, FAST_HW = (0,), 3, (144, 256)
+
+ROWS = {key: checks for _, key, _, checks in mf.ROWS}
+
+
+# ---------------------------------------------------------------------------------------------- runs
+_runs: dict = {}
+
+
+def _summary(family: str, seeds, n_views: int, hw) -> dict:
+    """summarize() over the runs of one column (each demo run once per module)."""
+    for seed in seeds:
+        k = (family, seed, n_views, hw)
+        if k not in _runs:
+            _runs[k] = mf.run_one(family, seed, n_views, width=hw[1], height=hw[0])
+    return mf.summarize([_runs[(family, s, n_views, hw)] for s in seeds])[family]
+
+
+def _check(row: str, summary: dict, bounds: dict) -> None:
+    failed = []
+    for field, direction in ROWS[row]:
+        bound, value = bounds[f"{field}_{direction}"], summary[field]
+        if bound is None:
+            continue  # not reported by this build (e.g. pixel sets before they existed)
+        ok = value <= bound if direction == "max" else value >= bound
+        if not ok:
+            failed.append(f"{field} = {value:.4g}, README claims {'<=' if direction == 'max' else '>='} {bound:.4g}")
+    assert not failed, "; ".join(failed)
+
+
+def _assert_row(row: str, family: str, fast: bool) -> None:
+    if fast:
+        _check(row, _summary(family, FAST_SEEDS, FAST_VIEWS, FAST_HW), FAST_BOUNDS[family])
+    else:
+        _check(row, _summary(family, SEEDS, N_VIEWS, HW), BOUNDS[family])
+
+
+# every column at seeds 0-4 (slow), and the fast subset (default suite)
+ALL = ([pytest.param(f, False, marks=pytest.mark.slow, id=f) for f in BOUNDS]
+       + [pytest.param(f, True, id=f"fast-{f}") for f in FAST_BOUNDS])
+
+
+# ---------------------------------------------------------------------------------------------- one test per row
+@pytest.mark.parametrize("family, fast", ALL)
+def test_scale_error(family, fast):
+    """per-view scale error, median / worst"""
+    _assert_row("scale_error", family, fast)
+
+
+@pytest.mark.parametrize("family, fast", ALL)
+def test_baseline(family, fast):
+    """pose-alignment baseline, median / worst; seeds where scale recovery beats it"""
+    _assert_row("baseline", family, fast)
+
+
+@pytest.mark.parametrize("family, fast", ALL)
+def test_consistency_ratio(family, fast):
+    """consistency after / before refinement, worst seed"""
+    _assert_row("consistency_ratio", family, fast)
+
+
+@pytest.mark.parametrize("family, fast", ALL)
+def test_abs_rel_ratio(family, fast):
+    """abs_rel after / before refinement, worst seed"""
+    _assert_row("abs_rel_ratio", family, fast)
+
+
+@pytest.mark.parametrize("family, fast", ALL)
+def test_median_depth_error(family, fast):
+    """median depth error on the matched pixels, scaled -> refined; seeds refined better"""
+    _assert_row("median_depth_error", family, fast)
+
+
+@pytest.mark.parametrize("family, fast", ALL)
+def test_fused_pixels(family, fast):
+    """median depth error on the fused pixels, scaled -> refined; share propagated"""
+    _assert_row("fused_pixels", family, fast)
+
+
+@pytest.mark.parametrize("family, fast", ALL)
+def test_gt_covered(family, fast):
+    """ground-truth pixels covered by the cloud"""
+    _assert_row("gt_covered", family, fast)
+
+
+@pytest.mark.parametrize("family, fast", ALL)
+def test_chamfer(family, fast):
+    """fused Chamfer, unrefined -> refined; seeds refined better"""
+    _assert_row("chamfer", family, fast)
+
+
+@pytest.mark.parametrize("family, fast", ALL)
+def test_fscore(family, fast):
+    """F-score @ 5 mm, unrefined -> refined"""
+    _assert_row("fscore", family, fast)
+
+
+@pytest.mark.parametrize("family, fast", ALL)
+def test_coverage_spearman(family, fast):
+    """2-sigma coverage of fused points (range) / Spearman(sigma, error) min"""
+    _assert_row("coverage_spearman", family, fast)
+
+
+@pytest.mark.parametrize("family, fast", ALL)
+def test_variance_factor(family, fast):
+    """variance factor (range)"""
+    _assert_row("variance_factor", family, fast)
+
+
+@pytest.mark.parametrize("family, fast", ALL)
+def test_within_2px(family, fast):
+    """retained matches within 2 px, worst seed"""
+    _assert_row("within_2px", family, fast)
+
+
+def test_every_readme_row_has_a_test_and_every_column_its_bounds():
+    names = {n for n in globals() if n.startswith("test_")}
+    assert {f"test_{key}" for key in ROWS} <= names
+    for table in (BOUNDS, FAST_BOUNDS):
+        for family, b in table.items():
+            want = {f"{field}_{d}" for checks in ROWS.values() for field, d in checks}
+            assert set(b) == want, (family, sorted(want ^ set(b)))
+    assert set(BOUNDS) == set(mf.FAMILY_COLUMNS), "every preset and family has a README column and bounds"
