@@ -358,6 +358,9 @@ def test_edge_bleeding_gives_background_pixels_the_foreground_depth(scene):
             noise = 6 * cfg.pixel_noise_log_sigma * np.exp(cfg.difficulty_log_max)
             assert np.all(np.abs(np.log(z / fg[b])) < noise)  # took the foreground depth
             assert np.median(np.abs(np.log(z / Z[b]))) > 0.04  # far from its own depth
+            # confidently wrong: C of bleeding pixels passes tau_C = 3 like an interior pixel's (smooth: ~3 there);
+            # Q stays lower (background near an edge is often occluded in the other view): measured 2.6-7
+            assert np.median(pred.C_ii[b]) > 5 and np.median(pred.Q_ii[b]) > 2
     assert not _family_sims(scene, "smooth", 0)[1][0][1].bleed_ii.any()
 
 

@@ -77,8 +77,9 @@ class SimulatorConfig:
     U(0, 1) * (1 - r / (flying_band_px + 1)) of the way to the other side's depth. Default 0.6."""
     edge_bleed_px: int = 0
     """Edge bleeding (foreground fattening): background pixels within this many pixels of a discontinuity
-    take the nearby foreground depth, with the confidence of their neighbourhood (no extra drop), as
-    network heads smear depth across edges. 0 = off (default); families draw 1-5 px."""
+    take the nearby foreground depth, and the confidences of an interior pixel (the edge term is left out
+    of their difficulty: confidently wrong), as network heads smear depth across edges. 0 = off (default);
+    families draw 1-5 px."""
     # ---- per-pair affine bias and radial warp (part of the log distortion, so still zero median)
     affine_offset_rel_sigma: float = 0.0
     """Std of the per-(pair, image) additive depth offset b / median(Z): depth Z -> Z + b before the pair
@@ -471,8 +472,11 @@ class _GroundTruth:
             # Background pixels near an edge take the depth of the nearest-in-window foreground.
             w = int(c.edge_bleed_px)
             fg = cv2.erode(Z.astype(np.float32), np.ones((2 * w + 1,) * 2, np.uint8)).astype(np.float64)
-            terms["bleed"] = (dist <= w) & (logZ - np.log(fg) > c.edge_log_jump)
-            terms["fg"] = fg
+            bleed = (dist <= w) & (logZ - np.log(fg) > c.edge_log_jump)
+            terms["bleed"], terms["fg"] = bleed, fg
+            # The network takes them for foreground interior: no edge term in their difficulty, so their
+            # confidences C, Q are those of easy pixels (confidently wrong).
+            terms["logu"] = np.where(bleed, logu - c.edge_weight * np.exp(-dist / c.edge_falloff_px), logu)
         return terms
 
     def covis(self, a: int, b: int) -> np.ndarray:
