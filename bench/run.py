@@ -3,7 +3,8 @@
 1. ``bench_refine``: refinement modes vs naive GTSAM CustomFactors / SciPy, view and correspondence
    scaling, marginal variances vs per-key ``gtsam.Marginals`` -> DIR/bench.json + plot;
 2. ``bench_matching``: torch dense matcher vs a float64 NumPy version of the same algorithm;
-3. the whole demo pipeline, median per-stage wall time over ``--reps`` runs (the paper's runtime table).
+3. the whole demo pipeline, median per-stage wall time over ``--reps`` runs (the paper's runtime table);
+4. ``bench_batch``: output writing, batch vs loop-of-commands throughput, per-worker memory (issue 13 goals).
 Everything lands in DIR/bench.json (written atomically); ratios are against baselines timed in this run.
 """
 from __future__ import annotations
@@ -17,6 +18,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import bench_batch  # noqa: E402
 import bench_matching  # noqa: E402
 import bench_refine  # noqa: E402
 
@@ -41,6 +43,7 @@ def main(argv=None) -> dict:
     report = json.loads((out / "bench.json").read_text())
     report["matching"] = bench_matching.main(["--runs", str(max(3, reps))])
     report["pipeline_stage_medians_s"] = pipeline_stage_medians(max(1, reps // 2 if a.quick else reps))
+    report["batch"] = bench_batch.main(["--reps", str(reps)] + (["--quick"] if a.quick else []))
     from mg_factor.io.atomic import write_json
 
     write_json(out / "bench.json", report)
@@ -49,6 +52,9 @@ def main(argv=None) -> dict:
     headline["matching_s_median"] = report["matching"]["torch_median_s"]
     headline["matching_speedup_vs_numpy"] = report["matching"]["speedup_vs_numpy"]
     headline["scale_recovery_s_median"] = report["pipeline_stage_medians_s"].get("scale_recovery")
+    headline["write_outputs_s_median"] = report["batch"]["write"]["default"]["median_s"]
+    headline["batch_vs_loop_ratio"] = {k: v.get("ratio") for k, v in report["batch"]["throughput"].items()}
+    headline["batch_worker_rss_ratio"] = report["batch"]["memory"]["ratio_max_worker_vs_single"]
     print(json.dumps(headline, indent=2))
     return report
 
