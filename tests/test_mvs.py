@@ -1,0 +1,134 @@
+"""Multi-view stereo front end: exact synthetic depth, wide baselines, neighbour selection, diagnostics, GPU path."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from mg_factor.config import PipelineConfig
+from mg_factor.datasets.sampling import NeighbourConfig, select_neighbours
+from mg_factor.datasets.synthetic import SyntheticSceneConfig, make_tabletop_scene
+from mg_factor.errors import DegenerateError, InputError
+from mg_factor.geometry import look_at
+from mg_factor.frontends.mvs import MVSConfig, mvs_report, run_mvs_frontend
+from mg_factor.pipeline import run_pipeline
+from mg_factor.types import Scene, View
+
+# Three views on an 80-degree azimuth arc at 40-45 degrees elevation: neighbours meet at 28-33 degrees,
+# the outer pair at ~57. Procedural wood / object textures, shading and shadows: the real-looking texture.
+WIDE = SyntheticSceneConfig(n_views=3, width=320, height=180, azimuth_spread_deg=80.0, azimuth_jitter_deg=0.0,
+                            elevation_range_deg=(40.0, 45.0), distance_range_m=(0.5, 0.6))
+
+
+@pytest.fixture(scope="module")
+def wide_scene():
+    return make_tabletop_scene(0, WIDE).scene
+
+
+@pytest.fixture(scope="module")
+def wide_result(wide_scene):
+    return run_mvs_frontend(wide_scene, MVSConfig())
+
+
+def test_wide_views_are_25_to_40_degrees_apart(wide_result):
+    ang = wide_result.selection.angle_deg
+    assert 25.0 <= ang[0, 1] <= 40.0 and 25.0 <= ang[1, 2] <= 40.0, ang
+
+
+def test_verified_depth_matches_exact_depth(wide_scene, wide_result):
+    for v, d in zip(wide_scene.views, wide_result.depth):
+        ok = d > 0
+        assert ok.mean() > 0.15, f"view {v.name}: only {ok.mean():.1%} with depth"
+        err = np.abs(d[ok] - v.depth[ok])
+        assert np.median(err) < 0.0015, f"view {v.name}: median error {np.median(err) * 1000:.2f} mm"
+        assert np.mean(err < 0.005) > 0.9
+
+
+def test_correspondences_land_on_the_true_reprojection(wide_scene, wide_result):
+    from mg_factor.types import backproject, project, transform
+
+    for m in wide_result.correspondences:
+        vi, vj = wide_scene.views[m.i], wide_scene.views[m.j]
+        z = vi.depth[m.uv_i[:, 1].astype(int), m.uv_i[:, 0].astype(int)]
+        uv, _ = project(transform(vj.T_cam_world @ vi.T_world_cam, backproject(m.uv_i, z.astype(float), vi.K)), vj.K)
+        err = np.linalg.norm(uv - m.uv_j, axis=1)
+        assert len(m) > 500 and np.median(err) < 0.5 and np.mean(err < 2.0) > 0.9, (m.i, m.j, np.median(err))
+
+
+def test_wide_capture_reconstructs_with_every_view_scaled_metric(wide_scene, wide_result):
+    res = run_pipeline(wide_scene, wide_result.predictions, wide_result.correspondences,
+                       replace(PipelineConfig(), fuse_unrefined=False))
+    s = np.array(res.report["scale"]["per_view"])
+    assert len(s) == 3 and np.all(np.abs(s - 1) < 0.01), s  # metric poses -> metric depth: s_i ~ 1
+    assert res.report["metrics"]["refined"]["matched"]["median_abs_mm"] < 1.5
+    assert res.report["metrics"]["fused"]["precision_5mm"] > 0.9
+
+
+def test_report_has_per_view_and_per_pair_diagnostics(wide_scene, wide_result):
+    rep = mvs_report(wide_scene, wide_result)
+    assert [v["view"] for v in rep["views"]] == [v.name for v in wide_scene.views]
+    for v in rep["views"]:
+        assert 0.15 < v["depth_fraction"] <= 1 and v["n_matches"] > 0 and "warning" not in v
+    assert sum(p["n_matches"] for p in rep["pairs"]) == rep["n_correspondences"]
+
+
+def test_textureless_view_is_reported_thinly_supported(wide_scene):
+    views = list(wide_scene.views)
+    views[2] = replace(views[2], rgb=np.full_like(views[2].rgb, 128))
+    res = run_mvs_frontend(Scene("flat", tuple(views)), MVSConfig(coarse_long_side_px=96))
+    rep = mvs_report(Scene("flat", tuple(views)), res)
+    assert rep["views"][2]["depth_fraction"] < 0.01
+    assert any(views[2].name in w and "thinly supported" in w for w in rep["warnings"])
+
+
+def _at(azimuth_deg, radius=0.5, height=0.5):
+    a = np.deg2rad(azimuth_deg)
+    return look_at(np.array([radius * np.cos(a), radius * np.sin(a), height]), np.zeros(3))
+
+
+K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
+
+
+def test_neighbour_selection_excludes_narrow_and_wide_pairs_with_reasons():
+    T = [_at(0.0), _at(1.0), _at(15.0), look_at(np.array([-0.5, 0.3, 0.5]), np.zeros(3))]
+    sel = select_neighbours(T, [K] * 4, (240, 320), ["a", "b", "c", "d"], NeighbourConfig(max_neighbours=3))
+    reasons = {(i, j): r for i, j, r in sel.excluded}
+    assert (0, 1) in reasons and "too narrow" in reasons[(0, 1)]  # ~1 degree apart
+    assert (0, 3) in reasons and "too wide" in reasons[(0, 3)]    # opposite side
+    assert 1 not in sel.neighbours[0] and 3 not in sel.neighbours[0] and 2 in sel.neighbours[0]
+    assert all(i not in nb for i, nb in enumerate(sel.neighbours))
+
+
+def test_neighbours_prefer_a_useful_angle_over_a_tiny_one():
+    T = [_at(0.0), _at(4.0), _at(20.0)]
+    sel = select_neighbours(T, [K] * 3, (240, 320))
+    assert sel.neighbours[0][0] == 2  # 20 degrees of azimuth beats 4
+
+
+def test_view_without_any_neighbour_is_a_clear_error(wide_scene):
+    v = wide_scene.views
+    T = v[0].T_world_cam.copy()
+    T[0, 3] += 0.001  # 1 mm from view 0: too narrow to triangulate
+    far = replace(v[2], T_world_cam=T)
+    with pytest.raises(DegenerateError, match="no usable neighbour"):
+        run_mvs_frontend(Scene("s", (v[0], far)), MVSConfig())
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA present: the CPU-only error cannot happen")
+def test_cuda_request_without_cuda_is_a_clear_error(wide_scene):
+    with pytest.raises(InputError, match="no CUDA device"):
+        run_mvs_frontend(wide_scene, MVSConfig(device="cuda"))
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_path_matches_cpu(wide_scene, wide_result):
+    gpu = run_mvs_frontend(wide_scene, MVSConfig(device="cuda"))
+    for v, dc, dg in zip(wide_scene.views, wide_result.depth, gpu.depth):
+        both = (dc > 0) & (dg > 0)
+        assert both.sum() > 0.8 * (dc > 0).sum()
+        assert np.median(np.abs(dc[both] - dg[both])) < 2e-4
+        ok = dg > 0
+        assert np.median(np.abs(dg[ok] - v.depth[ok])) < 0.0015
