@@ -9,6 +9,7 @@ import pytest
 
 from mg_factor.evaluation.grasp_quality import SceneGraspEvaluator
 from mg_factor.fuse import FusedCloud
+from mg_factor.geometry import look_at
 from mg_factor.grasping.antipodal import AntipodalConfig, generate_grasps
 from mg_factor.grasping.files import grasps_for_folder, write_graspnet_dump, write_grasps
 from mg_factor.grasping.gripper import (box_corners, check_against_points, grasp_rows, nms, region_masks,
@@ -156,14 +157,7 @@ def test_support_plane_fit_and_orientation():
 
 def look_from(c):
     """T_world_cam of a camera at c looking at the cube."""
-    z = np.array([0.0, 0.0, CUBE / 2]) - c
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
-    T[:3, 3] = c
-    return T
+    return look_at(c, (0.0, 0.0, CUBE / 2))
 
 
 CAMS = [look_from(np.array(c)) for c in ((0.3, 0.0, 0.1), (-0.3, 0.0, 0.1), (0.0, 0.3, 0.1), (0.0, -0.3, 0.1))]

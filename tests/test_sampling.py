@@ -9,6 +9,7 @@ import pytest
 
 from mg_factor.datasets.sampling import SamplingConfig, min_pairwise_distance, pose_distances, sample_coverage_views
 from mg_factor.errors import InputError
+from mg_factor.geometry import look_at
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "tabletop_box"
 
@@ -18,10 +19,7 @@ def ring_poses(n=40, radius=0.5, height=0.4):
     out = []
     for a in np.linspace(0, 2 * np.pi, n, endpoint=False):
         c = np.array([radius * np.cos(a), radius * np.sin(a), height])
-        z = -c / np.linalg.norm(c)
-        x = np.cross(z, [0, 0, 1.0]); x /= np.linalg.norm(x)
-        T = np.eye(4); T[:3, :3] = np.stack([x, np.cross(z, x), z], 1); T[:3, 3] = c
-        out.append(T)
+        out.append(look_at(c, (0.0, 0.0, 0.0)))
     return out
 
 

@@ -12,6 +12,7 @@ import numpy as np
 import open3d as o3d
 
 from mg_factor.errors import InputError
+from mg_factor.geometry import pixel_rays
 from mg_factor.grasping.antipodal import AntipodalConfig, GraspSet, generate_grasps
 
 
@@ -74,9 +75,7 @@ def background_points(depths: Sequence[np.ndarray], Ks: Sequence[np.ndarray], T_
         v, u = np.nonzero(m)
         z = d[v, u]
         uu, vv = u * stride, v * stride
-        x = (uu - K[0, 2] - K[0, 1] * (vv - K[1, 2]) / K[1, 1]) / K[0, 0] * z
-        y = (vv - K[1, 2]) / K[1, 1] * z
-        pc = np.stack([x, y, z], 1)
+        pc = pixel_rays(np.stack([uu, vv], 1), K) * z[:, None]
         out.append(pc @ T[:3, :3].T + T[:3, 3])
     return np.concatenate(out) if out else np.zeros((0, 3))
 

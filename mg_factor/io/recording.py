@@ -28,6 +28,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from mg_factor.geometry import pixel_rays
 from mg_factor.io.atomic import atomic_path
 
 MATCHES_PER_PAIR = 300
@@ -59,9 +60,7 @@ def _backproject_world(depth: np.ndarray, K: np.ndarray, T: np.ndarray, stride: 
     z = depth[::stride, ::stride]
     ok = np.isfinite(z) & (z > 0)
     u, v, z = u[ok], v[ok], z[ok].astype(np.float64)
-    x = (u - K[0, 2]) / K[0, 0] * z
-    y = (v - K[1, 2]) / K[1, 1] * z
-    pc = np.stack([x, y, z], 1)
+    pc = pixel_rays(np.stack([u, v], 1), K) * z[:, None]
     return pc @ T[:3, :3].T + T[:3, 3]
 
 
