@@ -37,6 +37,13 @@ def _cmd_demo(args) -> int:
         if args.grasps:
             _grasps_into(files.staging, progress)
     progress.log(f"wrote {Path(args.out) / 'report.json'}")
+    if args.export_capture:
+        from mg_factor.demo import export_capture
+
+        paths = export_capture(cfg, args.export_capture)
+        progress.log(f"wrote the scene as {paths['sequence']} and its predictions as {paths['predictions']}; "
+                     f"reconstruct --frontend mast3r --predictions ... --long-side {paths['long_side']} reports "
+                     "the same numbers")
     print(json.dumps(_summary(result.report), indent=2))
     return 0
 
@@ -262,6 +269,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--family", default=None, choices=[*FAMILIES, "random"],
                    help="front-end error family, parameters drawn per seed (docs/simulator.md); overrides --preset; "
                         "'random' draws the family too")
+    d.add_argument("--export-capture", metavar="DIR", default=None,
+                   help="also write the scene as an RGB-D sequence folder with exact float depth (DIR/sequence) and "
+                        "its simulated predictions as a MASt3R prediction file (DIR/predictions.npz)")
     d.add_argument("--matcher", default="dense", choices=["dense", "ground_truth"],
                    help="correspondences: dense matching of the simulated predictions (default) or the "
                         "simulator's ground-truth reprojections plus noise")
