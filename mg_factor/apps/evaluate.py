@@ -326,16 +326,18 @@ def _pixel_set_table(ablation: dict, title: str = "Depth error on the pixel sets
     L = [f"### {title}", "",
          "Each cell on its own cloud: matched = pixels holding a depth variable, fused = V_i (the pixels in the "
          "cloud), fused_propagated = fused pixels without a variable (dilation / propagation), gt_covered = share "
-         "of ground-truth object and table pixels in V_i.", "",
+         "of ground-truth object and table pixels in V_i (objects = inside the segmentation; the default "
+         "segmentation leaves the table out of the cloud).", "",
          "| | matched median mm | matched acc. 1 cm | fused median mm | fused acc. 1 cm | share propagated | "
-         "propagated median mm | gt_covered | gt_covered within 5 mm |",
-         "|---|---|---|---|---|---|---|---|---|"]
+         "propagated median mm | gt_covered | gt_covered within 5 mm | gt_covered objects | gt_covered table |",
+         "|---|---|---|---|---|---|---|---|---|---|---|"]
     for c in CELLS:
         m = ablation.get(c, {})
         L.append(f"| {c} | {fmt(m.get('matched_median_abs_mm'))} | {fmt(m.get('matched_acc_1cm'), 3)} | "
                  f"{fmt(m.get('fused_median_abs_mm'))} | {fmt(m.get('fused_acc_1cm'), 3)} | "
                  f"{fmt(m.get('fused_share_propagated'), 3)} | {fmt(m.get('fused_propagated_median_abs_mm'))} | "
-                 f"{fmt(m.get('gt_covered_share'), 3)} | {fmt(m.get('gt_covered_share_within_5mm'), 3)} |")
+                 f"{fmt(m.get('gt_covered_share'), 3)} | {fmt(m.get('gt_covered_share_within_5mm'), 3)} | "
+                 f"{fmt(m.get('gt_covered_segmented_share'), 3)} | {fmt(m.get('gt_covered_table_share'), 3)} |")
     return L + [""]
 
 
