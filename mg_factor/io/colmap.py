@@ -240,12 +240,219 @@ def write_sparse_workspace(scene: Scene, out_dir, ext: str = ".png") -> Path:
 
 
 def read_colmap_model(model_dir) -> pycolmap.Reconstruction:
-    """Read a COLMAP sparse model folder (binary or text), or InputError naming the folder."""
+    """Read a COLMAP sparse model folder (binary or text), or InputError naming the folder / file / field.
+
+    The files are checked first (:func:`check_model_files`): pycolmap aborts the whole process (glog fatal)
+    or allocates without bound on some truncated or garbage files, so they must never reach it unchecked."""
     model_dir = Path(model_dir)
     have = {p.name for p in model_dir.glob("*")} if model_dir.is_dir() else set()
     if not ({"cameras.bin", "images.bin"} <= have or {"cameras.txt", "images.txt"} <= have):
         raise InputError(f"{model_dir}: not a COLMAP sparse model (needs cameras.bin/images.bin or .txt)")
-    return pycolmap.Reconstruction(str(model_dir))
+    check_model_files(model_dir)
+    try:
+        return pycolmap.Reconstruction(str(model_dir))
+    except Exception as e:  # noqa: BLE001 -- pycolmap raises ValueError / IndexError / RuntimeError on bad models
+        raise InputError(f"{model_dir}: COLMAP cannot read this model ({' '.join(str(e).split())[:200]})") from None
+
+
+# --------------------------------------------------------------------------- checking user-supplied models
+_CAMERA_MODEL_PARAMS: dict = {}
+
+
+def _camera_model_params() -> dict:
+    """{COLMAP camera model id: number of parameters}, from pycolmap itself."""
+    if not _CAMERA_MODEL_PARAMS:
+        for name, model in pycolmap.CameraModelId.__members__.items():
+            if name != "INVALID":
+                _CAMERA_MODEL_PARAMS[int(model.value)] = len(pycolmap.Camera.create_from_model_id(1, model, 1.0, 1, 1).params)
+    return _CAMERA_MODEL_PARAMS
+
+
+class _Reader:
+    """Little-endian cursor over one binary model file; every read past the end is an InputError."""
+
+    def __init__(self, path: Path):
+        self.path, self.data, self.pos = path, path.read_bytes(), 0
+
+    def fail(self, what: str) -> InputError:
+        return InputError(f"{self.path}: {what} (at byte {self.pos} of {len(self.data)}); not a valid COLMAP "
+                          "binary model file")
+
+    def take(self, fmt: str, field: str):
+        import struct
+        n = struct.calcsize("<" + fmt)
+        if self.pos + n > len(self.data):
+            raise self.fail(f"truncated while reading {field}")
+        out = struct.unpack_from("<" + fmt, self.data, self.pos)
+        self.pos += n
+        return out if len(out) > 1 else out[0]
+
+    def count(self, field: str, min_record_bytes: int) -> int:
+        n = self.take("Q", field)
+        if n * min_record_bytes > len(self.data) - self.pos:
+            raise self.fail(f"{field} = {n} cannot fit in the remaining {len(self.data) - self.pos} bytes")
+        return n
+
+    def name(self, field: str) -> str:
+        end = self.data.find(b"\0", self.pos)
+        if end < 0:
+            raise self.fail(f"truncated while reading {field}")
+        raw, self.pos = self.data[self.pos:end], end + 1
+        try:
+            return raw.decode("utf-8")
+        except UnicodeDecodeError:
+            raise self.fail(f"{field} is not UTF-8 text") from None
+
+    def done(self) -> None:
+        if self.pos != len(self.data):
+            raise self.fail(f"{len(self.data) - self.pos} bytes left over after the last record")
+
+
+def check_model_files(model_dir) -> None:
+    """Structural check of a COLMAP model's files (binary or text): record layout, counts against file
+    sizes, camera model ids, and that every id a record refers to exists. InputError naming the file and field."""
+    model_dir = Path(model_dir)
+    if (model_dir / "cameras.bin").is_file():
+        _check_binary_model(model_dir)
+    else:
+        _check_text_model(model_dir)
+
+
+def _check_binary_model(d: Path) -> None:
+    nparams = _camera_model_params()
+    r = _Reader(d / "cameras.bin")
+    cams = set()
+    for k in range(r.count("number of cameras", 24)):
+        cid, model, w, h = r.take("IiQQ", f"camera #{k}")
+        if model not in nparams:
+            raise r.fail(f"camera {cid}: unknown camera model id {model}")
+        if not (0 < w <= 1_000_000 and 0 < h <= 1_000_000):
+            raise r.fail(f"camera {cid}: image size {w}x{h} is not plausible")
+        if cid in cams:
+            raise r.fail(f"camera id {cid} appears twice")
+        cams.add(cid)
+        r.take("d" * nparams[model], f"camera {cid} parameters")
+    r.done()
+    rigs = set()
+    if (d / "rigs.bin").is_file():
+        r = _Reader(d / "rigs.bin")
+        for k in range(r.count("number of rigs", 16)):
+            rig_id, n_sensors = r.take("II", f"rig #{k}")
+            if n_sensors < 1 or n_sensors * 8 > len(r.data) - r.pos + 8:
+                raise r.fail(f"rig {rig_id}: {n_sensors} sensors")
+            sensors = [r.take("iI", f"rig {rig_id} reference sensor")]
+            for s in range(n_sensors - 1):
+                sensors.append(r.take("iI", f"rig {rig_id} sensor #{s + 1}"))
+                if r.take("B", f"rig {rig_id} sensor pose flag"):
+                    r.take("d" * 7, f"rig {rig_id} sensor pose")
+            for typ, sid in sensors:
+                if typ == 0 and sid not in cams:
+                    raise r.fail(f"rig {rig_id} refers to camera {sid}, which cameras.bin lacks")
+            rigs.add(rig_id)
+        r.done()
+    r = _Reader(d / "images.bin")
+    images = {}
+    for k in range(r.count("number of images", 73)):
+        iid = r.take("I", f"image #{k} id")
+        r.take("d" * 7, f"image {iid} pose")
+        cid = r.take("I", f"image {iid} camera id")
+        if cid not in cams:
+            raise r.fail(f"image {iid} refers to camera {cid}, which cameras.bin lacks")
+        r.name(f"image {iid} name")
+        n2d = r.count(f"image {iid} number of 2D points", 24)
+        r.pos += 24 * n2d
+        if iid in images:
+            raise r.fail(f"image id {iid} appears twice")
+        images[iid] = n2d
+    r.done()
+    if (d / "frames.bin").is_file():
+        r = _Reader(d / "frames.bin")
+        for k in range(r.count("number of frames", 68)):
+            fid, rig_id = r.take("II", f"frame #{k}")
+            if rigs and rig_id not in rigs:
+                raise r.fail(f"frame {fid} refers to rig {rig_id}, which rigs.bin lacks")
+            r.take("d" * 7, f"frame {fid} pose")
+            n = r.take("I", f"frame {fid} number of data ids")
+            for _ in range(n):
+                typ, sid, data_id = r.take("iIQ", f"frame {fid} data id")
+                if typ == 0 and (sid not in cams or data_id not in images):
+                    raise r.fail(f"frame {fid} refers to camera {sid} / image {data_id}, which the model lacks")
+        r.done()
+    if (d / "points3D.bin").is_file():
+        r = _Reader(d / "points3D.bin")
+        for k in range(r.count("number of 3D points", 43)):
+            pid = r.take("Q", f"point #{k} id")
+            r.take("dddBBBd", f"point {pid} position / colour / error")
+            for _ in range(r.count(f"point {pid} track length", 8)):
+                iid, idx = r.take("II", f"point {pid} track")
+                if iid not in images or idx >= images[iid]:
+                    raise r.fail(f"point {pid} refers to 2D point {idx} of image {iid}, which images.bin lacks")
+        r.done()
+
+
+def _check_text_model(d: Path) -> None:
+    """Text models: every record line has the right number of fields of the right type."""
+    nparams = {pycolmap.CameraModelId.__members__[n].name: v for n, v in
+               ((n, _camera_model_params()[int(m.value)]) for n, m in pycolmap.CameraModelId.__members__.items()
+                if n != "INVALID")}
+
+    def lines(name):
+        path = d / name
+        if not path.is_file():
+            return path, []
+        try:
+            text = path.read_text(encoding="utf-8")
+        except (UnicodeDecodeError, OSError) as e:
+            raise InputError(f"{path}: not a COLMAP text model file ({e})") from None
+        return path, [(n + 1, ln.split()) for n, ln in enumerate(text.splitlines()) if ln.strip() and
+                      not ln.lstrip().startswith("#")]
+
+    def nums(path, n, fields, kinds):
+        try:
+            return [int(f) if k == "i" else float(f) for f, k in zip(fields, kinds)]
+        except ValueError:
+            raise InputError(f"{path} line {n}: expected numbers, got {' '.join(fields)[:80]!r}") from None
+
+    path, rows = lines("cameras.txt")
+    cams = set()
+    for n, f in rows:
+        if len(f) < 4 or f[1] not in nparams or len(f) != 4 + nparams[f[1]]:
+            raise InputError(f"{path} line {n}: expected 'CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]' with a known model")
+        cid, w, h = nums(path, n, [f[0], f[2], f[3]], "iii")
+        nums(path, n, f[4:], "f" * len(f[4:]))
+        if not (0 < w <= 1_000_000 and 0 < h <= 1_000_000):
+            raise InputError(f"{path} line {n}: camera {cid} size {w}x{h} is not plausible")
+        cams.add(cid)
+    path = d / "images.txt"
+    try:
+        raw = [ln for ln in path.read_text(encoding="utf-8").splitlines() if not ln.lstrip().startswith("#")]
+    except (UnicodeDecodeError, OSError) as e:
+        raise InputError(f"{path}: not a COLMAP text model file ({e})") from None
+    while raw and not raw[-1].strip():
+        raw.pop()
+    images = {}
+    for k in range(0, len(raw), 2):
+        f = raw[k].split()
+        if len(f) < 10:
+            raise InputError(f"{path}: image record {k // 2 + 1}: expected 'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID "
+                             f"NAME', got {raw[k][:80]!r}")
+        vals = nums(path, k + 1, f[:9], "ifffffffi")
+        if vals[8] not in cams:
+            raise InputError(f"{path}: image {vals[0]} refers to camera {vals[8]}, which cameras.txt lacks")
+        pts = raw[k + 1].split() if k + 1 < len(raw) else []
+        if len(pts) % 3:
+            raise InputError(f"{path}: image {vals[0]}: 2D-point line is not 'X Y POINT3D_ID' triples")
+        nums(path, k + 2, pts, "ffi" * (len(pts) // 3))
+        images[vals[0]] = len(pts) // 3
+    path, rows = lines("points3D.txt")
+    for n, f in rows:
+        if len(f) < 8 or (len(f) - 8) % 2:
+            raise InputError(f"{path} line {n}: expected 'POINT3D_ID X Y Z R G B ERROR TRACK[]'")
+        vals = nums(path, n, f, "ifffiiif" + "ii" * ((len(f) - 8) // 2))
+        for iid, idx in zip(vals[8::2], vals[9::2]):
+            if iid not in images or not 0 <= idx < images[iid]:
+                raise InputError(f"{path} line {n}: point {vals[0]} refers to 2D point {idx} of image {iid}, "
+                                 "which images.txt lacks")
 
 
 # --------------------------------------------------------------------------- dense arrays
