@@ -157,8 +157,17 @@ def _pose_tuple_groups(pose: np.ndarray, col: np.ndarray, n_poses: int):
         yield sl, col[rows[0]]
 
 
-def accumulate(terms: Sequence[ResidualTerm], layout: KeyLayout) -> BlockSystem:
-    """Sum J^T W J and J^T W r of all terms into the block structure of ``layout`` (vectorised)."""
+def accumulate(terms: Sequence[ResidualTerm], layout: KeyLayout, var_slots: Optional[np.ndarray] = None,
+               describe_slot=None, empty: Optional[list] = None) -> BlockSystem:
+    """Sum J^T W J and J^T W r of all terms into the block structure of ``layout`` (vectorised).
+
+    ``var_slots``: the slots that hold a variable (default: the first ``layout.n_vars``). The other slots
+    are padding of the packed keys: they get an identity diagonal and a zero gradient, so they solve to 0.
+    A variable slot without any information (zero Hessian diagonal: no term with non-zero weight sees it) is
+    a ``DegenerateError`` naming it (``describe_slot(slot)``), never silently padded: its step and its
+    marginal would be meaningless. With a list ``empty`` such slots are instead appended to it and held
+    (identity diagonal, zero gradient: step 0): the caller's documented skip.
+    """
     D, K, N = layout.dim, layout.n_keys, layout.n_poses
     diag_idx, diag_val, cross_a, cross_b, cross_val = [], [], [], [], []
     grad_idx, grad_val = [], []
@@ -230,9 +239,22 @@ def accumulate(terms: Sequence[ResidualTerm], layout: KeyLayout) -> BlockSystem:
     else:
         dp_keys, G_dp = np.zeros((0, 2), int), np.zeros((0, D, 6))
         G_pose, g_pose = np.zeros((0, 0, 6, 6)), np.zeros((0, 6))
-    # padding / inactive slots (no term touches them): identity, zero gradient, so they solve to 0
-    dg = np.einsum("kii->ki", G_diag)
-    dg[dg == 0] = 1.0
+    dg = np.einsum("kii->ki", G_diag)                       # (K, D) view: writes go to G_diag
+    is_var = np.zeros(K * D, bool)
+    if var_slots is None:
+        is_var[:layout.n_vars] = True
+    else:
+        is_var[np.asarray(var_slots, np.int64)] = True
+    is_var = is_var.reshape(K, D)
+    no_info = np.flatnonzero(is_var & ~(dg > 0))
+    if len(no_info) and empty is None:
+        what = describe_slot(int(no_info[0])) if describe_slot else f"scalar slot {int(no_info[0])}"
+        raise DegenerateError(f"refinement: {len(no_info)} variable(s) without information (no factor with a "
+                              f"non-zero weight sees them), e.g. {what}")
+    if len(no_info):
+        empty.extend(no_info.tolist())
+        is_var.reshape(-1)[no_info] = False
+    dg[~is_var] = 1.0                                        # padding slots of packed keys: solve to 0
     return BlockSystem(G_diag, g, cross_keys, G_cross, dp_keys, G_dp, G_pose, g_pose, f)
 
 

@@ -53,6 +53,8 @@ class StageReport:
     seconds: float = 0.0
     seconds_linear_solve: float = 0.0
     n_factors_gtsam: int = 0
+    held_without_information: int = 0
+    """Data-only graph: most variables held in one iteration because no factor with non-zero weight saw them."""
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -81,6 +83,8 @@ class RefinementGraph:
         self.free_poses = pose_sigma is not None
         self.pose_sigma = pose_sigma
         self.prior_sigma = log_scale_prior_sigma if variables.log_scale else None
+        self.depth_prior = None
+        """Per-pixel mode: ``factors.prior.LogDepthPrior`` (set by :meth:`with_depth_prior`), else None."""
         N = len(scene) if self.free_poses else 0
         if variables.log_scale:
             self.layout = KeyLayout(variables.n_vars, 1, N, colamd=True)
@@ -192,7 +196,25 @@ class RefinementGraph:
         return values_halves
 
     # ------------------------------------------------------------------ priors
-    def prior_term(self, theta):
+    @property
+    def has_prior(self) -> bool:
+        """Whether every variable carries a unary term (superpixel log-scale prior or the log-depth prior)."""
+        return self.prior_sigma is not None or self.depth_prior is not None
+
+    def with_depth_prior(self, prior) -> "RefinementGraph":
+        """The same graph with the per-pixel log-depth prior ``prior`` (``factors.prior.LogDepthPrior``)."""
+        g = RefinementGraph(self.scene, self.obs, self.vars, self.delta_3d, self.delta_2d, self.pose_sigma,
+                            self.prior_sigma, self.layout.dim)
+        g.depth_prior = prior
+        return g
+
+    def prior_term(self, theta, jac: bool = True):
+        """Unary terms, one per variable: (ResidualTerm or None, cost per variable)."""
+        if self.depth_prior is not None:
+            r, J, w, cost = self.depth_prior.linearize(theta, jac)
+            n = len(theta)
+            Jt = J.reshape(n, 1, 1) if jac else None
+            return ResidualTerm(Linearized(r[:, None], Jt), w, np.arange(n)[:, None]), cost
         if self.prior_sigma is None:
             return None, np.zeros(0)
         s = self.prior_sigma
@@ -221,8 +243,10 @@ class RefinementGraph:
 
     def with_fixed_poses(self) -> "RefinementGraph":
         """The same correspondences and variables with the poses held (no pose keys, no priors)."""
-        return RefinementGraph(self.scene, self.obs, self.vars, self.delta_3d, self.delta_2d, None,
-                               self.prior_sigma, self.layout.dim)
+        g = RefinementGraph(self.scene, self.obs, self.vars, self.delta_3d, self.delta_2d, None,
+                            self.prior_sigma, self.layout.dim)
+        g.depth_prior = self.depth_prior
+        return g
 
     def _prior_residuals(self, poses, views) -> np.ndarray:
         """Whitened PriorFactorPose3 errors Log(T0^-1 T) / sigma of ``views`` (their ``poses``), flat (6 n,)."""
@@ -261,7 +285,7 @@ class RefinementGraph:
         """
         if not self.free_poses or stage != 2:
             return theta, poses, None
-        with_scale = not self.vars.log_scale
+        with_scale = not self.vars.log_scale and self.depth_prior is None   # a unary prior pins the scale
         k = 7 if with_scale else 6
         theta = np.array(theta, float, copy=True)
         poses = [np.asarray(T, float).copy() for T in poses]
@@ -327,8 +351,11 @@ class LMSettings:
     rel_cost_tol: float = 1e-5
     rel_step_tol: float = 1e-5
     lambda_initial: float = 1e-4
-    lambda_max: float = 1e8
-    global_rel_tol: float = 1e-4
+    lambda_max: float = 1e10
+    """A group whose step is rejected gets 10x the damping and is retried next iteration; once its damping
+    exceeds this (relative to the Hessian diagonal: the step is then ~1e-10 of a Gauss-Newton step) no
+    descent step exists at machine precision and the group counts as converged (GTSAM's
+    ``lambdaUpperBound`` plays the same role)."""
     pose_freeze_tol: float = 1e-3
     """Free poses, Stage II: once an accepted pose step is below this many prior sigmas (every tangent
     coordinate), the poses are held and the remaining depth iterations run per variable (fixed-pose path)."""
@@ -378,7 +405,15 @@ def _block_step(graph, terms, act_var, pack_comp, lam, groups, priors, solver, r
     layout = KeyLayout(n_slots, graph.layout.dim, graph.layout.n_poses,
                        graph.layout.colamd or (not graph.vars.log_scale and n_slots and
                                                np.bincount(pack_comp[avars]).max() > graph.layout.dim))
-    system = linear.accumulate(_remap(terms, slot_of_var), layout)
+    var_at = np.full(n_slots, -1, np.int64)
+    var_at[slot_local] = avars
+    # With a unary prior every variable has information; without one (the data-only graph), a variable
+    # whose every factor has zero weight (all its Stage II halves behind a camera) is held: documented skip.
+    empty = None if graph.has_prior else []
+    system = linear.accumulate(_remap(terms, slot_of_var), layout, slot_local,
+                               lambda sl: graph.vars.describe(int(var_at[sl])), empty)
+    if empty:
+        rep.held_without_information = max(rep.held_without_information, len(empty))
     lam_slot = np.zeros(n_slots)
     lam_slot[slot_local] = lam[groups[avars]]
     dsys = linear.damped(system, layout, lam_slot, float(lam[0]) if graph.free_poses else 0.0)
@@ -417,19 +452,18 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
     owner_blocks = V.var_a if stage == 1 else np.r_[V.var_a, V.var_b]
     _, cost, _ = _terms_and_costs(graph, stage, theta, poses, jac=False)
     priors, pcost = graph.pose_priors(poses)
-    owner = np.r_[owner_blocks, np.arange(n)] if graph.prior_sigma is not None else owner_blocks
+    owner = np.r_[owner_blocks, np.arange(n)] if graph.has_prior else owner_blocks
     gcost = np.bincount(groups[owner], cost, minlength=G)
     gcost[0] += pcost
     rep.cost_initial = float(gcost.sum())
     lam = np.full(G, settings.lambda_initial)
     active = np.ones(G, bool)
     it = 0
-    prev_total = gcost.sum()
     schur = graph.free_poses and stage == 2 and solver == "gtsam"
     for it in range(1, settings.max_iterations + 1):
         act_var = active[groups]
         rows = active[groups[owner_blocks]]
-        prior_rows = act_var if graph.prior_sigma is not None else None
+        prior_rows = act_var if graph.has_prior else None
         terms, _, own = _terms_and_costs(graph, stage, theta, poses, True, rows, prior_rows)
         if schur:
             # Free poses, every block sees one depth (Stage II): eliminate the depths onto the poses in
@@ -467,20 +501,20 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
         gcost = np.where(accept, ngcost, gcost)
         done = accept & ((rel_dec < settings.rel_cost_tol) | (step < settings.rel_step_tol))
         lam = np.where(accept, np.maximum(lam / 10.0, 1e-12), lam * 10.0)
+        # A rejected group is never stopped for that: it retries with 10x the damping. It stops only on
+        # an accepted step that converged, or when no descent step exists even at lambda_max.
         done |= active & (lam > settings.lambda_max)
         active &= ~done
         total = gcost.sum()
         if log is not None:
             log(f"stage {stage} iter {it}: cost {total:.6g}, active groups {int(active.sum())}/{G}")
-        # global stop: the whole objective no longer moves (slow Huber tails of a few groups)
-        if not active.any() or (prev_total - total) < settings.global_rel_tol * max(total, 1e-300):
+        if not active.any():
             break
-        prev_total = total
         if schur and accept[0] and pose_step < settings.pose_freeze_tol and it < settings.max_iterations:
             # Poses have converged; what is left is the depths' Huber tail, which is separable per variable
             # with the poses fixed: finish it on the fixed-pose graph, whose groups stop one by one.
             rest = LMSettings(settings.max_iterations - it, settings.rel_cost_tol, settings.rel_step_tol,
-                              float(lam[0]), settings.lambda_max, settings.global_rel_tol)
+                              float(lam[0]), settings.lambda_max)
             theta, _, rep2 = levenberg_marquardt(graph.with_fixed_poses(), stage, theta, poses, rest,
                                                  groups_in if groups_in is not None else np.arange(n), solver, log)
             rep.iterations = it + rep2.iterations

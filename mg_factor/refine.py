@@ -39,6 +39,7 @@ from scipy.sparse.csgraph import connected_components
 from mg_factor.errors import DegenerateError, InputError
 from mg_factor.factors import solver as fsolver
 from mg_factor.factors.consistency import stage2_linearize
+from mg_factor.factors.prior import LogDepthPrior, fit_confidence_sigma
 from mg_factor.factors.variables import (PixelVariables, SuperpixelVariables, build_observations,
                                          region_labels)
 from mg_factor.progress import Progress
@@ -105,6 +106,16 @@ class RefineConfig:
     log_scale_prior_sigma: float = 0.1
     """Superpixel mode: sigma of a zero-mean Gaussian prior on each log-scale (default 0.1 ~ 10 % depth);
     keeps regions with few matches well posed and barely biases the others."""
+    log_depth_prior: bool = True
+    """Per-pixel mode: every depth variable gets the robust unary factor toward Z_tilde in log depth, with
+    sigma(C_hat) fitted per scene (``factors.prior``; default True). False: the paper's data-only graph
+    (each depth is the triangulation of its own matches)."""
+    prior_huber_k: float = 2.0
+    """Huber threshold of the log-depth prior, in sigmas of the fitted model (default 2: flying pixels and
+    local bias beyond 2 sigma have linear, not quadratic, pull)."""
+    prior_sigma_floor_rel: float = 2e-4
+    """Smallest prior sigma, relative depth (default 2e-4 = 0.1 mm at 0.5 m): keeps a near-perfect
+    front end from freezing the depths."""
     key_dim: int = 16
     """Per-pixel mode: scalar depth variables packed per GTSAM key (default 16, measured fastest)."""
     solver: str = "gtsam"
@@ -113,7 +124,8 @@ class RefineConfig:
     def __post_init__(self):
         if self.mode not in ("pixel", "superpixel"):
             raise InputError(f"RefineConfig: field 'mode' is {self.mode!r}, expected 'pixel' or 'superpixel'")
-        for name in ("delta_3d_m", "delta_2d_px", "rel_cost_tol", "rel_step_tol", "lambda_initial"):
+        for name in ("delta_3d_m", "delta_2d_px", "rel_cost_tol", "rel_step_tol", "lambda_initial",
+                     "prior_huber_k", "prior_sigma_floor_rel"):
             if not getattr(self, name) > 0:
                 raise InputError(f"RefineConfig: field '{name}' must be > 0, got {getattr(self, name)}")
         if self.n_3d < 0 or self.n_2d < 0:
@@ -269,6 +281,19 @@ def _parallax_ok(scene, depth, obs, min_px: float) -> np.ndarray:
     return ok
 
 
+def _fit_depth_prior(V, theta_data, conf_maps, config: RefineConfig):
+    """``LogDepthPrior`` of every variable with sigma(C_hat) fitted (``factors.prior.fit_confidence_sigma``)
+    to the log residual of the data-only solution at variables with two or more matches."""
+    conf = V._gather([np.asarray(c, np.float64) for c in conf_maps])
+    n_obs = np.bincount(np.r_[V.var_a, V.var_b], minlength=V.n_vars)
+    resid = np.log(np.maximum(theta_data, 1e-9) / V.theta0)
+    use = (n_obs >= 2) & (theta_data > 0)
+    if use.sum() < 20:
+        use = theta_data > 0
+    model = fit_confidence_sigma(resid[use], conf[use], floor=config.prior_sigma_floor_rel)
+    return LogDepthPrior(np.log(V.theta0), model.sigma(conf), config.prior_huber_k), model
+
+
 def _reproj_stats(graph, theta, poses) -> dict:
     _, _, e2 = graph.stage2(theta, poses, jac=False)
     _, _, e3 = graph.stage1(theta, poses, jac=False)
@@ -348,12 +373,37 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
     graph1 = graph if not graph.free_poses else fsolver.RefinementGraph(
         scene, graph.obs, V, config.delta_3d_m, config.delta_2d_px, None, config.log_scale_prior_sigma, config.key_dim)
     theta1, poses1, rep1 = fsolver.levenberg_marquardt(graph1, 1, theta, poses, settings1, V.component, config.solver)
+    if config.mode == "pixel" and config.log_depth_prior:
+        # MAP with the front end's depth: sigma(C_hat) is fitted to the data-only solution (every variable
+        # the triangulation of its matches), then Stage I continues with the prior, and Stage II has it too.
+        prior, model = _fit_depth_prior(V, theta1, depth.conf, config)
+        stats["prior_model"] = model.as_dict()
+        # With free poses Stage II is a bundle adjustment whose scale and rigid gauge only the pose priors
+        # should fix; the depth prior (scaled with the uncertain poses' triangulation) would pull that gauge
+        # (measured: translation errors up to 13 mm instead of < 10 mm), so there it enters Stage I only.
+        graph1 = graph1.with_depth_prior(prior)
+        if not graph.free_poses:
+            graph = graph1
+        theta1, poses1, rep1b = fsolver.levenberg_marquardt(graph1, 1, theta1, poses1, settings1, V.component,
+                                                            config.solver)
+        rep1.iterations += rep1b.iterations
+        rep1.cost_final, rep1.seconds = rep1b.cost_final, rep1.seconds + rep1b.seconds
+        rep1.seconds_linear_solve += rep1b.seconds_linear_solve
     stats["after_stage1"] = _reproj_stats(graph, theta1, poses1)
     progress.log(f"refine stage I: {rep1.iterations} iterations, cost {rep1.cost_initial:.4g} -> {rep1.cost_final:.4g}")
     theta2, poses2, rep2 = fsolver.levenberg_marquardt(graph, 2, theta1, poses1, settings2,
                                                        np.arange(V.n_vars), config.solver)
     progress.log(f"refine stage II: {rep2.iterations} iterations, cost {rep2.cost_initial:.4g} -> {rep2.cost_final:.4g}")
     n_reverted, reverted, worst = 0, None, None
+    if config.mode == "pixel" and not graph.has_prior:
+        # data-only graph: a variable that no Stage II half with non-zero weight sees has no estimate
+        # (documented skip): it keeps Z_tilde and counts as reverted
+        t2, _, _ = graph.stage2(theta2, poses2, jac=False)
+        seen = np.bincount(np.r_[V.var_a, V.var_b], t2.weight > 0, minlength=V.n_vars) > 0
+        stats["no_information"] = int(np.sum(~seen))
+        if not seen.all():
+            theta2 = np.where(seen, theta2, V.theta0)
+            reverted = ~seen
     if config.mode == "pixel" and (config.revert_inconsistent or config.propagate_px > 0):
         _, _, e2 = graph.stage2(theta2, poses2, jac=False)
         worst = np.zeros(V.n_vars)
@@ -362,6 +412,8 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
         best = np.full(V.n_vars, np.inf)
         np.minimum.at(best, np.r_[V.var_a, V.var_b], e2)
         bad = best > config.delta_2d_px
+        if reverted is not None:
+            bad |= reverted
         theta2 = np.where(bad, V.theta0, theta2)
         n_reverted = int(bad.sum())
         reverted = bad

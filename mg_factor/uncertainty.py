@@ -160,7 +160,12 @@ def _information_graph(graph, theta, poses, min_information, terms=None):
     slot, n_slots = linear.pack(comp, graph.layout.dim)
     big = (not V.log_scale) and V.n_vars and np.bincount(comp).max() > graph.layout.dim
     layout = KeyLayout(n_slots, graph.layout.dim, graph.layout.n_poses, graph.layout.colamd or bool(big))
-    system = linear.accumulate(_remap(terms, slot), layout)
+    var_at = np.full(n_slots, -1, np.int64)
+    var_at[slot] = np.arange(V.n_vars)
+    # data-only graph (no unary prior): refine_depths reverted the variables without information; they are
+    # held here (their sigma is the unrefined depth's, ``_reverted_sigma``)
+    system = linear.accumulate(_remap(terms, slot), layout, slot, lambda sl: V.describe(int(var_at[sl])),
+                               None if graph.has_prior else [])
     system = linear.damped(system, layout, np.zeros(n_slots), 0.0, min_diag=min_information)
     priors, _ = graph.pose_priors(poses)
     t = terms[0]
@@ -320,10 +325,11 @@ def _calibration(graph, term, prior_term, Sig, config: UncertaintyConfig):
     JSJ = np.einsum("ni,nij,nj->n", J, Sig, J)
     S = np.bincount(var, w * JJ, minlength=n)
     N = np.bincount(var, w * w * JSJ, minlength=n)
-    if prior_term is not None:                     # log-scale prior: whitened, weight 1, Sigma = 1
+    if prior_term is not None:                     # unary priors: whitened (Sigma = 1), Huber weight w
         pv = prior_term.var[:, 0]
-        P = np.bincount(pv, prior_term.weight * prior_term.lin.J_theta[:, 0, 0] ** 2, minlength=n)
-        S, N = S + P, N + P
+        pw, pj2 = prior_term.weight, prior_term.lin.J_theta[:, 0, 0] ** 2
+        S = S + np.bincount(pv, pw * pj2, minlength=n)
+        N = N + np.bincount(pv, pw * pw * pj2, minlength=n)
     det = Sig[:, 0, 0] * Sig[:, 1, 1] - Sig[:, 0, 1] * Sig[:, 1, 0]
     Sinv = np.empty_like(Sig)                       # symmetric 2 x 2: closed form
     Sinv[:, 0, 0], Sinv[:, 1, 1] = Sig[:, 1, 1] / det, Sig[:, 0, 0] / det

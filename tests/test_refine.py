@@ -124,3 +124,82 @@ def test_both_orders_are_deduplicated(case):
     doubled = list(m) + [c.swapped() for c in m]
     r = refine_depths(scene, dz, doubled, RefineConfig())
     assert r.stats["dropped"]["duplicates"] >= sum(len(c) for c in m)
+
+
+def _customfactor_graph(graph, stage: int):
+    """The same objective as GTSAM CustomFactors (sub-pixel offsets folded into the endpoint rays)."""
+    import gtsam
+
+    from mg_factor.factors.consistency import Endpoint, make_stage1_factor, make_stage2_factors
+    V, o = graph.vars, graph.obs
+    nfg = gtsam.NonlinearFactorGraph()
+    for k in range(len(o)):
+        a = Endpoint(o.ray_a[k] * (1 + V.off_a[k]), T_world_cam=graph.poses0[o.view_a[k]])
+        b = Endpoint(o.ray_b[k] * (1 + V.off_b[k]), T_world_cam=graph.poses0[o.view_b[k]])
+        ka, kb = int(V.var_a[k]), int(V.var_b[k])
+        if stage == 1:
+            nfg.add(make_stage1_factor(ka, kb, a, b, float(o.q[k]), graph.delta_3d))
+        else:
+            for f in make_stage2_factors(ka, kb, a, b, graph.K[o.view_a[k]], graph.K[o.view_b[k]], o.uv_a[k],
+                                         o.uv_b[k], float(o.q[k]), graph.delta_2d):
+                nfg.add(f)
+    return nfg
+
+
+@pytest.mark.parametrize("stage,with_prior", [(1, False), (2, False), (2, True)])
+def test_lm_matches_gtsam_levenberg_marquardt_on_customfactors(stage, with_prior):
+    """Our bulk LM and GTSAM's LevenbergMarquardtOptimizer over the CustomFactor versions reach the same
+    optimum: relative cost within 1e-6, every depth within 0.1 mm (Huber outliers included; with and without
+    the robust log-depth prior)."""
+    import gtsam
+
+    from mg_factor.factors import solver as fs
+    from mg_factor.factors.prior import LogDepthPrior, make_log_depth_prior_factor
+    from mg_factor.refine import build_graph
+    scene = fx.make_plane_scene(3, H=20, W=28, seed=7)
+    Z = fx.perturb_depth(scene, smooth_rel=0.02, pixel_rel=0.003, seed=8)
+    m = fx.exact_correspondences(scene, stride=4, noise_px=0.3, outlier_share=0.08, seed=9)
+    dz = DepthMaps(tuple(Z), tuple(np.ones_like(z) for z in Z))
+    graph, _ = build_graph(scene, dz, m, RefineConfig(log_depth_prior=False))
+    V = graph.vars
+    assert 80 < V.n_vars < 300
+    nfg = _customfactor_graph(graph, stage)
+    if with_prior:
+        sig = np.random.default_rng(3).uniform(0.002, 0.02, V.n_vars)
+        graph = graph.with_depth_prior(LogDepthPrior(np.log(V.theta0), sig, 2.0))
+        for k in range(V.n_vars):
+            nfg.add(make_log_depth_prior_factor(k, V.theta0[k], sig[k], 2.0))
+    settings = fs.LMSettings(max_iterations=500, rel_cost_tol=1e-13, rel_step_tol=1e-12)
+    groups = V.component if stage == 1 else np.arange(V.n_vars)
+    theta, _, rep = fs.levenberg_marquardt(graph, stage, V.theta0, graph.poses0, settings, groups)
+    vals = gtsam.Values()
+    for k in range(V.n_vars):
+        vals.insert(k, np.array([V.theta0[k]]))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(300)
+    params.setRelativeErrorTol(1e-12)
+    params.setAbsoluteErrorTol(0.0)
+    params.setlambdaUpperBound(1e12)
+    res = gtsam.LevenbergMarquardtOptimizer(nfg, vals, params).optimize()
+    ref = np.array([res.atVector(k)[0] for k in range(V.n_vars)])
+    out = gtsam.Values()
+    for k in range(V.n_vars):
+        out.insert(k, np.array([theta[k]]))
+    ours_cost, ref_cost = nfg.error(out), nfg.error(res)
+    assert abs(rep.cost_final - ours_cost) <= 1e-9 * ours_cost          # our cost is the CustomFactors' cost
+    assert abs(ours_cost - ref_cost) <= 1e-6 * ref_cost
+    assert np.max(np.abs(theta - ref)) < 1e-4
+    assert rep.cost_final < rep.cost_initial
+
+
+def test_variable_without_information_is_a_degenerate_error():
+    """A depth variable that no factor with non-zero weight sees is reported, never padded."""
+    from mg_factor.factors import linear
+    from mg_factor.factors.consistency import Linearized
+    from mg_factor.factors.linear import KeyLayout, ResidualTerm
+    lin = Linearized(np.ones((3, 1)), np.ones((3, 1, 1)))
+    term = ResidualTerm(lin, np.array([1.0, 0.0, 1.0]), np.array([[0], [1], [2]]))
+    with pytest.raises(DegenerateError, match="without information"):
+        linear.accumulate([term], KeyLayout(3, 4), np.arange(3))
+    sysm = linear.accumulate([term], KeyLayout(3, 4), np.array([0, 2]))   # slot 1 declared padding
+    assert np.einsum("kii->ki", sysm.G_diag).ravel().tolist() == [1.0, 1.0, 1.0, 1.0]
