@@ -109,10 +109,11 @@ class GraspFilterResult:
 
 
 # --------------------------------------------------------------------------- validation
-def check_grasp_array(grasps, name: str = "grasps", tol: float = 1e-3) -> np.ndarray:
-    """Validate a GraspGroup array (N x 17, finite, width/height/depth sane, rotations in SO(3))."""
+def check_grasp_array(grasps, name: str = "grasps", tol: float = 1e-3, max_width_m: float = 0.1) -> np.ndarray:
+    """Validate a GraspGroup array (N x 17, finite, width/height/depth sane, rotations in SO(3), integer
+    object ids); InputError naming the rows and the column otherwise."""
     g = np.asarray(grasps)
-    if g.dtype == object or not np.issubdtype(g.dtype, np.number):
+    if g.dtype == object or not np.issubdtype(g.dtype, np.number) or np.iscomplexobj(g):
         raise InputError(f"{name}: expected a numeric N x {GRASP_ARRAY_LEN} GraspGroup array, got dtype {g.dtype}")
     if g.ndim == 1 and g.shape[0] == GRASP_ARRAY_LEN:
         g = g[None]
@@ -123,10 +124,24 @@ def check_grasp_array(grasps, name: str = "grasps", tol: float = 1e-3) -> np.nda
     bad = ~np.all(np.isfinite(g), axis=1)
     if bad.any():
         raise InputError(f"{name}: rows {np.flatnonzero(bad)[:10].tolist()} contain NaN/inf")
-    for col, label in ((1, "width"), (2, "height")):
-        bad = g[:, col] <= 0
+    # Column ranges of graspnetAPI grasps (widths up to its GRASP_MAX_WIDTH 0.1 m, depths 0.01-0.04 m):
+    # a value outside them is a unit error (mm for m) or a wrong column order, never a real grasp.
+    for col, label, hi in ((1, "width", max_width_m), (2, "height", 0.2), (3, "depth", 0.2)):
+        bad = ~((g[:, col] > 0) & (g[:, col] <= hi))
         if bad.any():
-            raise InputError(f"{name}: rows {np.flatnonzero(bad)[:10].tolist()} have {label} <= 0")
+            k = int(np.flatnonzero(bad)[0])
+            raise InputError(f"{name}: rows {np.flatnonzero(bad)[:10].tolist()} have {label} "
+                             f"{'<= 0' if g[k, col] <= 0 else f'> {hi:g} m'} (row {k}: {g[k, col]:g}); column {col} "
+                             f"({label}) must be in (0, {hi:g}] m")
+    bad = np.abs(g[:, 13:16]).max(axis=1) > 100.0 if len(g) else np.zeros(0, bool)
+    if bad.any():
+        raise InputError(f"{name}: columns 13-15 (translation) exceed 100 m in rows {np.flatnonzero(bad)[:10].tolist()}")
+    oid = g[:, 16]
+    bad = (oid != np.round(oid)) | (oid < -1)
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise InputError(f"{name}: column 16 (object_id) must be an integer >= -1; rows "
+                         f"{np.flatnonzero(bad)[:10].tolist()} are not (row {k}: {oid[k]!r})")
     R = g[:, 4:13].reshape(-1, 3, 3)
     err = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max(axis=(1, 2)) if len(g) else np.zeros(0)
     det = np.linalg.det(R) if len(g) else np.zeros(0)
@@ -143,10 +158,9 @@ def load_grasps(path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise InputError(f"grasp file '{path}' does not exist")
-    try:
-        g = np.load(path, allow_pickle=False)
-    except Exception as e:
-        raise InputError(f"grasp file '{path}' is not a readable .npy array ({e})") from e
+    from mg_factor.io.safe_load import load_npy
+
+    g = load_npy(path, "grasp file")
     return check_grasp_array(g, f"grasp file '{path}'")
 
 
@@ -174,9 +188,17 @@ def filter_grasps(grasps: np.ndarray, cloud: FusedCloud, config: GraspFilterConf
     """
     from mg_factor.types import check_rigid
 
-    g = check_grasp_array(grasps, tol=config.rotation_tol)
-    if config.min_points < 0 or not config.max_contact_sigma_m > 0 or config.contact_band_m < 0:
-        raise InputError("GraspFilterConfig: min_points >= 0, max_contact_sigma_m > 0, contact_band_m >= 0 required")
+    # In-memory arrays may come from other grippers: only absurd (unit-error) widths are refused here;
+    # GraspGroup files (load_grasps) are held to graspnetAPI's 0.1 m.
+    g = check_grasp_array(grasps, tol=config.rotation_tol, max_width_m=1.0)
+    # Written so that NaN fails every test (NaN < 0 is False and would pass a plain "< 0" check).
+    checks = {"min_points": config.min_points >= 0, "max_contact_sigma_m": 0 < config.max_contact_sigma_m < np.inf,
+              "contact_band_m": 0 <= config.contact_band_m < np.inf, "depth_base_m": 0 <= config.depth_base_m < 1,
+              "height_m": config.height_m is None or 0 < config.height_m < 1}
+    bad = [k for k, ok in checks.items() if not ok]
+    if bad:
+        raise InputError(f"GraspFilterConfig: field(s) {', '.join(f'{k} = {getattr(config, k)!r}' for k in bad)} out of "
+                         "range (min_points >= 0, 0 < max_contact_sigma_m, 0 <= contact_band_m, all finite)")
     n = len(g)
     R = g[:, 4:13].reshape(-1, 3, 3)
     t = g[:, 13:16]
