@@ -226,3 +226,12 @@ def text_matrix(path, what: str) -> np.ndarray:
         return np.loadtxt(path, dtype=np.float64, ndmin=2)
     except (ValueError, OSError, UnicodeDecodeError) as e:
         raise InputError(f"{what} '{path}': not a numeric text matrix ({_one_line(e)})") from None
+
+
+def check_npz_headers(path, what: str = "archive") -> list[str]:
+    """Check every member header of a ``.npz`` (plain numeric/str arrays only, sizes consistent) without
+    reading the data; returns the keys. For files another reader loads afterwards."""
+    with NpzReader(path, what) as z:
+        for k in z.files:
+            z.header(k)
+        return list(z.files)
