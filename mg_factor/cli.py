@@ -53,7 +53,7 @@ def _check_demo_work(cfg, force: bool) -> None:
     from mg_factor.cli_checks import estimate_pairs_work, work_limit_check
 
     est = estimate_pairs_work(cfg.n_views, (cfg.scene.height, cfg.scene.width), "demo")
-    work_limit_check(est, f"demo --views {cfg.n_views}", force, "use fewer --views (5-8 take 1-3 min)")
+    work_limit_check(est, f"--views {cfg.n_views}", force, "use fewer --views (5-8 take 1-3 min)")
 
 
 def _pipeline_config(args):
@@ -101,7 +101,9 @@ def _cmd_filter_grasps(args) -> int:
     from mg_factor.errors import InputError
     from mg_factor.grasps import GraspFilterConfig, filter_grasps, load_grasps, write_filter_outputs
     from mg_factor.io.outputs import read_cloud_npz, read_depth_npz, safe_name
+    from mg_factor.io.safe_load import check_npz_headers
 
+    check_npz_headers(args.cloud, "cloud file")  # object arrays, truncation, forged sizes: refused unread
     cloud = read_cloud_npz(args.cloud)
     grasps = load_grasps(args.grasps)
     T = None
