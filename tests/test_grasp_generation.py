@@ -95,8 +95,9 @@ def test_cube_grasps_are_antipodal_collision_free_and_succeed(cube_grasps):
     # jaws close on the fingertip line t + depth x: inside the cube, across two opposite side faces
     centre = g[:, 13:16] + g[:, 3:4] * R[:, :, 0]
     assert np.all(np.abs(centre[:, :2]) < CUBE / 2 + 1e-3) and np.all((centre[:, 2] >= 0) & (centre[:, 2] < CUBE))
-    # (within atan(4 mm / 4 cm) = 5.7 deg: the working cloud is thinned on a 4 mm voxel)
-    assert np.all(np.max(np.abs(R[:, :2, 1]), axis=1) > np.cos(np.deg2rad(6)))
+    # within 10 deg (diagonal pairs would be 45): the working cloud is thinned on a 4 mm voxel (atan(4 mm / 4 cm) = 5.7 deg) and normals
+    # average over 1.5 cm, which bends them near the 4 cm cube's edges
+    assert np.all(np.max(np.abs(R[:, :2, 1]), axis=1) > np.cos(np.deg2rad(10)))
     np.testing.assert_allclose(g[:, 1], CUBE + 2 * 0.01, atol=0.003)
     n_col, n_in = check_against_points(g, P)
     assert np.all(n_col == 0) and np.all(n_in >= 10)

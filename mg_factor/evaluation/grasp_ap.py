@@ -16,7 +16,7 @@ import numpy as np
 from mg_factor.evaluation.grasp_quality import GraspEvalConfig, SceneGraspEvaluator
 from mg_factor.fuse import FuseConfig, FusedCloud, merge_duplicates, segmentation_masks, unproject_views
 from mg_factor.grasping.antipodal import AntipodalConfig
-from mg_factor.grasping.scene import grasps_for_views
+from mg_factor.grasping.scene import depth_obstacles, grasps_for_views
 from mg_factor.grasping.selection import SigmaRankConfig, filter_by_sigma, rank_by_sigma
 from mg_factor.grasps import GraspFilterConfig
 from mg_factor.types import DepthMaps, Scene
@@ -40,19 +40,30 @@ class GraspBenchConfig:
     """Sigma ranking (``mg_factor.grasping.selection``)."""
 
 
+def gt_depth_maps(scene: Scene) -> DepthMaps:
+    """The views' reference (exact, on synthetic scenes) depth as DepthMaps."""
+    return DepthMaps(tuple(v.depth for v in scene.views), tuple(np.ones(v.hw, np.float32) for v in scene.views))
+
+
 def gt_depth_cloud(scene: Scene, fuse: FuseConfig = FuseConfig()) -> FusedCloud:
     """The cloud of the views' exact depth under the same segmentation, merged on the fusion voxel
     (no correspondence mask, no radius filter): the upper bound on geometry the detector can get."""
     S = segmentation_masks(scene, fuse)
-    ref = DepthMaps(tuple(v.depth for v in scene.views), tuple(np.ones(v.hw, np.float32) for v in scene.views))
-    cloud = unproject_views(scene, ref, [S[k] & (v.depth > fuse.min_depth_m) for k, v in enumerate(scene.views)])
+    cloud = unproject_views(scene, gt_depth_maps(scene), [S[k] & (v.depth > fuse.min_depth_m) for k, v in enumerate(scene.views)])
     return merge_duplicates(cloud, fuse.merge_voxel_m)
 
 
-def cloud_grasps(cloud: FusedCloud, scene: Scene, config: GraspBenchConfig = GraspBenchConfig()):
-    """``GraspSet`` on a cloud of ``scene`` (ids from its instance maps, table plane z = 0)."""
-    return grasps_for_views(cloud.points, cloud.view, cloud.pixel, [v.T_world_cam for v in scene.views],
-                            [v.instance_ids for v in scene.views], TABLE_PLANE, config.generator)
+def cloud_grasps(cloud: FusedCloud, scene: Scene, config: GraspBenchConfig = GraspBenchConfig(),
+                 depth: Optional[DepthMaps] = None):
+    """``GraspSet`` on a cloud of ``scene`` (ids from its instance maps, table plane z = 0); ``depth``: the
+    dense depth maps the cloud was fused from, whose pixels are collision obstacles too (as
+    ``mg-factor grasps`` does with depth/<view>.npz)."""
+    Ts = [v.T_world_cam for v in scene.views]
+    inst = [v.instance_ids for v in scene.views]
+    obs = None
+    if depth is not None:
+        obs = depth_obstacles(depth.depth, [v.K for v in scene.views], Ts, inst, cloud.points, TABLE_PLANE)
+    return grasps_for_views(cloud.points, cloud.view, cloud.pixel, Ts, inst, TABLE_PLANE, config.generator, obs)
 
 
 def select(grasps: np.ndarray, cloud: FusedCloud, how: str, config: GraspBenchConfig) -> np.ndarray:
@@ -67,16 +78,18 @@ def select(grasps: np.ndarray, cloud: FusedCloud, how: str, config: GraspBenchCo
 
 def clouds_grasp_ap(clouds: Mapping[str, FusedCloud], scene: Scene, object_meshes,
                     selections=SELECTIONS, config: GraspBenchConfig = GraspBenchConfig(),
-                    evaluator: Optional[SceneGraspEvaluator] = None) -> dict:
+                    evaluator: Optional[SceneGraspEvaluator] = None,
+                    depths: Optional[Mapping[str, DepthMaps]] = None) -> dict:
     """AP / precision@10 (percent) of every cloud x selection: {cloud: {selection: {...}}}.
 
     ``clouds`` maps names (e.g. 'gt', 'refined', 'unrefined') to FusedClouds of ``scene``; selections
-    other than 'plain' need sigma (clouds without any known sigma report them as None)."""
+    other than 'plain' need sigma (clouds without any known sigma report them as None). ``depths``: per
+    cloud name, the dense depth maps it was fused from (collision obstacles, see ``cloud_grasps``)."""
     ev = evaluator or SceneGraspEvaluator(object_meshes, config.evaluation)
     out: dict = {}
     for name, cloud in clouds.items():
         t0 = time.perf_counter()
-        gs = cloud_grasps(cloud, scene, config)
+        gs = cloud_grasps(cloud, scene, config, (depths or {}).get(name))
         t_gen = time.perf_counter() - t0
         cell = {}
         for how in selections:

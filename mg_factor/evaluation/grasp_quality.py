@@ -133,16 +133,13 @@ class ObjectSdf:
         if len(gi):
             c = np.clip(gi, 0, self.dims - 1)
             base = np.floor(c)
-            acc = np.zeros(len(c))
-            for corner in np.ndindex(2, 2, 2):
-                p = base + np.asarray(corner)
-                w = np.prod(1 - np.abs(p - c), axis=1)
-                inb = np.all(p < self.dims, axis=1)
-                v = np.zeros(len(c))
-                if inb.any():
-                    v[inb] = self._nodes(p[inb].astype(np.int64))
-                acc += w * v
-            out[~oob] = acc
+            corners = np.array(list(np.ndindex(2, 2, 2)), float)            # 8 x 3
+            p = base[:, None, :] + corners[None]                                # M x 8 x 3
+            w = np.prod(1 - np.abs(p - c[:, None, :]), axis=2)
+            inb = np.all(p < self.dims, axis=2)
+            v = np.zeros(inb.shape)
+            v[inb] = self._nodes(p[inb].astype(np.int64))
+            out[~oob] = np.sum(w * v, axis=1)
         return out
 
     def surface_normal(self, g: np.ndarray, delta: float = 1.5) -> Optional[np.ndarray]:
@@ -301,6 +298,7 @@ class SceneGraspEvaluator:
         self.models = [voxel_sample(sample_surface(m, config.model_sample_m, k), config.model_voxel_m)
                        for k, m in enumerate(self.meshes)]
         self._sdfs: dict[int, ObjectSdf] = {}
+        self._workspaces: dict[int, np.ndarray] = {}
         self.seg = np.concatenate([np.full(len(m), k) for k, m in enumerate(self.models)])
         self.scene_points = np.concatenate(self.models)
         self.tree = cKDTree(self.scene_points)
@@ -329,12 +327,18 @@ class SceneGraspEvaluator:
         keep = keep[np.argsort(-g[keep, 0], kind="stable")][: c.top_k]
         return g[keep], obj[keep]
 
+    def workspace(self, k: int) -> np.ndarray:
+        """Obstacle points within object k's bounding box +- ``outlier_m`` (graspnetAPI's crop)."""
+        if k not in self._workspaces:
+            m, o = self.models[k], self.config.outlier_m
+            lo, hi = m.min(axis=0) - o, m.max(axis=0) + o
+            self._workspaces[k] = self.obstacles[np.all((self.obstacles > lo) & (self.obstacles < hi), axis=1)]
+        return self._workspaces[k]
+
     def collision_and_empty(self, g: np.ndarray, k: int) -> tuple[bool, bool]:
         """graspnetAPI ``collision_detection`` for one grasp on object k."""
         c = self.config
-        m = self.models[k]
-        lo, hi = m.min(axis=0) - c.outlier_m, m.max(axis=0) + c.outlier_m
-        ws = self.obstacles[np.all((self.obstacles > lo) & (self.obstacles < hi), axis=1)]
+        ws = self.workspace(k)
         q = to_gripper(ws, g[4:13].reshape(3, 3), g[13:16])
         left, right, palm, inner = region_masks(q, g[1], g[3], c.gripper)
         collide = bool(np.any(left | right | palm))

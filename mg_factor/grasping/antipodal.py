@@ -42,15 +42,18 @@ class AntipodalConfig:
 
     voxel_m: float = 0.004
     """Working-cloud voxel for normals, pairing and the collision check (default 0.004)."""
-    normal_radius_m: float = 0.01
-    """Open3D hybrid normal search radius (default 0.01)."""
+    normal_radius_m: float = 0.015
+    """Open3D hybrid normal search radius (default 0.015; 0.01 follows reconstruction noise, measured on
+    pixel-noise clouds: AP 64 vs 84 on one scene)."""
     normal_max_nn: int = 30
     """Open3D hybrid normal search neighbour cap (default 30)."""
     friction_mu: float = 0.5
     """Friction cone of the pair test: both contact angles <= arctan(mu) (default 0.5, 26.6 degrees)."""
-    max_surface_variation: float = 0.05
-    """Contacts need a locally flat surface: lambda_min / sum(lambda) of the normal's neighbourhood at most
-    this (default 0.05; edges and corners score higher, and their normals point between the faces)."""
+    max_variation_quantile: float = 0.8
+    """Contacts need a locally flat surface: their surface variation lambda_min / sum(lambda) must not exceed
+    this quantile of the cloud's own variations (default 0.8). Edges and corners score highest and their
+    normals point between the faces; a quantile, not a fixed value, because reconstruction noise raises
+    every point's variation (the median is 0.02 on exact samples, 0.17 on pixel-noise clouds)."""
     line_radius_m: float = 0.004
     """Largest distance of p2 from the ray through p1 along -n1 (default 0.004)."""
     min_contact_distance_m: float = 0.004
@@ -111,6 +114,8 @@ def _check(config: AntipodalConfig) -> None:
         raise InputError("AntipodalConfig: voxel_m, normal_radius_m, friction_mu, line_radius_m must be > 0")
     if c.n_seeds < 1 or c.n_approach < 1 or c.max_pairs_per_object < 1 or c.max_grasps < 1:
         raise InputError("AntipodalConfig: n_seeds, n_approach, max_pairs_per_object, max_grasps must be >= 1")
+    if not 0 < c.max_variation_quantile <= 1:
+        raise InputError("AntipodalConfig: max_variation_quantile must be in (0, 1]")
     if not 0 <= c.approach_weight < 1 or c.clearance_m < c.min_clearance_m or c.min_clearance_m < 0:
         raise InputError("AntipodalConfig: 0 <= approach_weight < 1 and clearance_m >= min_clearance_m >= 0 required")
 
@@ -263,7 +268,8 @@ def _grasps_for_pair(p1, p2, alpha, obj_id, tree_all: cKDTree, P_all: np.ndarray
 def generate_grasps(points: np.ndarray, object_ids: Optional[np.ndarray] = None,
                     view: Optional[np.ndarray] = None, camera_centers: Optional[np.ndarray] = None,
                     support_plane: Optional[np.ndarray] = None,
-                    config: AntipodalConfig = AntipodalConfig()) -> GraspSet:
+                    config: AntipodalConfig = AntipodalConfig(),
+                    obstacles: Optional[np.ndarray] = None) -> GraspSet:
     """Antipodal grasps on a world-frame cloud.
 
     Args:
@@ -275,6 +281,8 @@ def generate_grasps(points: np.ndarray, object_ids: Optional[np.ndarray] = None,
         support_plane: (n, d) of the table, n.p + d = 0 with n towards the objects; the gripper must stay
             above it. None: no table (only cloud points are obstacles).
         config: generator settings.
+        obstacles: optional M x 3 further world points the fingers and palm must avoid (e.g. all pixels of
+            the dense depth maps, which fill the fused cloud's holes); thinned on the same voxel.
     Returns:
         ``GraspSet`` (an empty array with a message when the cloud or an object is too sparse).
     """
@@ -298,11 +306,18 @@ def generate_grasps(points: np.ndarray, object_ids: Optional[np.ndarray] = None,
     P = P0[keep]
     ids = (cluster_objects(P) if object_ids is None else np.asarray(object_ids, np.int64)[keep])
     N, variation = estimate_normals(P, config.normal_radius_m, config.normal_max_nn)
-    flat = variation <= config.max_surface_variation
+    flat = variation <= np.quantile(variation, config.max_variation_quantile)
     stats["n_working"] = len(P)
     t_norm = time.perf_counter()
 
-    tree_all = cKDTree(P)
+    P_obs = P
+    if obstacles is not None and len(obstacles):
+        O = np.asarray(obstacles, np.float64).reshape(-1, 3)
+        O = O[np.all(np.isfinite(O), axis=1)]
+        if len(O):
+            P_obs = np.concatenate([P, O[voxel_representatives(O, config.voxel_m)]])
+    stats["n_obstacle_points"] = len(P_obs)
+    tree_all = cKDTree(P_obs)
     rng = np.random.default_rng(config.seed)
     geom = config.gripper
     smax = geom.max_width - 2 * config.min_clearance_m
@@ -330,7 +345,7 @@ def generate_grasps(points: np.ndarray, object_ids: Optional[np.ndarray] = None,
         n_pairs += len(pairs)
         obj_rows = []
         for i, j, alpha in pairs:
-            obj_rows += _grasps_for_pair(Po[i], Po[j], alpha, o, tree_all, P, support_plane, config)
+            obj_rows += _grasps_for_pair(Po[i], Po[j], alpha, o, tree_all, P_obs, support_plane, config)
         if not obj_rows:
             msgs.append(f"object {o}: no valid grasp ({len(pairs)} antipodal pairs, none collision-free)")
         rows += obj_rows

@@ -21,7 +21,7 @@ import numpy as np
 
 from mg_factor.errors import InputError
 from mg_factor.grasping.antipodal import AntipodalConfig, GraspSet
-from mg_factor.grasping.scene import background_points, fit_support_plane, grasps_for_views
+from mg_factor.grasping.scene import background_points, depth_obstacles, fit_support_plane, grasps_for_views
 from mg_factor.io.atomic import atomic_write, write_json
 
 CONVENTIONS = ("GraspGroup rows [score, width, height, depth, R row-major (9), t (3), object_id], world frame; "
@@ -57,7 +57,8 @@ def grasps_for_folder(out_dir, config: AntipodalConfig = AntipodalConfig()) -> t
     masks = [(np.asarray(m) == 0) if have_ids else ~np.asarray(r["valid"], bool) for m, r in zip(inst, recs)]
     bg = background_points([r["depth"] for r in recs], [r["K"] for r in recs], Ts, masks)
     plane = fit_support_plane(bg, cloud.points if len(cloud) else None)
-    gs = grasps_for_views(cloud.points, cloud.view, cloud.pixel, Ts, inst if have_ids else [], plane, config)
+    obs = depth_obstacles([r["depth"] for r in recs], [r["K"] for r in recs], Ts, inst, cloud.points, plane)
+    gs = grasps_for_views(cloud.points, cloud.view, cloud.pixel, Ts, inst if have_ids else [], plane, config, obs)
     if plane is None:
         gs = GraspSet(gs.grasps, gs.messages + ("no support plane found in the depth maps: the table is not an "
                                                 "obstacle",), gs.stats)
