@@ -3,6 +3,7 @@
 1. ``bench_refine``: refinement modes vs naive GTSAM CustomFactors / SciPy, view and correspondence
    scaling, marginal variances vs per-key ``gtsam.Marginals`` -> DIR/bench.json + plot;
 2. ``bench_matching``: torch dense matcher vs a float64 NumPy version of the same algorithm;
+   ``bench_grasps``: antipodal grasp generation and GraspNet-style evaluation of 50 grasps (issue 12 goals);
 3. the whole demo pipeline, median per-stage wall time over ``--reps`` runs (the paper's runtime table);
 4. ``bench_batch``: output writing, batch vs loop-of-commands throughput, per-worker memory (issue 13 goals).
 Everything lands in DIR/bench.json (written atomically); ratios are against baselines timed in this run.
@@ -18,6 +19,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import bench_grasps  # noqa: E402
 import bench_batch  # noqa: E402
 import bench_matching  # noqa: E402
 import bench_refine  # noqa: E402
@@ -42,6 +44,7 @@ def main(argv=None) -> dict:
     bench_refine.main(["--out", str(out), "--reps", str(reps)] + (["--quick"] if a.quick else []))
     report = json.loads((out / "bench.json").read_text())
     report["matching"] = bench_matching.main(["--runs", str(max(3, reps))])
+    report["grasps"] = bench_grasps.main(["--reps", str(reps)])
     report["pipeline_stage_medians_s"] = pipeline_stage_medians(max(1, reps // 2 if a.quick else reps))
     report["batch"] = bench_batch.main(["--reps", str(reps)] + (["--quick"] if a.quick else []))
     from mg_factor.io.atomic import write_json
@@ -55,6 +58,7 @@ def main(argv=None) -> dict:
     headline["write_outputs_s_median"] = report["batch"]["write"]["default"]["median_s"]
     headline["batch_vs_loop_ratio"] = {k: v.get("ratio") for k, v in report["batch"]["throughput"].items()}
     headline["batch_worker_rss_ratio"] = report["batch"]["memory"]["ratio_max_worker_vs_single"]
+    headline.update({k: report["grasps"][k] for k in ("generation_s_median", "evaluation_s_median")})
     print(json.dumps(headline, indent=2))
     return report
 
