@@ -149,3 +149,24 @@ def test_npz_round_trip_any_level(tmp_path, level):
         for k, v in arrays.items():
             np.testing.assert_array_equal(z[k], v)
             assert z[k].dtype == v.dtype
+
+
+def test_single_file_temporaries_of_a_killed_writer_are_removed(tmp_path):
+    from mg_factor.io.atomic import atomic_path
+
+    target = tmp_path / "run.rrd"
+    code = textwrap.dedent(f"""
+        import os, signal
+        from mg_factor.io.atomic import atomic_path
+        with atomic_path({str(target)!r}) as tmp:
+            tmp.write_bytes(b"half")
+            os.kill(os.getpid(), signal.SIGKILL)
+    """)
+    assert subprocess.run([sys.executable, "-c", code]).returncode == -signal.SIGKILL
+    assert len([p for p in tmp_path.iterdir() if p.name.startswith(".run.")]) == 1
+    with atomic_path(target) as live:
+        live.write_bytes(b"x")
+        with atomic_path(target) as other:  # a concurrent writer never removes a live temporary
+            other.write_bytes(b"y")
+            assert live.exists()
+    assert target.read_bytes() == b"x" and sorted(p.name for p in tmp_path.iterdir()) == ["run.rrd"]

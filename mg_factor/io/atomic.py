@@ -21,6 +21,7 @@ import tempfile
 import threading
 import zipfile
 from contextlib import contextmanager
+from glob import escape as glob_escape
 from pathlib import Path
 
 import numpy as np
@@ -49,22 +50,44 @@ def process_umask() -> int:
 def atomic_path(path):
     """Yield a temporary *path* (same folder and suffix) that replaces ``path`` on success, vanishes on error.
 
-    For writers that need a file name (Open3D, matplotlib); ``atomic_write`` builds on it.
+    For writers that need a file name (Open3D, matplotlib, rerun); ``atomic_write`` builds on it. The temporary
+    is flock-ed while in use, so temporaries of the same target left by a killed process (no lock) are removed
+    here, and a live writer's never are.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-    os.fchmod(fd, 0o666 & ~process_umask())  # as open() would create it, not mkstemp's 0600
-    os.close(fd)
+    prefix = f".{path.stem}.mgtmp-"
+    _remove_unlocked(path.parent.glob(f"{glob_escape(prefix)}*{glob_escape(path.suffix)}"))
+    fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=path.suffix, dir=path.parent)
     try:
-        yield Path(tmp)
-        os.replace(tmp, path)
-    except BaseException:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        os.fchmod(fd, 0o666 & ~process_umask())  # as open() would create it, not mkstemp's 0600
         try:
-            os.unlink(tmp)
-        except FileNotFoundError:
+            yield Path(tmp)
+            os.replace(tmp, path)
+        except BaseException:
+            try:
+                os.unlink(tmp)
+            except FileNotFoundError:
+                pass
+            raise
+    finally:
+        os.close(fd)
+
+
+def _remove_unlocked(paths) -> None:
+    for p in paths:
+        try:
+            fd = os.open(p, os.O_RDONLY)
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            p.unlink(missing_ok=True)  # nobody holds it: a killed writer's leftover
+        except BlockingIOError:
             pass
-        raise
+        finally:
+            os.close(fd)
 
 
 @contextmanager
