@@ -5,6 +5,12 @@ correspondence (eq. 9), Stage II, started from Stage I's solution, the symmetric
 reprojection error (eq. 12). Depth variables are per matched pixel (``mode='pixel'``, the paper) or one
 log-scale correction per superpixel of ``Z_tilde`` (``mode='superpixel'``); see ``mg_factor.factors``.
 
+MAP data term (per-pixel mode, ``log_depth_prior``, default on): every depth variable also carries a robust
+(Huber) unary factor toward the scaled network depth Z_tilde in log depth, with sigma(C_hat) fitted per scene
+by robust regression of the data-only solution's log residuals on confidence (``factors.prior``). Stage I is
+solved data-only first (it is convex in the depths with poses fixed), the model is fitted to it, then Stage I
+continues with the prior and Stage II has it too. With free poses the prior enters Stage I only.
+
 Solve path (chosen by measurement, ``bench/bench_refine.py``): each Levenberg-Marquardt iteration
 linearises all correspondences in bulk with numpy, hands the Gauss-Newton system to GTSAM as
 ``HessianFactor``s, and GTSAM orders and eliminates it (``factors.linear``). The same factors exist as
@@ -24,7 +30,11 @@ Documented behaviour on degenerate input:
   pair) are dropped before solving (``stats['dropped']['low_parallax']``);
 * all weights zero (every Q = 0) -> ``DegenerateError``; nothing usable left -> ``DegenerateError``;
 * a singular linear system (should not happen after the parallax test) -> ``DegenerateError`` naming the
-  variable.
+  variable;
+* a variable without information (no factor with non-zero weight: with the prior impossible; in the
+  data-only graph e.g. every Stage II half behind a camera) is never padded: with a prior it is a
+  ``DegenerateError`` naming it; in the data-only graph it is held, keeps Z_tilde and counts as reverted
+  (``stats['no_information']``), and its sigma is that of an unrefined depth.
 """
 from __future__ import annotations
 

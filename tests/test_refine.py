@@ -203,3 +203,40 @@ def test_variable_without_information_is_a_degenerate_error():
         linear.accumulate([term], KeyLayout(3, 4), np.arange(3))
     sysm = linear.accumulate([term], KeyLayout(3, 4), np.array([0, 2]))   # slot 1 declared padding
     assert np.einsum("kii->ki", sysm.G_diag).ravel().tolist() == [1.0, 1.0, 1.0, 1.0]
+
+
+def test_confidence_sigma_fit_recovers_the_generating_model():
+    """Robust regression of log-depth residuals on confidence recovers sigma(C) = 0.01 C^-0.5 despite 5 %
+    gross outliers, and a flat model where the confidence carries no information."""
+    from mg_factor.factors.prior import fit_confidence_sigma
+    rng = np.random.default_rng(0)
+    C = rng.uniform(2.0, 20.0, 20000)
+    r = rng.standard_normal(C.size) * 0.01 * C ** -0.5
+    out = rng.random(C.size) < 0.05
+    r[out] = rng.uniform(-0.2, 0.2, out.sum())
+    m = fit_confidence_sigma(r, C)
+    assert abs(m.b + 0.5) < 0.1
+    for c in (3.0, 8.0, 15.0):
+        assert abs(m.sigma(np.array([c]))[0] / (0.01 * c ** -0.5) - 1) < 0.15
+    flat = fit_confidence_sigma(rng.standard_normal(C.size) * 0.004, C)
+    assert abs(flat.b) < 0.05 and abs(flat.sigma(np.array([10.0]))[0] / 0.004 - 1) < 0.1
+
+
+def test_prior_makes_the_estimate_depend_on_the_network_depth(case):
+    """With the log-depth prior the refined depth depends on Z_tilde (a rescaled view moves the result,
+    toward the rescaling), unlike the data-only graph, and the ground-truth error stays as low."""
+    scene, dz, m = case
+    masks = match_masks(m, len(scene), scene.hw)
+    scaled = DepthMaps((dz.depth[0] * 1.03,) + tuple(dz.depth[1:]), dz.conf)
+    out = {}
+    for prior in (True, False):
+        cfg = RefineConfig(log_depth_prior=prior)
+        a = refine_depths(scene, dz, m, cfg)
+        b = refine_depths(scene, scaled, m, cfg)
+        ok = masks[0] & (a.depth_refined.depth[0] > 0)
+        shift = np.median(np.log(b.depth_refined.depth[0][ok] / a.depth_refined.depth[0][ok]))
+        out[prior] = (shift, depth_metrics(scene, a.depth_refined, m, masks)["abs_rel"],
+                      depth_metrics(scene, dz, m, masks)["abs_rel"])
+    assert out[True][0] > 2 * max(out[False][0], 1e-5)      # the prior carries Z_tilde's information
+    assert out[True][0] < 0.5 * np.log(1.03)                 # ...but the matches still dominate
+    assert out[True][1] <= 1.1 * out[False][1] and out[True][1] < 0.7 * out[True][2]
