@@ -186,7 +186,7 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
-    ap.add_argument("--families", nargs="+", default=["smooth", "pixel_noise"])
+    ap.add_argument("--families", nargs="*", default=["smooth", "pixel_noise"])
     ap.add_argument("--sweep-views", type=int, nargs="*", default=[2, 3, 4, 5, 6, 7, 8, 9])
     ap.add_argument("--sweep-seeds", type=int, nargs="*", default=[0])
     ap.add_argument("--no-colmap", action="store_true")

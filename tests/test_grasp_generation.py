@@ -216,3 +216,29 @@ def test_cli_grasps_on_empty_cloud_writes_empty_group(tmp_path, capsys):
     assert np.load(tmp_path / "grasps.npy").shape == (0, 17)
     assert "no grasps" in capsys.readouterr().err
     assert main(["grasps", str(tmp_path / "missing")]) == 2
+
+
+def test_sigma_ranking_moves_uncertain_contacts_down():
+    from mg_factor.grasping.selection import SigmaRankConfig, filter_by_sigma, rank_by_sigma
+
+    P = cube_points()
+    g = generate_grasps(P, np.ones(len(P), np.int64), support_plane=PLANE).grasps
+    R = g[:, 4:13].reshape(-1, 3, 3)
+    along_y = np.abs(R[:, 1, 1]) > 0.9                      # closing on the y = +-2 cm faces
+    assert along_y.any() and (~along_y).any()
+    sigma = np.full(len(P), 0.001)
+    sigma[np.abs(P[:, 1]) > CUBE / 2 - 1e-9] = 0.01          # the y faces are badly observed
+    n = len(P)
+    cloud = FusedCloud(P, np.full((n, 3), 128), sigma, np.zeros(n), np.zeros((n, 2)), ("v0",))
+    ranked = rank_by_sigma(g, cloud)
+    Rr = ranked[:, 4:13].reshape(-1, 3, 3)
+    k = int((~along_y).sum())
+    assert np.all(np.abs(Rr[:k, 1, 1]) < 0.9) and np.all(np.abs(Rr[k:, 1, 1]) > 0.9)
+    # discount 1 / (1 + (10 mm / 3 mm)^2) on the uncertain ones, 1 / (1 + (1/3)^2) on the others
+    np.testing.assert_allclose(np.sort(ranked[k:, 0])[::-1], np.sort(g[along_y, 0])[::-1] / (1 + (10 / 3) ** 2))
+    np.testing.assert_allclose(np.sort(ranked[:k, 0])[::-1], np.sort(g[~along_y, 0])[::-1] / (1 + (1 / 3) ** 2))
+    kept = filter_by_sigma(g, cloud)
+    assert len(kept) == k
+    assert rank_by_sigma(np.zeros((0, 17)), cloud).shape == (0, 17)
+    with pytest.raises(Exception):
+        rank_by_sigma(g, cloud, SigmaRankConfig(sigma_ref_m=0))

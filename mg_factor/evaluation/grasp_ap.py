@@ -106,3 +106,46 @@ def clouds_grasp_ap(clouds: Mapping[str, FusedCloud], scene: Scene, object_meshe
         cell["messages"] = list(gs.messages)
         out[name] = cell
     return out
+
+
+GRASP_KEYS = ("grasp_ap", "grasp_p10", "grasp_ap_filtered", "grasp_p10_filtered", "grasp_ap_ranked",
+              "grasp_p10_ranked")
+"""Flat per-cell keys ``cell_grasp_metrics`` adds to ``mg-factor evaluate``'s ablation cells (percent)."""
+
+
+def cell_grasp_metrics(scene: Scene, object_meshes, cloud: Optional[FusedCloud], depth: Optional[DepthMaps] = None,
+                       config: GraspBenchConfig = GraspBenchConfig()) -> dict:
+    """Grasp AP / precision@10 of one cloud as flat ``GRASP_KEYS`` (sigma selections only when the cloud has
+    sigma); {} without a cloud."""
+    if cloud is None:
+        return {}
+    r = clouds_grasp_ap({"c": cloud}, scene, object_meshes, SELECTIONS, config, depths={"c": depth})["c"]
+    out = {}
+    for how, suffix in (("plain", ""), ("filtered", "_filtered"), ("ranked", "_ranked")):
+        if r.get(how) is not None:
+            out["grasp_ap" + suffix] = r[how]["ap"]
+            out["grasp_p10" + suffix] = r[how]["precision_at_10"]
+    return out
+
+
+def gt_grasp_metrics(scene: Scene, object_meshes, config: GraspBenchConfig = GraspBenchConfig()) -> dict:
+    """``cell_grasp_metrics`` of the ground-truth depth cloud (the upper bound)."""
+    return cell_grasp_metrics(scene, object_meshes, gt_depth_cloud(scene, FuseConfig()), gt_depth_maps(scene), config)
+
+
+def grasp_table_md(ablation: dict, gt: Optional[dict]) -> list:
+    """Markdown lines: grasp AP / precision@10 per ablation cell (and sigma selections of AB) vs the GT cloud."""
+    def f(x):
+        return "n/a" if x is None or not np.isfinite(x) else f"{x:.1f}"
+    L = ["", "## Grasp AP (GraspNet-1Billion procedure on the exact meshes, percent; docs/grasps.md)", "",
+         "| cloud | AP | P@10 |", "|---|---|---|"]
+    if gt:
+        L.append(f"| ground-truth depth | {f(gt.get('grasp_ap'))} | {f(gt.get('grasp_p10'))} |")
+    for c in ("none", "A", "B", "AB"):
+        m = ablation.get(c, {})
+        L.append(f"| {c} | {f(m.get('grasp_ap'))} | {f(m.get('grasp_p10'))} |")
+    ab = ablation.get("AB", {})
+    for how in ("filtered", "ranked"):
+        if f"grasp_ap_{how}" in ab:
+            L.append(f"| AB, {how} by sigma | {f(ab[f'grasp_ap_{how}'])} | {f(ab[f'grasp_p10_{how}'])} |")
+    return L + [""]
