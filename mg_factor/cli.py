@@ -159,6 +159,7 @@ def _cmd_reconstruct(args) -> int:
     from mg_factor.apps.run_files import RunFiles
 
     files = RunFiles.from_args(args)  # --out / --rerun checked before the heavy imports and any work
+    _precheck_capture(args)  # view count, work limit, pose feasibility: before the front end (< 2 s)
     from mg_factor.apps.reconstruct import ReconstructConfig, run_reconstruct
     from mg_factor.frontends.stereo import StereoConfig
     from mg_factor.progress import Progress
@@ -179,6 +180,45 @@ def _cmd_reconstruct(args) -> int:
     progress.log(f"wrote {Path(args.out) / 'report.json'}")
     print(json.dumps(_summary(result.report), indent=2))
     return 0
+
+
+DEFAULT_VIEWS = 5
+"""Views sampled by reconstruct when --views is not given (all of them when the capture has fewer)."""
+
+
+def _precheck_capture(args) -> None:
+    """What the capture's poses and the options alone decide, checked before any heavy work: the view count
+    against the capture, the estimated work (``--force`` to exceed the limits) and, per view, a partner that
+    can give it a metric scale (mg_factor.feasibility)."""
+    from mg_factor.cli_checks import estimate_pairs_work, work_limit_check
+    from mg_factor.datasets.base import LoaderConfig, open_capture
+    from mg_factor.datasets.sampling import choose_view_ids
+    from mg_factor.errors import InputError
+    from mg_factor.feasibility import check_pose_feasibility
+    from mg_factor.frontends.stereo import StereoConfig
+
+    loader = open_capture(args.scene, args.format, args.camera,
+                          LoaderConfig(long_side_px=args.long_side, load_depth=False, load_labels=False))
+    have = loader.view_ids()
+    n_have = len({v[1] if isinstance(v, tuple) else v for v in have})
+    ids = None if args.view_ids is None else [int(x) for x in args.view_ids.split(",") if x.strip()]
+    if args.views is None:  # not given: the default 5, or all views of a smaller capture
+        args.views = min(DEFAULT_VIEWS, n_have)
+    elif ids is None and args.views > n_have:
+        raise InputError(f"{loader.root}: --views {args.views}, but the capture has {n_have} views with an image "
+                         f"and a pose; pass --views {n_have} or fewer (or --view-ids)")
+    n = (len(ids) if ids is not None else args.views) * (2 if args.camera == "both" else 1)
+    if args.frontend == "stereo":
+        long_side = args.long_side or 1280
+        est = estimate_pairs_work(n, (int(long_side * 3 / 4), long_side), "stereo")
+        work_limit_check(est, f"{n} views", getattr(args, "force", False),
+                         "use fewer --views (5 take 2-4 min) or a smaller --long-side")
+    scene = loader.load(choose_view_ids(loader, ids, args.views, args.seed))
+    scfg = StereoConfig(max_view_angle_deg=args.max_view_angle)
+    graspnet_single = type(loader).__name__ == "GraspNetLoader" and args.camera != "both"
+    tips = ("--camera both (each view id's RealSense and Kinect images form a short-baseline pair)",) \
+        if graspnet_single else ()
+    check_pose_feasibility(scene, scfg, _pipeline_config(args).scale, args.frontend, tips)
 
 
 def _default_real_data() -> tuple:
@@ -335,8 +375,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--camera", default="realsense", choices=["realsense", "kinect", "both"],
                    help="GraspNet camera; 'both' loads RealSense and Kinect views of each id (default: %(default)s)")
     r.add_argument("--view-ids", type=view_ids_type, default=None, help="comma-separated view/frame ids, e.g. 16,135 (default: sample)")
-    r.add_argument("--views", type=int_in(2), default=5,
-                   help="number of coverage-sampled views when --view-ids is not given (default: %(default)s)")
+    r.add_argument("--views", type=int_in(2), default=None,
+                   help="number of coverage-sampled views when --view-ids is not given (default: 5, or all of a "
+                        "smaller capture; more than the capture has is an error)")
     r.add_argument("--seed", type=seed_type, default=0, help="view-sampling seed (default: %(default)s)")
     r.add_argument("--frontend", default="stereo", choices=["stereo", "mast3r"],
                    help="two-view front end: 'stereo' = rectified SGBM, no learned weights (default); "
