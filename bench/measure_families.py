@@ -196,6 +196,24 @@ def suggest_bounds(summary: dict) -> dict:
             for fam, s in summary.items()}
 
 
+def bounds_literal(bounds: dict, name: str = "BOUNDS") -> str:
+    """``bounds`` as the Python dict literal tests/test_acceptance.py holds (paste over its table)."""
+    out = [f"{name} = {{"]
+    for fam, b in bounds.items():
+        out.append(f'    "{fam}": {{')
+        line = " " * 8
+        for k, v in b.items():
+            item = f'"{k}": {v!r}, '
+            if len(line) + len(item) > 112:
+                out.append(line.rstrip())
+                line = " " * 8
+            line += item
+        out.append(line.rstrip())
+        out.append("    },")
+    out.append("}")
+    return "\n".join(out)
+
+
 def markdown_table(summary: dict) -> str:
     fams = list(summary)
     seeds = sorted({s for f in fams for s in summary[f]["seeds"]})
@@ -238,7 +256,10 @@ def main(argv=None):
             and x["family"] in a.families]
     summary = summarize(runs)
     write_json(out / "summary.json", summary)
-    write_json(out / "bounds.json", suggest_bounds(summary))
+    bounds = suggest_bounds(summary)
+    write_json(out / "bounds.json", bounds)
+    with atomic_write(out / "bounds.py", "w") as f:
+        f.write(bounds_literal(bounds) + "\n")
     table = markdown_table(summary)
     with atomic_write(out / "measured.md", "w") as f:
         f.write(table + "\n")
