@@ -13,6 +13,7 @@ and turns a selection of view ids into a :class:`mg_factor.types.Scene` at the w
 from __future__ import annotations
 
 import abc
+import logging
 import os
 import sys
 from dataclasses import dataclass
@@ -36,6 +37,9 @@ class LoaderConfig:
     """Attach sensor depth as ``View.depth`` (evaluation reference only; default True)."""
     load_labels: bool = True
     """Attach label images as ``View.instance_ids`` where the format has them (default True)."""
+
+
+_log = logging.getLogger(__name__)
 
 
 # --------------------------------------------------------------------------- resolution helpers
@@ -226,6 +230,19 @@ class SceneLoader(abc.ABC):
                      depth: Optional[np.ndarray] = None, labels: Optional[np.ndarray] = None) -> View:
         src_hw = rgb.shape[:2]
         dst_hw = working_size(src_hw, self.config.long_side_px)
+        K = np.asarray(K, dtype=np.float64)
+        H, W = src_hw
+        # A principal point far from the image centre means K belongs to another resolution (e.g. a 640x360
+        # image with the 1280x720 K): blame the image here, not the stereo stage later.
+        if not (0.2 * W < K[0, 2] < 0.8 * W and 0.2 * H < K[1, 2] < 0.8 * H):
+            raise InputError(f"view '{name}': colour image is {W}x{H} but its intrinsics have the principal point at "
+                             f"({K[0, 2]:.1f}, {K[1, 2]:.1f}), far from the image centre: the image does not have the "
+                             f"resolution K was calibrated for (about {2 * K[0, 2] + 1:.0f}x{2 * K[1, 2] + 1:.0f})")
+        if depth is not None and not np.any(np.isfinite(depth) & (depth > 0)):
+            # Sensor depth is an evaluation reference only: a blank one must not stop the reconstruction.
+            _log.warning("view '%s': sensor depth has no valid pixel; it is only an evaluation reference, so the "
+                         "depth metrics skip this view", name)
+            depth = None
         for what, a in (("depth", depth), ("label", labels)):
             if a is not None and a.shape[:2] != src_hw:
                 raise InputError(f"view '{name}': {what} image is {a.shape[:2]}, colour image is {src_hw}")
