@@ -338,6 +338,11 @@ def _check_against_scene(f: _File, scene: Scene, names, spec: ResizeSpec, K_orig
                                        f"{v.K.round(3).tolist()} at {scene.hw[1]}x{scene.hw[0]}")
 
 
+MAX_ABS_POINT = 1e6
+"""Largest pointmap coordinate accepted from a prediction file; MASt3R's outputs are metres or normalised, so a
+larger value is corruption or a unit error (and would overflow float32 products in matching)."""
+
+
 def _read_pairs(f: _File, N: int, work_hw) -> list[PairPrediction]:
     pairs = f.get("pairs", (None, 2), kind="i")
     P = pairs.shape[0]
@@ -350,11 +355,19 @@ def _read_pairs(f: _File, N: int, work_hw) -> list[PairPrediction]:
     H, W = work_hw
     arr = {}
     for key in ("X_ii", "X_ij"):
-        arr[key] = f.get(key, (P, H, W, 3)).astype(np.float32)
+        a = f.get(key, (P, H, W, 3))
+        big = float(np.abs(a).max()) if a.size else 0.0
+        if big > MAX_ABS_POINT:
+            raise f.err(key, f"holds absurd coordinates (max |X| = {big:.3g}, above {MAX_ABS_POINT:g}): not a pointmap "
+                             "in scene units (MASt3R writes metres or a normalised scale)")
+        arr[key] = a.astype(np.float32)
     for key in ("C_ii", "C_ij", "Q_ii", "Q_ij"):
-        a = f.get(key, (P, H, W)).astype(np.float32)
+        a = f.get(key, (P, H, W))
         if np.any(a < 0):
             raise f.err(key, f"has {int((a < 0).sum())} negative confidences")
+        if a.size and float(a.max()) > 1e30:
+            raise f.err(key, f"holds absurd confidences (max {float(a.max()):.3g})")
+        a = a.astype(np.float32)
         arr[key] = a
     D = f.get("D_ii", (P, H, W, None))
     d = D.shape[3]
