@@ -21,6 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_grasps  # noqa: E402
 import bench_batch  # noqa: E402
+import bench_frontend  # noqa: E402
 import bench_matching  # noqa: E402
 import bench_refine  # noqa: E402
 
@@ -47,6 +48,7 @@ def main(argv=None) -> dict:
     report["grasps"] = bench_grasps.main(["--reps", str(reps)])
     report["pipeline_stage_medians_s"] = pipeline_stage_medians(max(1, reps // 2 if a.quick else reps))
     report["batch"] = bench_batch.main(["--reps", str(reps)] + (["--quick"] if a.quick else []))
+    report["frontend"] = bench_frontend.main(["--views", "5"] if a.quick else [])  # mvs beside SGBM, 640x480
     from mg_factor.io.atomic import write_json
 
     write_json(out / "bench.json", report)

@@ -169,9 +169,13 @@ def _cmd_reconstruct(args) -> int:
     scfg = StereoConfig(max_view_angle_deg=args.max_view_angle, matcher=args.matcher,
                         match_stride_px=args.match_stride, max_matches_per_pair=args.max_matches_per_pair,
                         wide_pair_matches=args.wide_pair_matches)
+    from mg_factor.frontends.mvs import MVSConfig
+
     cfg = ReconstructConfig(format=args.format, camera=args.camera, view_ids=ids, n_views=args.views, seed=args.seed,
                             long_side_px=args.long_side, frontend=args.frontend, predictions=args.predictions,
-                            stereo=scfg, pipeline=_pipeline_config(args))
+                            stereo=scfg, mvs=MVSConfig(device=args.device, match_stride_px=args.match_stride,
+                                                       max_matches_per_pair=args.max_matches_per_pair),
+                            pipeline=_pipeline_config(args))
     with files:  # locks --out and writes into a staging folder swapped in at the end
         result = run_reconstruct(args.scene, cfg, progress)
         files.write(result)
@@ -379,9 +383,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="number of coverage-sampled views when --view-ids is not given (default: 5, or all of a "
                         "smaller capture; more than the capture has is an error)")
     r.add_argument("--seed", type=seed_type, default=0, help="view-sampling seed (default: %(default)s)")
-    r.add_argument("--frontend", default="stereo", choices=["stereo", "mast3r"],
-                   help="two-view front end: 'stereo' = rectified SGBM, no learned weights (default); "
+    r.add_argument("--frontend", default="stereo", choices=["stereo", "mvs", "mast3r"],
+                   help="front end: 'stereo' = rectified SGBM per pair, no learned weights (default); 'mvs' = "
+                        "multi-view plane-sweep NCC stereo (torch), no learned weights; "
                         "'mast3r' = a prediction file given by --predictions, matched densely")
+    r.add_argument("--device", default="cpu",
+                   help="mvs: torch device, 'cpu' (default) or 'cuda'")
     r.add_argument("--predictions", default=None,
                    help="MASt3R prediction file or folder for --frontend mast3r (docs/mast3r_format.md)")
     r.add_argument("--max-view-angle", type=float_in(0, 180, lo_open=True), default=50.0,

@@ -12,6 +12,7 @@ from typing import Optional
 
 from mg_factor.config import PipelineConfig
 from mg_factor.errors import InputError
+from mg_factor.frontends.mvs import MVSConfig
 from mg_factor.frontends.stereo import StereoConfig
 from mg_factor.pipeline import PipelineResult
 from mg_factor.progress import Progress
@@ -35,11 +36,14 @@ class ReconstructConfig:
     long_side_px: Optional[int] = 512
     """Working resolution, long side in pixels (default 512)."""
     frontend: str = "stereo"
-    """'stereo' (rectified SGBM, default) or 'mast3r' (a prediction file, ``predictions``)."""
+    """'stereo' (rectified SGBM, default), 'mvs' (multi-view plane sweep, ``mg_factor.frontends.mvs``) or
+    'mast3r' (a prediction file, ``predictions``)."""
     predictions: Optional[str] = None
     """MASt3R prediction file or folder for frontend 'mast3r' (docs/mast3r_format.md). Default None."""
     stereo: StereoConfig = field(default_factory=StereoConfig)
     """Stereo front-end settings."""
+    mvs: MVSConfig = field(default_factory=MVSConfig)
+    """Multi-view stereo front-end settings (frontend 'mvs')."""
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
     """Everything after the front end."""
 
@@ -64,11 +68,19 @@ def run_reconstruct(scene_path, config: ReconstructConfig = ReconstructConfig(),
     pcfg = config.pipeline
     if config.frontend == "mast3r":
         preds, matches, frontend_report = _mast3r_frontend(config, scene, pcfg, progress, timings)
+    elif config.frontend == "mvs":
+        from mg_factor.frontends.mvs import mvs_report, run_mvs_frontend
+        with progress.stage("mvs_frontend", timings):
+            fr = run_mvs_frontend(scene, config.mvs, progress)
+        preds, matches, frontend_report = fr.predictions, fr.correspondences, mvs_report(scene, fr)
     else:
         with progress.stage("stereo_frontend", timings):
             fr = run_stereo_frontend(scene, config.stereo, progress)
         preds, matches, frontend_report = fr.predictions, fr.correspondences, stereo_report(scene, fr)
     result = run_pipeline(scene, preds, matches, pcfg, progress=progress)
+    if config.frontend == "mvs":
+        from mg_factor.frontends.mvs import add_scale_diagnostics
+        add_scale_diagnostics(frontend_report, scene, result.scale_result)
     table_world = type(loader).__name__ == "GraspNetLoader"  # GraspNet's world is the table frame
     real_capture_metrics(result, pcfg, table_world)
     from mg_factor.demo import exact_truth_report

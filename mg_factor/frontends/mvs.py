@@ -29,9 +29,9 @@ Outputs, in the form the pipeline already consumes (so it cannot tell which fron
 * ``PairPrediction`` per ordered pair (i, j) of neighbours: ``X_ii`` from i's verified depth (holes filled by
   the nearest valid depth with ``C = 0``: a pointmap needs z > 0 everywhere), ``X_ij`` from j's depth in camera
   i's frame. Confidence (MASt3R's scale, >= 1 where valid): ``C = 1 + (conf_max - 1) * q`` with
-  ``q = ncc_term * uniqueness_term * agreement`` where ``ncc_term = (NCC - min_ncc) / (1 - min_ncc)``,
-  ``uniqueness_term = (max_ratio - ratio) / max_ratio`` and ``agreement`` the share of neighbours that agree;
-  ``Q = C``, no descriptors.
+  ``q = (ncc_term * uniqueness_term * agreement)^(1/3)`` where ``ncc_term = (NCC - min_ncc) / (1 - min_ncc)``,
+  ``uniqueness_term = (max_ratio - ratio) / (max_ratio - 0.5)`` (clipped to [0, 1]) and ``agreement`` the
+  number of agreeing neighbours over min(2, neighbours), clipped to 1; ``Q = C``, no descriptors.
 * ``Correspondences`` per ordered pair: pixels of i on a ``match_stride_px`` grid whose depth agrees with j,
   matched to their reprojection into j (sub-pixel), ``conf`` = sqrt(C_i C_j). These come from the verified depth,
   so triangulating them returns that depth (metric, because the poses are): scale recovery finds s_i ~ 1 and
@@ -70,9 +70,10 @@ class MVSConfig:
     """Depths searched, metres (default 0.15-2.0: tabletop captures, as the stereo front end)."""
     neighbours: NeighbourConfig = field(default_factory=NeighbourConfig)
     """Neighbour selection by triangulation angle and overlap (``mg_factor.datasets.sampling``)."""
-    best_k: int = 2
-    """Per hypothesis, the cost is the mean of the best_k smallest neighbour costs (default 2; fewer when a
-    view has fewer neighbours)."""
+    best_k: int = 3
+    """Per hypothesis, the cost is the mean of the best_k smallest neighbour costs (default 3; fewer when a
+    view has fewer neighbours). Measured on tabletop_box, 5 views at 512x384: median error of the verified
+    depth against sensor depth 5.7 mm at 3 vs 6.5 mm at 2, with 27 % vs 25 % of the pixels."""
     coarse_long_side_px: int = 160
     """Long side of the coarsest level, where the full plane sweep runs, pixels (default 160); the levels
     double from there up to the input resolution."""
@@ -570,8 +571,10 @@ def run_mvs_frontend(scene: Scene, config: MVSConfig = MVSConfig(), progress=Non
             cnt = sum(agree[(i, j)].int() for j in sel.neighbours[i])
             valid = photo[i] & (cnt >= config.min_consistent_views)
             ncc_term = ((ncc[i] - config.min_ncc) / (1 - config.min_ncc)).clamp(0, 1)
-            uniq = ((config.max_uniqueness_ratio - ratio[i]) / config.max_uniqueness_ratio).clamp(0, 1)
-            q = ncc_term * torch.sqrt(uniq) * (cnt.float() / len(sel.neighbours[i]))
+            uniq = ((config.max_uniqueness_ratio - ratio[i]) / (config.max_uniqueness_ratio - 0.5)).clamp(0, 1)
+            agreement = (cnt.float() / min(2, len(sel.neighbours[i]))).clamp(max=1.0)
+            # Geometric mean: a verified pixel weak in one term only keeps a usable confidence (> tau_C).
+            q = (ncc_term * uniq * agreement).pow(1.0 / 3.0)
             C = torch.where(valid, 1.0 + (config.conf_max - 1.0) * q, torch.zeros_like(q))
             z = torch.where(valid, 1.0 / rho[i].clamp(min=1e-9), torch.zeros_like(q))
             depth.append(z.cpu().numpy().astype(np.float32))
@@ -676,3 +679,25 @@ def mvs_report(scene: Scene, res: MVSResult) -> dict:
             "n_correspondences": int(sum(len(c) for c in res.correspondences)),
             "excluded_pairs": [{"views": [name(a), name(b)], "reason": r} for a, b, r in res.selection.excluded],
             "warnings": warnings, "seconds": res.seconds}
+
+
+def add_scale_diagnostics(report: dict, scene: Scene, scale_result) -> None:
+    """Add to a front-end report (``mvs_report``) the triangulated points scale recovery kept, per pair and
+    per view, and a warning for every view that fewer than ``min_points`` of them support."""
+    if scale_result is None:
+        return
+    name = lambda k: scene.views[k].name  # noqa: E731
+    tri = {(name(i), name(j)): len(v[2]) for (i, j), v in scale_result.tri_depth.items()}
+    for p in report.get("pairs", []):
+        a, b = p["views"]
+        p["n_triangulated"] = int(tri.get((a, b), tri.get((b, a), 0)))
+    for k, v in enumerate(report.get("views", [])):
+        v["n_triangulated"] = int(scale_result.n_points[k])
+        v["scale"] = float(scale_result.scales[k])
+        if scale_result.n_points[k] < 100:
+            w = f"view '{v['view']}' is thinly supported: scale from only {scale_result.n_points[k]} triangulated points"
+            v["warning"] = "; ".join(x for x in (v.get("warning"), w) if x)
+            report.setdefault("warnings", []).append(w)
+            log.warning("mvs: %s", w)
+    report["scale_pairs"] = [[name(i), name(j)] for i, j in scale_result.pairs]
+    report["scale_skipped_pairs"] = [[name(i), name(j), r] for i, j, r in scale_result.skipped_pairs]
