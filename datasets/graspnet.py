@@ -30,7 +30,7 @@ import numpy as np
 from mg_factor.datasets.base import LoaderConfig, SceneLoader, format_ids, load_matrix, read_rgb, \
     read_uint16_depth, require_file
 from mg_factor.errors import InputError
-from mg_factor.types import View
+from mg_factor.types import View, check_intrinsics
 
 CAMERAS = ("realsense", "kinect")
 
@@ -113,7 +113,8 @@ class _CameraFiles:
             have = [c for c in CAMERAS if (scene_dir / c).is_dir()]
             raise InputError(f"{scene_dir}: no {camera}/ folder (cameras present: {format_ids(have)})")
         self.camera = camera
-        self.K = load_matrix(self.dir / "camK.npy", (3, 3), "intrinsics")
+        self.K = check_intrinsics(load_matrix(self.dir / "camK.npy", (3, 3), "intrinsics"),
+                                  str(self.dir / "camK.npy"))
         self.T_cam0_cam = load_pose_stack(self.dir / "camera_poses.npy", "camera poses")
         self.T_table_cam0 = load_matrix(self.dir / "cam0_wrt_table.npy", (4, 4), "camera-0-to-table pose")
 

@@ -67,8 +67,8 @@ def read_npy_header(fp, where: str) -> tuple[tuple[int, ...], bool, np.dtype]:
             shape, fortran, dtype = np.lib.format.read_array_header_2_0(fp, max_header_size=10000)
         else:
             raise ValueError(f"unknown .npy format version {version}")
-    except (ValueError, TypeError, SyntaxError, EOFError) as e:
-        raise InputError(f"{where}: unreadable .npy header ({_one_line(e)})") from None
+    except Exception as e:  # noqa: BLE001 -- numpy parses the header dict with ast/tokenize: any error type
+        raise InputError(f"{where}: unreadable .npy header ({type(e).__name__}: {_one_line(e)})") from None
     if dtype.hasobject:
         raise InputError(f"{where}: holds an object array (pickled Python objects), refused; save plain numeric "
                          "arrays (np.save(..., allow_pickle=False))")
@@ -221,17 +221,27 @@ def load_mat(path, keys: Sequence[str], what: str = "MATLAB file") -> dict:
 
 def text_matrix(path, what: str) -> np.ndarray:
     """A whitespace-separated numeric text matrix (``np.loadtxt``), InputError on any parse failure."""
+    import warnings
+
     path = _require(path, what)
     try:
-        return np.loadtxt(path, dtype=np.float64, ndmin=2)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "input contained no data": reported below instead
+            a = np.loadtxt(path, dtype=np.float64, ndmin=2)
     except (ValueError, OSError, UnicodeDecodeError) as e:
         raise InputError(f"{what} '{path}': not a numeric text matrix ({_one_line(e)})") from None
+    if a.size == 0:
+        raise InputError(f"{what} '{path}' holds no numbers")
+    return a
 
 
-def check_npz_headers(path, what: str = "archive") -> list[str]:
-    """Check every member header of a ``.npz`` (plain numeric/str arrays only, sizes consistent) without
-    reading the data; returns the keys. For files another reader loads afterwards."""
+def check_npz_headers(path, what: str = "archive", numeric: Sequence[str] = ()) -> list[str]:
+    """Check every member header of a ``.npz`` (no object arrays, sizes consistent; the keys in ``numeric``,
+    when present, hold real numbers) without reading the data; returns the keys. For files another reader
+    loads afterwards."""
     with NpzReader(path, what) as z:
         for k in z.files:
-            z.header(k)
+            _, dtype = z.header(k)
+            if k in numeric and dtype.kind not in "biuf":
+                raise z.err(k, f"has dtype {dtype}, expected real numbers")
         return list(z.files)
