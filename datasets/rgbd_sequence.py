@@ -32,7 +32,7 @@ import numpy as np
 from mg_factor.datasets.base import LoaderConfig, SceneLoader, format_ids, load_matrix, read_rgb, \
     read_uint16_depth
 from mg_factor.errors import InputError
-from mg_factor.types import View, check_rigid
+from mg_factor.types import View, check_intrinsics, check_rigid
 
 _FRAME = re.compile(r"^frame-(\d+)\.pose\.txt$")
 
@@ -62,7 +62,8 @@ class RGBDSequenceLoader(SceneLoader):
             found = sorted(p.name for p in root.iterdir())[:8]
             raise InputError(f"{root} is not an RGB-D sequence: no frame-NNNNNN.pose.txt files "
                              f"(found: {', '.join(found) or 'nothing'})")
-        self.K = load_matrix(root / config.intrinsics_file, (3, 3), "intrinsics")
+        self.K = check_intrinsics(load_matrix(root / config.intrinsics_file, (3, 3), "intrinsics"),
+                                  str(root / config.intrinsics_file))
         self.depth_is_exact = _read_metadata(root).get("depth_is_exact", False) is True
         unposed = self._unposed_frames()
         if unposed:
