@@ -103,7 +103,8 @@ def _cmd_filter_grasps(args) -> int:
     from mg_factor.io.outputs import read_cloud_npz, read_depth_npz, safe_name
     from mg_factor.io.safe_load import check_npz_headers
 
-    check_npz_headers(args.cloud, "cloud file")  # object arrays, truncation, forged sizes: refused unread
+    # Object arrays, truncation, forged sizes, non-numeric arrays: refused unread.
+    check_npz_headers(args.cloud, "cloud file", ("points", "colors", "sigma", "view", "pixel"))
     cloud = read_cloud_npz(args.cloud)
     grasps = load_grasps(args.grasps)
     T = None
