@@ -242,7 +242,7 @@ def _cmd_evaluate(args) -> int:
         width=args.width, height=args.height, preset=args.preset, families=_families(args.families),
         sweep_views=() if args.no_sweep else tuple(range(args.sweep_min, args.sweep_max + 1)),
         real_data=_default_real_data() if args.real_data is None else tuple(args.real_data),
-        colmap=not args.no_colmap)
+        colmap=not args.no_colmap, grasps=args.grasps)
     summary = run_evaluation(Path(args.out), cfg, Progress(quiet=args.quiet))
     keys = ("ablation", "ours", "colmap_sparse", "checks")
     print(json.dumps({k: summary.get(k) for k in keys}, indent=2, default=str))
@@ -429,6 +429,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--sweep-min", type=int_in(2, 50), default=2, help="fewest views in the sweep (default: %(default)s)")
     e.add_argument("--sweep-max", type=int_in(2, 50), default=9, help="most views in the sweep (default: %(default)s)")
     e.add_argument("--no-sweep", action="store_true", help="skip the view-count sweep")
+    e.add_argument("--grasps", action="store_true", help="also report grasp AP per ablation cell and of the "
+                   "ground-truth depth cloud (GraspNet-1Billion procedure on the exact meshes; docs/grasps.md)")
     e.add_argument("--real-data", nargs="*", default=None,
                    help="real capture folders (RGB-D sequence or GraspNet scene); default: the sample captures in "
                         "../shared/data beside the checkout when present; give the flag with no folder to skip")

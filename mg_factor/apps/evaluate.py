@@ -79,6 +79,10 @@ class EvaluateConfig:
     """Working long side for real captures, pixels (default 320)."""
     colmap: bool = True
     """Run the COLMAP baselines (default True)."""
+    grasps: bool = False
+    """Also score each cell's cloud (and the ground-truth depth cloud) by grasp AP / precision@10: antipodal
+    grasps, GraspNet-1Billion evaluation on the exact meshes (``mg_factor.evaluation.grasp_ap``; adds about
+    10 s per cell on 2 cores). Default False."""
     figures: bool = True
     """Write the PNG figures (default True)."""
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
@@ -123,10 +127,11 @@ def _flat_pixel_sets(px: dict) -> dict:
 # --------------------------------------------------------------------------- one scene
 def evaluate_scene(scene: Scene, predictions, matches, front_end_s: float, config: EvaluateConfig,
                    progress: Progress, cells: Sequence[str] = CELLS, colmap: bool = True,
-                   keep: bool = False) -> dict:
+                   keep: bool = False, object_meshes=None) -> dict:
     """All ablation ``cells`` (and COLMAP sparse) on one scene; returns a JSON-ready dict.
 
     With ``keep`` the depth maps and clouds are returned under the key ``_arrays`` (for figures).
+    With ``object_meshes`` (exact meshes) each cell also gets grasp AP keys and ``gt_grasps`` the upper bound.
     """
     from mg_factor.fuse import gt_cloud, segmentation_masks
     from mg_factor.pipeline import run_pipeline
@@ -156,6 +161,9 @@ def evaluate_scene(scene: Scene, predictions, matches, front_end_s: float, confi
             px = pixel_set_metrics(scene, depth, sets) if sets is not None else None
             if px is not None:
                 m.update(_flat_pixel_sets(px), pixel_sets=px)
+            if object_meshes is not None:
+                from mg_factor.evaluation.grasp_ap import cell_grasp_metrics
+                m.update(cell_grasp_metrics(scene, object_meshes, res.cloud if refined else res.cloud_unrefined, depth))
             out["cells"][cell] = m
             arrays["depth"][cell], arrays["cloud"][cell], arrays["sets"][cell] = depth, pts, sets
             if cell == "AB" or (cell == cells[-1] and "AB" not in cells):
@@ -167,6 +175,9 @@ def evaluate_scene(scene: Scene, predictions, matches, front_end_s: float, confi
                 out["timings_s"]["total_after_front_end"] = sum(v for k, v in out["timings_s"].items()
                                                                 if k != "front_end" and np.isfinite(v))
         arrays.setdefault("matches", res.matches)
+    if object_meshes is not None:
+        from mg_factor.evaluation.grasp_ap import gt_grasp_metrics
+        out["gt_grasps"] = gt_grasp_metrics(scene, object_meshes)
     if colmap:
         seg = segmentation_masks(scene, fcfg)
         try:
@@ -189,8 +200,12 @@ def evaluate_scene(scene: Scene, predictions, matches, front_end_s: float, confi
 # --------------------------------------------------------------------------- aggregation of runs
 def _family_summary(rows: Sequence[dict]) -> dict:
     """Ablation (cloud metrics and the pixel-set depth metrics, mean over the family's scenes) and its checks."""
-    ablation = {c: mean_metrics([r["cells"][c] for r in rows if c in r["cells"]], PIXEL_SET_KEYS) for c in CELLS}
-    return {"ablation": ablation, "seeds": [r["seed"] for r in rows], "drawn": [r["family"] for r in rows],
+    from mg_factor.evaluation.grasp_ap import GRASP_KEYS
+
+    ablation = {c: mean_metrics([r["cells"][c] for r in rows if c in r["cells"]], PIXEL_SET_KEYS + GRASP_KEYS)
+                for c in CELLS}
+    gt = [r["gt_grasps"] for r in rows if r.get("gt_grasps")]
+    return {"ablation": ablation, "grasps_gt_depth_cloud": mean_metrics(gt, GRASP_KEYS) if gt else None, "seeds": [r["seed"] for r in rows], "drawn": [r["family"] for r in rows],
             "checks": _checks({"ablation": ablation}, []),
             "refined_chamfer_below_unrefined_every_seed": bool(all(
                 r["cells"]["AB"]["chamfer_mm"] < r["cells"]["A"]["chamfer_mm"] for r in rows
@@ -353,6 +368,9 @@ def _markdown(summary: dict, figs: dict) -> str:
     L += [f"## Ablation (mean over synthetic scenes, family '{fams[0]}')", ""] + _ablation_table(summary["ablation"])
     L += ["", "Without (A) the per-view scale comes from the pose-alignment baseline.", ""]
     L += _pixel_set_table(summary["ablation"])
+    if "grasp_ap" in summary["ablation"].get("AB", {}):
+        from mg_factor.evaluation.grasp_ap import grasp_table_md
+        L += grasp_table_md(summary["ablation"], summary["families"][fams[0]].get("grasps_gt_depth_cloud"))
     if len(fams) > 1:
         L += ["## Simulator families", "",
               "Each family on the same seeds and scenes; where refinement (B) loses, the table shows it.", ""]
@@ -451,7 +469,8 @@ def run_evaluation(out_dir, config: EvaluateConfig = EvaluateConfig(), progress:
             drawn, preds, matches = _simulate(syn.scene, family, seed)
             # COLMAP sees only the images, which every family shares: run it with the first family only.
             r = evaluate_scene(syn.scene, preds, matches, time.perf_counter() - t, config, progress,
-                               colmap=config.colmap and g == 0, keep=(g == 0 and k == 0 and config.figures))
+                               colmap=config.colmap and g == 0, keep=(g == 0 and k == 0 and config.figures),
+                               object_meshes=syn.object_meshes if config.grasps else None)
             r.update(seed=seed, family=drawn)
             if "_arrays" in r:
                 r["_arrays"]["scene"] = syn.scene
