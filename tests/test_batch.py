@@ -58,6 +58,10 @@ def test_parse_source_kinds(tmp_path):
             parse_source(bad)
     with pytest.raises(InputError, match="need a GraspNet"):
         parse_source(str(seqs), split="train")
+    listing = tmp_path / "list.txt"
+    listing.write_text("synthetic:3\nseqs/desk\nroot:x:0:0:root:/root:/bin/bash\n")
+    with pytest.raises(InputError, match="line 3: .* is not a folder"):
+        parse_source(str(listing))
 
 
 def test_config_hash_tracks_what_decides_the_outputs():

@@ -167,6 +167,8 @@ def _list_file_tasks(path: Path, cameras) -> list[SceneTask]:
         lines = path.read_text().splitlines()
     except UnicodeDecodeError as e:
         raise InputError(f"batch list '{path}' is not a text file ({e.reason})") from None
+    if len(lines) > 100_000:
+        raise InputError(f"batch list '{path}' has {len(lines)} lines; split it (at most 100000 scenes per batch)")
     tasks = []
     for n, line in enumerate(lines, 1):
         entry = line.split("#", 1)[0].strip()
@@ -179,6 +181,9 @@ def _list_file_tasks(path: Path, cameras) -> list[SceneTask]:
             tasks.append(SceneTask(f"synthetic_{int(m[1]):04d}", SYNTHETIC, seed=int(m[1])))
             continue
         q = Path(entry) if Path(entry).is_absolute() else path.parent / entry
+        if not q.is_dir():  # a typo or not a list at all: say so now, not after starting a cluster
+            raise InputError(f"batch list '{path}' line {n}: '{entry}' is not a folder (each line: a capture folder "
+                             "or synthetic:SEED)")
         tasks += [_capture_task(q, c) for c in _cameras_of(q, cameras)]
     if not tasks:
         raise InputError(f"batch list '{path}' names no scenes")
@@ -410,9 +415,13 @@ def _execute(todo, cfg, out_root: Path, ex: ExecutorConfig, info: dict) -> list[
 
 
 def _execute_distributed(todo, cfg, out_root: Path, ex: ExecutorConfig, info: dict, bar) -> list[dict]:
+    import logging
+    import warnings
+
     import dask
     from distributed import Client, LocalCluster, as_completed
 
+    logging.getLogger("distributed").setLevel(logging.ERROR)  # the progress bar and the summary say what matters
     address = ex.scheduler or os.environ.get("DASK_SCHEDULER_ADDRESS")
     with dask.config.set({"distributed.scheduler.allowed-failures": 0, "distributed.worker.daemon": False}):
         cluster = None
@@ -421,8 +430,10 @@ def _execute_distributed(todo, cfg, out_root: Path, ex: ExecutorConfig, info: di
             info["executor"] = f"dask cluster at {address}"
         else:
             n = ex.n_workers or os.cpu_count() or 1
-            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                   dashboard_address=ex.dashboard_address, silence_logs=40)
+            with warnings.catch_warnings():  # "port 8787 is in use, using another": the link below says which
+                warnings.simplefilter("ignore")
+                cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                       dashboard_address=ex.dashboard_address, silence_logs=logging.CRITICAL)
             client = Client(cluster)
             info["executor"] = f"embedded LocalCluster ({n} single-threaded worker processes)"
         try:
