@@ -139,6 +139,11 @@ _STEREO_BASE = (60.0, 0.8e9)
 _STEREO_PER_PAIR_PX = (7.0 / (512 * 384), 30e6 / (512 * 384))
 
 
+DEMO_HW = (288, 512)
+"""(H, W) of the demo's synthetic views (``SyntheticSceneConfig`` height / width), kept here so the work check
+runs before the scene generator (and open3d) is imported; tests/test_hostile_cli.py asserts they agree."""
+
+
 def estimate_pairs_work(n_views: int, hw: tuple[int, int], kind: str) -> WorkEstimate:
     """Cost of a run over all N(N-1) ordered pairs (``kind`` 'demo': simulated predictions held in memory;
     'stereo': the rectified-stereo front end, N(N-1)/2 unordered pairs computed)."""

@@ -118,3 +118,10 @@ def test_views_above_the_capture_is_refused_but_the_default_fits(tmp_path, capsy
     args = cli.build_parser().parse_args(["reconstruct", str(f["seq"]), "--out", str(tmp_path / "o")])
     cli._precheck_capture(args)
     assert args.views == 3
+
+
+def test_demo_work_estimate_uses_the_synthetic_view_size():
+    from mg_factor.cli_checks import DEMO_HW
+    from mg_factor.datasets.synthetic import SyntheticSceneConfig
+
+    assert DEMO_HW == (SyntheticSceneConfig().height, SyntheticSceneConfig().width)
