@@ -22,6 +22,7 @@ def _cmd_demo(args) -> int:
     from mg_factor.apps.run_files import RunFiles
 
     files = RunFiles.from_args(args)  # --out / --rerun checked before the heavy imports and any work
+    _check_demo_work(args.views, args.force)  # before the heavy imports (open3d, gtsam: seconds)
     from mg_factor.demo import DemoConfig, run_demo
     from mg_factor.progress import Progress
 
@@ -30,7 +31,6 @@ def _cmd_demo(args) -> int:
     if args.scale_estimator:
         cfg = replace(cfg, pipeline=replace(cfg.pipeline, scale=replace(cfg.pipeline.scale, estimator=args.scale_estimator)))
     progress = Progress(quiet=args.quiet)
-    _check_demo_work(cfg, args.force)
     with files:  # locks --out and writes into a staging folder swapped in at the end
         result = run_demo(cfg, progress)
         files.write(result)
@@ -48,12 +48,12 @@ def _cmd_demo(args) -> int:
     return 0
 
 
-def _check_demo_work(cfg, force: bool) -> None:
+def _check_demo_work(n_views: int, force: bool) -> None:
     """Refuse (before any work) a demo whose all-pairs predictions would not fit the work limits."""
-    from mg_factor.cli_checks import estimate_pairs_work, work_limit_check
+    from mg_factor.cli_checks import DEMO_HW, estimate_pairs_work, work_limit_check
 
-    est = estimate_pairs_work(cfg.n_views, (cfg.scene.height, cfg.scene.width), "demo")
-    work_limit_check(est, f"--views {cfg.n_views}", force, "use fewer --views (5-8 take 1-3 min)")
+    est = estimate_pairs_work(n_views, DEMO_HW, "demo")
+    work_limit_check(est, f"--views {n_views}", force, "use fewer --views (5-8 take 1-3 min)")
 
 
 def _pipeline_config(args):
