@@ -33,7 +33,6 @@ from pathlib import Path
 from typing import Optional
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from mg_factor.errors import InputError
 from mg_factor.fuse import FusedCloud
@@ -186,6 +185,8 @@ def filter_grasps(grasps: np.ndarray, cloud: FusedCloud, config: GraspFilterConf
         T_cloud_grasps: optional 4x4 rigid transform from the grasps' frame (e.g. a camera) to the cloud's
             (world) frame, e.g. that camera's ``T_world_cam``.
     """
+    from scipy.spatial import cKDTree  # here, not at import: the CLI imports this module to build its parser
+
     from mg_factor.types import check_rigid
 
     # In-memory arrays may come from other grippers: only absurd (unit-error) widths are refused here;
