@@ -226,6 +226,16 @@ def _precheck_capture(args) -> None:
     check_pose_feasibility(scene, scfg, _pipeline_config(args).scale, args.frontend, tips)
 
 
+def _check_view_count(loader, ids, n_views: int) -> None:
+    """--views above what the capture has is an error, not silently all of them."""
+    from mg_factor.errors import InputError
+
+    n_have = len({v[1] if isinstance(v, tuple) else v for v in loader.view_ids()})
+    if ids is None and n_views > n_have:
+        raise InputError(f"{loader.root}: --views {n_views}, but the capture has {n_have} views with an image and "
+                         f"a pose; pass --views {n_have} or fewer (or --view-ids)")
+
+
 def _default_real_data() -> tuple:
     """The repository's sample captures (``../shared/data`` beside the checkout), those that are present."""
     root = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -270,6 +280,7 @@ def _cmd_compare_colmap(args) -> int:
         from mg_factor.datasets.sampling import choose_view_ids
         loader = open_capture(args.scene, "auto", loader=LoaderConfig(long_side_px=args.long_side))
         ids = None if args.view_ids is None else [int(x) for x in args.view_ids.split(",") if x.strip()]
+        _check_view_count(loader, ids, args.views)
         scene = loader.load(choose_view_ids(loader, ids, args.views, 0))
     out = compare_colmap(scene, Path(args.out), CompareConfig(export_workspace=not args.no_export), progress)
     print(json.dumps({k: out.get(k) for k in ("ours", "colmap_sparse", "colmap_dense", "agreement")}, indent=2,
@@ -287,6 +298,7 @@ def _cmd_mast3r_infer(args) -> int:
     # Native resolution: MASt3R's own resize + crop is applied (and recorded) by run_mast3r.
     loader = open_capture(args.scene, args.format, args.camera, LoaderConfig(long_side_px=None, load_depth=False))
     ids = None if args.view_ids is None else [int(x) for x in args.view_ids.split(",") if x.strip()]
+    _check_view_count(loader, ids, args.views)
     scene = loader.load(choose_view_ids(loader, ids, args.views, args.seed))
     cfg = MASt3RConfig(long_edge_px=args.long_edge, batch_size=args.batch_size)
     pset = run_mast3r(scene, args.checkpoint, None, args.batch_size, args.device, progress, out_path=args.out,
