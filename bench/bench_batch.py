@@ -87,21 +87,24 @@ def bench_throughput(n_scenes: int, workers: int, cases=("synthetic", "tabletop_
     return out
 
 
-def bench_memory(n_scenes: int = 20, workers: int = 2) -> dict:
+def bench_memory(n_scenes: int = 20, workers: int = 2, size=(512, 288), n_views: int = 5) -> dict:
     from mg_factor.apps.batch import BatchConfig, ExecutorConfig, parse_source, run_batch
+
+    cfg = BatchConfig(n_views=n_views, synthetic_size=tuple(size))
 
     ex1 = ExecutorConfig(n_workers=1, dashboard_address=":0", progress=False)
     exn = ExecutorConfig(n_workers=workers, dashboard_address=":0", progress=False)
     with tempfile.TemporaryDirectory() as tmp:
-        one = run_batch(parse_source("synthetic:1"), Path(tmp) / "one", BatchConfig(), ex1)
-        many = run_batch(parse_source(f"synthetic:{n_scenes}"), Path(tmp) / "many", BatchConfig(), exn)
+        one = run_batch(parse_source("synthetic:1"), Path(tmp) / "one", cfg, ex1)
+        many = run_batch(parse_source(f"synthetic:{n_scenes}"), Path(tmp) / "many", cfg, exn)
     single = one["scenes"][0]["worker_peak_rss_mb"]
     per_worker: dict = {}
     for r in many["scenes"]:
         if r["worker_pid"] is not None:
             per_worker.setdefault(str(r["worker_pid"]), []).append(r["worker_peak_rss_mb"])
     peaks = {w: max(v) for w, v in per_worker.items()}
-    return {"single_scene_peak_rss_mb": single, "n_scenes": n_scenes, "workers": workers,
+    return {"single_scene_peak_rss_mb": single, "n_scenes": n_scenes, "workers": workers, "size": list(size),
+            "n_views": n_views,
             "per_worker_peak_rss_mb": peaks, "per_worker_peak_after_each_task_mb": per_worker,
             "ratio_max_worker_vs_single": max(peaks.values()) / single, "goal_ratio": 1.2,
             "n_ok": many["n_ok"]}
@@ -115,23 +118,29 @@ def main(argv=None) -> dict:
     ap.add_argument("--reps", type=int, default=5, help="write: repetitions (median)")
     ap.add_argument("--scenes", type=int, default=6, help="throughput: scenes per case (default 6)")
     ap.add_argument("--memory-scenes", type=int, default=20, help="memory: scenes of the long batch (default 20)")
+    ap.add_argument("--cases", nargs="+", default=["synthetic", "tabletop_box"], choices=["synthetic", "tabletop_box"],
+                    help="throughput: which scenes (default both)")
+    ap.add_argument("--memory-size", default="512x288", help="memory: synthetic WxH (default 512x288)")
+    ap.add_argument("--memory-views", type=int, default=5, help="memory: views per scene (default 5)")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 2, help="batch workers (default: cores)")
     ap.add_argument("--quick", action="store_true", help="smoke run: 2 reps, 2 scenes, 4-scene memory batch")
     a = ap.parse_args(argv)
     if a.quick:
         a.reps, a.scenes, a.memory_scenes = 2, 2, 4
     report = {"cpu_count": os.cpu_count()}
-    if "write" in a.only:
-        report["write"] = bench_write(a.reps)
-    if "throughput" in a.only:
-        report["throughput"] = bench_throughput(a.scenes, a.workers)
-    if "memory" in a.only:
-        report["memory"] = bench_memory(a.memory_scenes, min(2, a.workers))
-    if a.out:
-        from mg_factor.io.atomic import write_json
+    for section in a.only:  # in the order given; each is written as soon as it is measured
+        if section == "write":
+            report["write"] = bench_write(a.reps)
+        elif section == "throughput":
+            report["throughput"] = bench_throughput(a.scenes, a.workers, tuple(a.cases))
+        else:
+            w, h = (int(x) for x in a.memory_size.split("x"))
+            report["memory"] = bench_memory(a.memory_scenes, min(2, a.workers), (w, h), a.memory_views)
+        if a.out:
+            from mg_factor.io.atomic import write_json
 
-        Path(a.out).mkdir(parents=True, exist_ok=True)
-        write_json(Path(a.out) / "bench_batch.json", report)
+            Path(a.out).mkdir(parents=True, exist_ok=True)
+            write_json(Path(a.out) / "bench_batch.json", report)
     print(json.dumps(report, indent=2, default=str))
     return report
 
