@@ -103,11 +103,22 @@ def fit_confidence_sigma(resid_log: np.ndarray, conf: np.ndarray, n_bins: int = 
 
 @dataclass(frozen=True)
 class LogDepthPrior:
-    """Per-variable prior: log Z_tilde (n,), sigma (n,) in log depth, Huber threshold k (sigma units)."""
+    """Per-variable prior: log Z_tilde (n,), sigma (n,) in log depth, Huber threshold k (sigma units).
+
+    ``scale``: the data terms are weighted by Q alone (``factors.robust``), i.e. their noise is
+    ``s0 / sqrt(Q)`` with an unknown unit variance s0^2 (m^2 in Stage I, px^2 in Stage II). The MAP cost in
+    the data terms' units is ``sum Q rho(e) + s0^2 sum rho_k(r_prior)``, so the prior's cost and weights are
+    multiplied by ``scale = s0^2`` of the stage (estimated from the data-only solution's residuals,
+    ``mg_factor.refine``); 1 = whitened units.
+    """
 
     log_z0: np.ndarray
     sigma: np.ndarray
     huber_k: float
+    scale: float = 1.0
+
+    def scaled(self, scale: float) -> "LogDepthPrior":
+        return LogDepthPrior(self.log_z0, self.sigma, self.huber_k, float(scale))
 
     def linearize(self, theta: np.ndarray, jac: bool = True):
         """Whitened residuals r (n,), d r / d theta (n,) or None, IRLS weights (n,), costs (n,)."""
@@ -116,9 +127,9 @@ class LogDepthPrior:
         a = np.abs(r)
         cost = huber_loss(a, self.huber_k)
         cost = np.where(theta > 0, cost, huber_loss(np.full_like(a, 1e3), self.huber_k))
-        w = huber_weight(a, self.huber_k)
+        w = huber_weight(a, self.huber_k) * self.scale
         J = 1.0 / (z * self.sigma) if jac else None
-        return r, J, w, cost
+        return r, J, w, cost * self.scale
 
 
 def log_depth_prior_error(log_z0: float, this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:

@@ -304,6 +304,22 @@ def _fit_depth_prior(V, theta_data, conf_maps, config: RefineConfig):
     return LogDepthPrior(np.log(V.theta0), model.sigma(conf), config.prior_huber_k), model
 
 
+def _unit_variances(graph, theta, poses) -> tuple[float, float]:
+    """Unit variances s0^2 of the Q-weighted data terms at the data-only Stage I solution: Stage I (m^2, over
+    3 M - n residual dof) and Stage II (px^2, 2 x 2M - n), from the Huber inliers (variance components: the
+    prior is put in the same units, ``factors.prior.LogDepthPrior.scale``)."""
+    n = graph.vars.n_vars
+    t1, _, e1 = graph.stage1(theta, poses, jac=False)
+    q1 = graph.obs.q
+    in1 = e1 <= graph.delta_3d
+    s1 = float(np.sum(q1[in1] * e1[in1] ** 2) / max(3 * in1.sum() - n, 1))
+    t2, _, e2 = graph.stage2(theta, poses, jac=False)
+    q2 = np.r_[q1, q1]
+    in2 = (e2 <= graph.delta_2d) & (t2.weight > 0)
+    s2 = float(np.sum(q2[in2] * e2[in2] ** 2) / max(2 * in2.sum() - n, 1))
+    return max(s1, 1e-16), max(s2, 1e-12)
+
+
 def _reproj_stats(graph, theta, poses) -> dict:
     _, _, e2 = graph.stage2(theta, poses, jac=False)
     _, _, e3 = graph.stage1(theta, poses, jac=False)
@@ -387,13 +403,14 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
         # MAP with the front end's depth: sigma(C_hat) is fitted to the data-only solution (every variable
         # the triangulation of its matches), then Stage I continues with the prior, and Stage II has it too.
         prior, model = _fit_depth_prior(V, theta1, depth.conf, config)
-        stats["prior_model"] = model.as_dict()
+        s1, s2 = _unit_variances(graph, theta1, poses1)
+        stats["prior_model"] = {**model.as_dict(), "s0_stage1_m": float(np.sqrt(s1)), "s0_stage2_px": float(np.sqrt(s2))}
+        graph1 = graph1.with_depth_prior(prior.scaled(s1))
+        if not graph.free_poses:
+            graph = graph.with_depth_prior(prior.scaled(s2))
         # With free poses Stage II is a bundle adjustment whose scale and rigid gauge only the pose priors
         # should fix; the depth prior (scaled with the uncertain poses' triangulation) would pull that gauge
         # (measured: translation errors up to 13 mm instead of < 10 mm), so there it enters Stage I only.
-        graph1 = graph1.with_depth_prior(prior)
-        if not graph.free_poses:
-            graph = graph1
         theta1, poses1, rep1b = fsolver.levenberg_marquardt(graph1, 1, theta1, poses1, settings1, V.component,
                                                             config.solver)
         rep1.iterations += rep1b.iterations
