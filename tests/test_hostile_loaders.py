@@ -402,3 +402,26 @@ def test_fused_npz_arrays(tmp_path_factory, fused_file, key, kind):
     path = tmp_path_factory.mktemp("f") / "fused.npz"
     np.savez(path, **z)  # object arrays are pickled by savez: the reader must refuse them
     run_clean(lambda: _read_fused(path), "fused.npz")
+
+
+def test_blank_sensor_depth_is_dropped_not_fatal(tmp_path, rgbd_folder, caplog):
+    """Sensor depth is an evaluation reference only: an all-zero depth image must not stop the job."""
+    from mg_factor.datasets.rgbd_sequence import load_rgbd_sequence
+
+    root = tmp_path / "seq"
+    shutil.copytree(rgbd_folder, root)
+    (root / "frame-000001.depth.png").write_bytes(_png(np.zeros((24, 32), np.uint16)))
+    with caplog.at_level("WARNING"):
+        scene = load_rgbd_sequence(root)
+    assert scene.views[0].depth is not None and scene.views[1].depth is None
+    assert "000001" in caplog.text and "no valid pixel" in caplog.text
+
+
+def test_image_not_matching_k_blames_the_image(tmp_path, rgbd_folder):
+    from mg_factor.datasets.rgbd_sequence import load_rgbd_sequence
+
+    root = tmp_path / "seq"
+    shutil.copytree(rgbd_folder, root)
+    (root / "intrinsics.K.txt").write_text("40 0 31.5\n0 40 23.5\n0 0 1\n")  # K of a 64x48 image
+    with pytest.raises(MGFactorError, match=r"colour image is 32x24 .*principal point.*about 64x48"):
+        load_rgbd_sequence(root)
