@@ -107,6 +107,9 @@ class MVSConfig:
     """Geometric consistency: largest relative depth difference of the round trip (default 0.01)."""
     min_consistent_views: int = 1
     """Neighbours that must agree for a pixel to keep its depth (default 1)."""
+    average_agreeing: bool = True
+    """Output depth = mean of the pixel's own depth and the agreeing neighbours' depths brought back into its
+    camera (independent estimates: less noise; default True)."""
     min_texture: float = 1.5
     """Reference pixels whose grey-level std in the window is below this (0-255 scale) get no depth: NCC is
     undefined on flat patches (default 1.5)."""
@@ -485,7 +488,8 @@ def _depth_one_view(scene: Scene, levels: list[_Level], ref: int, nbrs, config: 
 # --------------------------------------------------------------------------- consistency
 def _consistency(scene: Scene, lev: _Level, i: int, j: int, rho_i: torch.Tensor, rho_j: torch.Tensor,
                  config: MVSConfig, dev):
-    """(agrees h x w bool, source pixels u_j, v_j) of view i's depth against neighbour j's."""
+    """(agrees h x w bool, source pixels u_j, v_j, j's depth brought back into camera i) of view i's depth
+    against neighbour j's."""
     wp = _warps(scene, lev, i, [j], dev)[0]
     u, v, front = _project(wp, rho_i[None])
     u, v, front = u[0], v[0], front[0]
@@ -507,7 +511,7 @@ def _consistency(scene: Scene, lev: _Level, i: int, j: int, rho_i: torch.Tensor,
     z_i = 1.0 / rho_i.clamp(min=1e-9)
     rel = (z_back - z_i).abs() / z_i
     ok = inside & (rho_j_at > 0) & (z > 0) & (err <= config.consistency_px) & (rel <= config.consistency_rel_depth)
-    return ok, u, v
+    return ok, u, v, z_back
 
 
 # --------------------------------------------------------------------------- records
@@ -560,12 +564,13 @@ def run_mvs_frontend(scene: Scene, config: MVSConfig = MVSConfig(), progress=Non
         photo = [(rho[i] > 0) & (ncc[i] >= config.min_ncc) & (ratio[i] <= config.max_uniqueness_ratio)
                  & (tex[i] >= config.min_texture) for i in range(n)]
         rho_g = [torch.where(photo[i], rho[i], torch.zeros_like(rho[i])) for i in range(n)]
-        agree, proj = {}, {}
+        agree, proj, back = {}, {}, {}
         for i in range(n):
             for j in sel.neighbours[i]:
-                ok, u, v = _consistency(scene, lev, i, j, rho_g[i], rho_g[j], config, dev)
+                ok, u, v, zb = _consistency(scene, lev, i, j, rho_g[i], rho_g[j], config, dev)
                 agree[(i, j)] = ok & photo[i]
                 proj[(i, j)] = (u, v)
+                back[(i, j)] = zb
         depth, conf, n_cons = [], [], []
         for i in range(n):
             cnt = sum(agree[(i, j)].int() for j in sel.neighbours[i])
@@ -576,7 +581,13 @@ def run_mvs_frontend(scene: Scene, config: MVSConfig = MVSConfig(), progress=Non
             # Geometric mean: a verified pixel weak in one term only keeps a usable confidence (> tau_C).
             q = (ncc_term * uniq * agreement).pow(1.0 / 3.0)
             C = torch.where(valid, 1.0 + (config.conf_max - 1.0) * q, torch.zeros_like(q))
-            z = torch.where(valid, 1.0 / rho[i].clamp(min=1e-9), torch.zeros_like(q))
+            z = 1.0 / rho[i].clamp(min=1e-9)
+            if config.average_agreeing:
+                num = z.clone()
+                for j in sel.neighbours[i]:
+                    num += torch.where(agree[(i, j)], back[(i, j)], torch.zeros_like(z))
+                z = num / (1.0 + cnt.float())
+            z = torch.where(valid, z, torch.zeros_like(q))
             depth.append(z.cpu().numpy().astype(np.float32))
             conf.append(C.cpu().numpy().astype(np.float32))
             n_cons.append(cnt.cpu().numpy().astype(np.int32))
