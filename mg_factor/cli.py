@@ -200,6 +200,7 @@ def _precheck_capture(args) -> None:
     from mg_factor.datasets.sampling import choose_view_ids
     from mg_factor.errors import InputError
     from mg_factor.feasibility import check_pose_feasibility
+    from mg_factor.scale import ScaleConfig
     from mg_factor.frontends.stereo import StereoConfig
 
     loader = open_capture(args.scene, args.format, args.camera,
@@ -223,7 +224,9 @@ def _precheck_capture(args) -> None:
     graspnet_single = type(loader).__name__ == "GraspNetLoader" and args.camera != "both"
     tips = ("--camera both (each view id's RealSense and Kinect images form a short-baseline pair)",) \
         if graspnet_single else ()
-    check_pose_feasibility(scene, scfg, _pipeline_config(args).scale, args.frontend, tips)
+    # The scale gates are the defaults (the CLI only changes the estimator, not the gates); mg_factor.config
+    # would import the whole estimator (seconds) just for them.
+    check_pose_feasibility(scene, scfg, ScaleConfig(), args.frontend, tips)
 
 
 def _check_view_count(loader, ids, n_views: int) -> None:
