@@ -112,27 +112,28 @@ BOUNDS = {
 }
 SEEDS, N_VIEWS, HW = (0, 1, 2, 3, 4), 5, (288, 512)
 
-# The fast subset in the default suite (seed 0, 3 views, 256x144).
+# The fast subset in the default suite (seed 0, 3 views, 256x144); measured at 869d4cb (with issue 11's
+# log-depth prior, which BOUNDS above predate: rerun measure_families.py at the end for both).
 FAST_BOUNDS = {
     "smooth": {
-        "scale_error_median_max": 0.00296, "scale_error_worst_max": 0.00397,
-        "scale_over_baseline_median_max": 1.33, "scale_beats_baseline_seeds_min": 0,
-        "consistency_ratio_worst_max": 0.215, "abs_rel_ratio_worst_max": 0.248,
-        "median_abs_mm_refined_max": 0.638, "refined_depth_better_seeds_min": 1,
-        "fused_median_abs_mm_refined_max": 1.12, "gt_covered_share_min": 0.207, "chamfer_mm_refined_max": 4.48,
-        "chamfer_better_seeds_min": 1, "fscore_refined_min": 0.848, "coverage_min_min": 0.911,
-        "coverage_max_max": 0.961, "spearman_min_min": 0.3, "variance_factor_min_min": 0.138,
-        "variance_factor_max_max": 0.31, "within_2px_worst_min": 0.967,
+        "scale_error_median_max": 0.00299, "scale_error_worst_max": 0.00401,
+        "scale_over_baseline_median_max": 1.35, "scale_beats_baseline_seeds_min": 0,
+        "consistency_ratio_worst_max": 0.219, "abs_rel_ratio_worst_max": 0.269,
+        "median_abs_mm_refined_max": 0.711, "refined_depth_better_seeds_min": 1,
+        "fused_median_abs_mm_refined_max": 1.13, "gt_covered_share_min": 0.207, "chamfer_mm_refined_max": 4.48,
+        "chamfer_better_seeds_min": 1, "fscore_refined_min": 0.847, "coverage_min_min": 0.913,
+        "coverage_max_max": 0.963, "spearman_min_min": 0.29, "variance_factor_min_min": 0.152,
+        "variance_factor_max_max": 0.342, "within_2px_worst_min": 0.967,
     },
     "mixed": {
         "scale_error_median_max": 0.00233, "scale_error_worst_max": 0.0032,
         "scale_over_baseline_median_max": 1.03, "scale_beats_baseline_seeds_min": 1,
-        "consistency_ratio_worst_max": 0.293, "abs_rel_ratio_worst_max": 0.386,
-        "median_abs_mm_refined_max": 2.08, "refined_depth_better_seeds_min": 1,
-        "fused_median_abs_mm_refined_max": 3.42, "gt_covered_share_min": 0.266, "chamfer_mm_refined_max": 5.03,
-        "chamfer_better_seeds_min": 1, "fscore_refined_min": 0.814, "coverage_min_min": 0.872,
-        "coverage_max_max": 0.922, "spearman_min_min": 0.35, "variance_factor_min_min": 2.2,
-        "variance_factor_max_max": 4.96, "within_2px_worst_min": 0.856,
+        "consistency_ratio_worst_max": 0.356, "abs_rel_ratio_worst_max": 0.39,
+        "median_abs_mm_refined_max": 2.05, "refined_depth_better_seeds_min": 1,
+        "fused_median_abs_mm_refined_max": 3.38, "gt_covered_share_min": 0.266, "chamfer_mm_refined_max": 5.01,
+        "chamfer_better_seeds_min": 1, "fscore_refined_min": 0.814, "coverage_min_min": 0.834,
+        "coverage_max_max": 0.884, "spearman_min_min": 0.35, "variance_factor_min_min": 1.9,
+        "variance_factor_max_max": 4.27, "within_2px_worst_min": 0.856,
     },
 }
 FAST_SEEDS, FAST_VIEWS, FAST_HW = (0,), 3, (144, 256)
