@@ -262,3 +262,32 @@ def test_thread_setting_is_restored():
     before = torch.get_num_threads()
     match_pair(_prediction(_scene(H=48, W=64)), MatchingConfig(num_threads=1))
     assert torch.get_num_threads() == before
+
+
+def test_refine_margin_keeps_projective_matches_where_descriptors_are_flat():
+    """Descriptors constant over 5 cm world cells plus noise: the window argmax is noise, so without the
+    margin the exact projective matches are moved off; with it twice as many are kept (a fixed margin is
+    beaten by the maximum of ~50 noisy candidates often, so most still move: partial fix). Where the
+    pointmaps are off by a few pixels and descriptors are informative, the descriptor step still corrects."""
+    from dataclasses import replace
+    scene = _scene()
+    pred = _prediction(scene)
+    rng = np.random.default_rng(5)
+
+    def flat(view, P_cam):
+        cell = np.floor(transform(view.T_world_cam, P_cam) / 0.05).astype(np.int64)
+        code = (cell[..., 0] * 73856093) ^ (cell[..., 1] * 19349663) ^ (cell[..., 2] * 83492791)
+        base = np.random.default_rng(1).normal(size=(4096, 16))[code % 4096]
+        D = base / np.linalg.norm(base, axis=-1, keepdims=True) + 0.5 * rng.normal(size=base.shape) / 4.0
+        return D / np.linalg.norm(D, axis=-1, keepdims=True)
+    vi, vj = scene.views
+    P_j = backproject(pixel_grid(*vj.hw), vj.depth.astype(np.float64), vj.K)
+    flat_pred = replace(pred, D_ii=flat(vi, pred.X_ii).astype(np.float32), D_ij=flat(vj, P_j).astype(np.float32))
+    acc = {m: np.mean(match_errors_px(match_pair(flat_pred, MatchingConfig(stride_px=2, refine_margin=m,
+                                                                           min_descriptor_score=-1)), scene) <= 1.0)
+           for m in (0.0, MatchingConfig().refine_margin)}
+    assert acc[MatchingConfig().refine_margin] > 1.8 * acc[0.0], acc    # measured 0.14 -> 0.30
+    off = _prediction(scene, noise_px=3.0)
+    e_on = match_errors_px(match_pair(off, MatchingConfig(stride_px=2)), scene)
+    e_proj = match_errors_px(match_pair(off, MatchingConfig(stride_px=2, refine_windows=())), scene)
+    assert np.mean(e_on <= 1.0) > np.mean(e_proj <= 1.0) + 0.3

@@ -11,8 +11,10 @@ For an ordered pair (i, j) both pointmaps live in camera i's frame, so every pix
    out-of-overlap pixels, whose ray hits another surface in image i.
 3. **Descriptor refinement.** Move p to the argmax of ``D_ij(x_j) . D_ii(q)`` over a (2r+1)^2 window
    around it, coarse to fine: windows of shrinking dilation (at 512x288: +-6 px in steps of 2 on 2x2-averaged
-   descriptors, then +-2 px at full resolution with a parabolic sub-pixel fit of the peak); keep it only
-   when that similarity is at least ``min_descriptor_score`` (a low peak is no match).
+   descriptors, then +-2 px at full resolution with a parabolic sub-pixel fit of the peak); the argmax
+   replaces the projective location only when its similarity beats the projective location's by
+   ``refine_margin`` (flat descriptors: the argmax is noise); keep the match only when the similarity at
+   the final location is at least ``min_descriptor_score`` (a low peak is no match).
 4. **Confidence.** ``Q = sqrt(Q_ii(x_i) Q_ij(x_j))`` (paper eq. 3); keep ``Q > tau_Q``.
 
 Everything is vectorised over all query pixels and over several pairs at once in torch (CPU or CUDA).
@@ -63,6 +65,14 @@ class MatchingConfig:
             the argmax is a spurious local peak of low similarity. Measured on the simulator (pixel_noise,
             seed 0): true matches (< 1 px) have median similarity 0.91 (10th percentile 0.79), matches 5+ px
             off 0.45; 0.6 removes 80 % of the matches > 2 px off and 1 % of those within. Default 0.6.
+        refine_margin: the descriptor-refined location replaces the projective one only when its cosine
+            similarity beats the projective location's by at least this much (unitless); otherwise the
+            projective (sub-pixel) location is kept. Where descriptors are locally flat (constant over a
+            surface patch, noisy), the window argmax is noise and its similarity is within noise of the
+            projective location's: the margin keeps the projective match there, and still takes the
+            descriptor step where the projective location is clearly off (similarity 0.45 -> 0.9). 0 =
+            always take the argmax (the previous behaviour); measured in ``bench/bench_matching.py``.
+            Default 0.05.
         pairs_per_batch: ordered pairs processed together (memory ~ 60 MB per pair at 512x288). Default 10.
         device: torch device, "cpu", "cuda" or "auto" (cuda when available). Default "cpu".
         num_threads: torch CPU threads while matching (restored afterwards; 0 = leave torch's setting).
@@ -81,6 +91,7 @@ class MatchingConfig:
     subpixel_fit: bool = True
     border_px: int = 1
     min_descriptor_score: float = 0.6
+    refine_margin: float = 0.05
     pairs_per_batch: int = 10
     device: str = "cpu"
     num_threads: int = 1
@@ -239,13 +250,23 @@ def _solve(preds: Sequence[PairPrediction], query: torch.Tensor, config: Matchin
             if config.keep_subpixel:
                 same = (ref == p_int[b, n]).all(dim=-1)
                 pf = torch.where(same[:, None], p[b, n], pf)
-            uv_i[b, n] = pf
-            if config.min_descriptor_score > -1:
-                pn = pf.round().long()
+            xq = query[b, n]
+            d_q = D_ij[xq[:, 1], xq[:, 0]]
+
+            def _score(loc):
+                pn = loc.round().long()
                 pn[:, 0].clamp_(0, W - 1)
                 pn[:, 1].clamp_(0, H - 1)
-                xq = query[b, n]
-                score = (D_ii[pn[:, 1], pn[:, 0]] * D_ij[xq[:, 1], xq[:, 0]]).sum(-1)
+                return (D_ii[pn[:, 1], pn[:, 0]] * d_q).sum(-1)
+            score = _score(pf)
+            if config.refine_margin > 0:
+                # take the descriptor step only when it is clearly better than the projective location
+                s_proj = _score(p[b, n])
+                take = score >= s_proj + config.refine_margin
+                pf = torch.where(take[:, None], pf, p[b, n])
+                score = torch.where(take, score, s_proj)
+            uv_i[b, n] = pf
+            if config.min_descriptor_score > -1:
                 valid[b, n] &= score >= config.min_descriptor_score
         valid &= ((uv_i[..., 0] >= bp) & (uv_i[..., 0] <= W - 1 - bp)
                   & (uv_i[..., 1] >= bp) & (uv_i[..., 1] <= H - 1 - bp))
@@ -445,17 +466,28 @@ def match_errors_px(corr: Correspondences, scene: Scene) -> np.ndarray:
     return err
 
 
-def matching_accuracy(corrs: Sequence[Correspondences], scene: Scene, px: float = 2.0) -> dict:
-    """``{n_matches, within_2px, median_error_px, no_true_match}`` over all matches of ``corrs``.
+def matching_accuracy(corrs: Sequence[Correspondences], scene: Scene, px: float = 2.0,
+                      stride_px: Optional[int] = 4) -> dict:
+    """``{n_matches, within_2px, median_error_px, no_true_match, recall_2px}`` over all matches of ``corrs``.
 
     ``within_2px`` (key named after ``px``) is the fraction of matches within ``px`` pixels of the true
-    correspondence; matches without one (occluded in view i, no depth) count as wrong and their share is
-    ``no_true_match``. ``scene`` must be at the matches' resolution, with exact depth.
+    correspondence (the precision); matches without one (occluded in view i, no depth) count as wrong and
+    their share is ``no_true_match``. ``recall_2px``: correct matches over the query pixels of the matcher's
+    grid (``stride_px``, as ``MatchingConfig``; None: not computed) that have a true correspondence, over
+    the pairs of ``corrs``. ``scene`` must be at the matches' resolution, with exact depth.
     """
     errs = np.concatenate([match_errors_px(c, scene) for c in corrs]) if corrs else np.zeros(0)
     n = int(errs.size)
     finite = errs[np.isfinite(errs)]
-    return {"n_matches": n,
-            f"within_{px:g}px": float(np.mean(errs <= px)) if n else 0.0,
-            "median_error_px": float(np.median(finite)) if finite.size else float("nan"),
-            "no_true_match": float(np.mean(~np.isfinite(errs))) if n else 0.0}
+    out = {"n_matches": n,
+           f"within_{px:g}px": float(np.mean(errs <= px)) if n else 0.0,
+           "median_error_px": float(np.median(finite)) if finite.size else float("nan"),
+           "no_true_match": float(np.mean(~np.isfinite(errs))) if n else 0.0}
+    if stride_px:
+        H, W = scene.hw
+        o = stride_px // 2
+        v, u = np.mgrid[o:H:stride_px, o:W:stride_px]
+        grid = np.stack([u.ravel(), v.ravel()], 1).astype(np.float64)
+        possible = sum(int(true_correspondence(scene, c.i, c.j, grid)[1].sum()) for c in corrs)
+        out[f"recall_{px:g}px"] = float(np.sum(errs <= px) / possible) if possible else 0.0
+    return out
