@@ -100,7 +100,13 @@ def consistency_figure(scene: Scene, before: DepthMaps, after: DepthMaps, matche
             uv, gap = correspondence_gaps(scene, d, matches, k)
             ax = axes[k, c]
             ax.imshow(scene.views[k].rgb, alpha=0.35)
-            sc = ax.scatter(uv[:, 0], uv[:, 1], c=np.minimum(gap, 10), s=0.5, cmap="inferno", vmin=0, vmax=10)
+            # A raster of the matched pixels, not a scatter: drawing ~10^5 markers per panel was most of the
+            # output writing time (issue 13).
+            H, W = scene.hw
+            img = np.full((H, W), np.nan)
+            px = np.clip(np.rint(uv).astype(int), 0, [W - 1, H - 1])
+            img[px[:, 1], px[:, 0]] = np.minimum(gap, 10)
+            sc = ax.imshow(np.ma.masked_invalid(img), cmap="inferno", vmin=0, vmax=10, interpolation="nearest")
             ax.set_title(f"view {scene.views[k].name} {name}: median {np.median(gap) if len(gap) else np.nan:.2f} mm",
                          fontsize=8)
             ax.axis("off")
