@@ -14,7 +14,7 @@ from mg_factor.errors import DegenerateError, InputError
 from mg_factor.geometry import look_at
 from mg_factor.frontends.mvs import MVSConfig, mvs_report, run_mvs_frontend
 from mg_factor.pipeline import run_pipeline
-from mg_factor.types import Scene, View
+from mg_factor.types import Scene
 
 # Three views on an 80-degree azimuth arc at 40-45 degrees elevation: neighbours meet at 28-33 degrees,
 # the outer pair at ~57. Procedural wood / object textures, shading and shadows: the real-looking texture.

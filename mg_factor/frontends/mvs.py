@@ -46,7 +46,6 @@ import logging
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Optional
 
 import cv2
 import numpy as np
