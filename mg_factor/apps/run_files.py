@@ -27,7 +27,7 @@ def add_output_options(parser) -> None:
     """``--plots``, ``--compress`` and ``--rerun FILE.rrd`` (the ``--out`` option stays with each command)."""
     d = OutputConfig()
     parser.add_argument("--plots", action="store_true", default=d.plots,
-                        help="also write depth_errors.png and consistency.png (matplotlib, 1-3 s; default off)")
+                        help="also write depth_errors.png and consistency.png (matplotlib, several seconds; default off)")
     parser.add_argument("--compress", action="store_true", default=d.compress,
                         help="deflate the .npz outputs (~25%% smaller, 5-10x slower to write; default off)")
     parser.add_argument("--rerun", default=None, metavar="FILE.rrd",

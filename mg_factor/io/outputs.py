@@ -127,7 +127,7 @@ class OutputConfig:
 
     plots: bool = False
     """Also render depth_errors.png and consistency.png with matplotlib (needs reference depth for the
-    first). Off by default: the two figures cost 1-3 s for 5 views, several times all other files together
+    first). Off by default: the two figures cost seconds for 5 views, 10x all other files together
     (``mg-factor evaluate`` always draws them). CLI: ``--plots``."""
     compress: bool = False
     """Deflate-compress the .npz files. Off by default: float depth / sigma maps shrink only ~25 % and zlib
