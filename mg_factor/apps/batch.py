@@ -423,7 +423,13 @@ def _execute_distributed(todo, cfg, out_root: Path, ex: ExecutorConfig, info: di
 
     logging.getLogger("distributed").setLevel(logging.ERROR)  # the progress bar and the summary say what matters
     address = ex.scheduler or os.environ.get("DASK_SCHEDULER_ADDRESS")
-    with dask.config.set({"distributed.scheduler.allowed-failures": 0, "distributed.worker.daemon": False}):
+    # Worker processes: one BLAS/OpenMP thread each (the processes are the parallelism), and *no*
+    # MALLOC_TRIM_THRESHOLD_, which Dask sets by default: a fixed trim threshold turns off glibc's dynamic mmap
+    # threshold, so every large array is mmapped and zero-faulted afresh; measured 1.75x slower on the demo
+    # (3.5 s -> 6.2 s). Memory is handed back by ``_release_memory`` after each scene instead.
+    environ = {"OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1}
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0, "distributed.worker.daemon": False,
+                          "distributed.nanny.pre-spawn-environ": environ}):
         cluster = None
         if address:
             client = Client(address)
