@@ -170,3 +170,11 @@ def test_single_file_temporaries_of_a_killed_writer_are_removed(tmp_path):
             other.write_bytes(b"y")
             assert live.exists()
     assert target.read_bytes() == b"x" and sorted(p.name for p in tmp_path.iterdir()) == ["run.rrd"]
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs Linux /proc")
+def test_unwritable_location_that_access_allows_is_refused_up_front():
+    # Root passes os.access everywhere; /proc still refuses file creation. The check must find that out
+    # before any work, not when the lock or the staging folder is created at the end.
+    with pytest.raises(InputError, match="cannot create files in '/proc'"):
+        check_output_dir("/proc/mg_factor_out")

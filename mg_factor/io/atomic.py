@@ -159,6 +159,12 @@ def check_output_dir(path, markers: tuple = ("report.json",)) -> Path:
         raise InputError(f"output folder '{path}': '{parent}' is a file, not a folder")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise InputError(f"output folder '{path}': no write permission in '{parent}'")
+    try:  # os.access says yes to root even where nothing can be created (/proc, read-only mounts): try it
+        fd, probe = tempfile.mkstemp(prefix=".mg-probe-", dir=parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise InputError(f"output folder '{path}': cannot create files in '{parent}' ({e.strerror or e})") from None
     if Path.cwd() == out or out in Path.cwd().parents:
         raise InputError(f"output folder '{path}' is (or holds) the current folder; a run replaces the whole folder")
     if out.is_dir():
@@ -180,7 +186,11 @@ class _FolderLock:
 
     def acquire(self, shown) -> None:
         while True:
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+            try:
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+            except OSError as e:  # os.access says yes to root even where nothing can be created (/proc, read-only mounts)
+                raise InputError(f"output folder '{shown}': cannot create files in '{self.path.parent}' "
+                                 f"({e.strerror or e})") from None
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
