@@ -40,12 +40,10 @@ def check_output_file(path, option: str = "--rerun") -> Path:
     p = Path(path).expanduser().absolute()
     if p.is_dir():
         raise InputError(f"{option} '{path}' is a folder; give a file name")
-    parent = p.parent
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir():
-        raise InputError(f"{option} '{path}': '{parent}' is a file, not a folder")
-    if not os.access(parent, os.W_OK | os.X_OK) or (p.exists() and not os.access(p, os.W_OK)):
+    from mg_factor.io.atomic import check_creatable
+
+    check_creatable(p, f"{option} '{path}'")
+    if p.exists() and not os.access(p, os.W_OK):
         raise InputError(f"{option} '{path}': not writable")
     return p
 

@@ -141,6 +141,26 @@ def _sibling(out: Path, kind: str, tag: str = "") -> Path:
     return out.parent / f".{out.name}.mg-{kind}{('-' + tag) if tag else ''}"
 
 
+def check_creatable(target: Path, shown: str) -> Path:
+    """The nearest existing parent of ``target`` if files can be created there, else ``InputError`` (``shown``
+    names the option and path). Creation is tried, because ``os.access`` says yes to root even where nothing
+    can be created (/proc, read-only mounts)."""
+    parent = target.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise InputError(f"{shown}: '{parent}' is a file, not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(f"{shown}: no write permission in '{parent}'")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".mg-probe-", dir=parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise InputError(f"{shown}: cannot create files in '{parent}' ({e.strerror or e})") from None
+    return parent
+
+
 def check_output_dir(path, markers: tuple = ("report.json",)) -> Path:
     """Validate an output folder before any work; return it as an absolute path.
 
@@ -152,19 +172,7 @@ def check_output_dir(path, markers: tuple = ("report.json",)) -> Path:
     out = Path(path).expanduser().absolute()
     if out.exists() and not out.is_dir():
         raise InputError(f"output folder '{path}' is a file; give a folder path")
-    parent = out.parent
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir():
-        raise InputError(f"output folder '{path}': '{parent}' is a file, not a folder")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise InputError(f"output folder '{path}': no write permission in '{parent}'")
-    try:  # os.access says yes to root even where nothing can be created (/proc, read-only mounts): try it
-        fd, probe = tempfile.mkstemp(prefix=".mg-probe-", dir=parent)
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as e:
-        raise InputError(f"output folder '{path}': cannot create files in '{parent}' ({e.strerror or e})") from None
+    check_creatable(out, f"output folder '{path}'")
     if Path.cwd() == out or out in Path.cwd().parents:
         raise InputError(f"output folder '{path}' is (or holds) the current folder; a run replaces the whole folder")
     if out.is_dir():
