@@ -124,11 +124,12 @@ def _cmd_filter_grasps(args) -> int:
     return 0
 
 
-def _grasps_into(folder, progress=None) -> dict:
-    """Antipodal grasps on a written output folder -> grasps.npy / grasps.json there (``mg-factor grasps``)."""
+def _grasps_into(folder, progress=None, detector: str = "antipodal") -> dict:
+    """Grasps (antipodal, or ``detector``) on a written output folder -> grasps.npy / grasps.json there
+    (``mg-factor grasps``)."""
     from mg_factor.grasping.files import grasps_for_folder, write_grasps
 
-    gs, plane = grasps_for_folder(folder)
+    gs, plane = grasps_for_folder(folder, detector=detector)
     info = write_grasps(folder, gs, plane)
     for m in gs.messages:
         print(f"mg-factor grasps: note: {m}", file=sys.stderr)
@@ -142,7 +143,7 @@ def _cmd_grasps(args) -> int:
     from mg_factor.grasping.files import summary_json, write_graspnet_dump
 
     rerun = check_output_file(args.rerun) if args.rerun else None  # before any work
-    info = _grasps_into(Path(args.out_dir))
+    info = _grasps_into(Path(args.out_dir), detector=args.detector)
     if rerun is not None:
         from mg_factor.io.recording import write_folder_recording
 
@@ -376,6 +377,9 @@ def build_parser() -> argparse.ArgumentParser:
     gg = sub.add_parser("grasps", help="weight-free antipodal grasps (GraspNet gripper, graspnetAPI GraspGroup "
                         "array) on a demo/reconstruct output folder -> OUT_DIR/grasps.npy, grasps.json")
     gg.add_argument("out_dir", help="output folder of demo / reconstruct (fused.npz, depth/)")
+    gg.add_argument("--detector", default="antipodal", choices=["antipodal", "contact-graspnet"],
+                    help="grasp detector: the weight-free antipodal generator (default) or the learned "
+                         "Contact-GraspNet (optional extra 'cgn', see docs/grasps.md)")
     gg.add_argument("--dump-graspnet", default=None, metavar="ROOT",
                     help="also write graspnetAPI dump files ROOT/scene_XXXX/<camera>/<ann_id>.npy (camera frames)")
     gg.add_argument("--scene-id", type=int, default=0, help="GraspNet scene id of the dump (default: %(default)s)")

@@ -47,8 +47,22 @@ def load_run_folder(out_dir):
     return cloud, recs
 
 
-def grasps_for_folder(out_dir, config: AntipodalConfig = AntipodalConfig()) -> tuple[GraspSet, Optional[np.ndarray]]:
+DETECTORS = ("antipodal", "contact-graspnet")
+"""Grasp detectors of ``mg-factor grasps --detector``: the weight-free antipodal generator (default) and the
+learned Contact-GraspNet (optional extra 'cgn', ``mg_factor.grasping.contact_graspnet``)."""
+
+
+def grasps_for_folder(out_dir, config: AntipodalConfig = AntipodalConfig(),
+                      detector: str = "antipodal") -> tuple[GraspSet, Optional[np.ndarray]]:
     """Grasps on an output folder's cloud; returns (GraspSet, support plane or None)."""
+    if detector not in DETECTORS:
+        raise InputError(f"grasps: unknown detector '{detector}', choose from {', '.join(DETECTORS)}")
+    if detector == "contact-graspnet":
+        from mg_factor.grasping.contact_graspnet import unavailable_reason
+
+        why = unavailable_reason()     # before reading the folder: the one-line reason, not a stack trace
+        if why is not None:
+            raise InputError(f"grasps: {why}")
     cloud, recs = load_run_folder(out_dir)
     inst = [r.get("instance_ids") for r in recs]
     have_ids = all(m is not None for m in inst)
@@ -58,7 +72,12 @@ def grasps_for_folder(out_dir, config: AntipodalConfig = AntipodalConfig()) -> t
     bg = background_points([r["depth"] for r in recs], [r["K"] for r in recs], Ts, masks)
     plane = fit_support_plane(bg, cloud.points if len(cloud) else None)
     obs = depth_obstacles([r["depth"] for r in recs], [r["K"] for r in recs], Ts, inst, cloud.points, plane)
-    gs = grasps_for_views(cloud.points, cloud.view, cloud.pixel, Ts, inst if have_ids else [], plane, config, obs)
+    if detector == "contact-graspnet":
+        from mg_factor.grasping.contact_graspnet import detect_for_views
+
+        gs = detect_for_views(cloud.points, cloud.view, cloud.pixel, Ts, inst if have_ids else [], plane, bg, obs)
+    else:
+        gs = grasps_for_views(cloud.points, cloud.view, cloud.pixel, Ts, inst if have_ids else [], plane, config, obs)
     if plane is None:
         gs = GraspSet(gs.grasps, gs.messages + ("no support plane found in the depth maps: the table is not an "
                                                 "obstacle",), gs.stats)
@@ -69,8 +88,11 @@ def write_grasps(out_dir, gs: GraspSet, plane: Optional[np.ndarray]) -> dict:
     out_dir = Path(out_dir)
     with atomic_write(out_dir / "grasps.npy", "wb") as f:
         np.save(f, gs.grasps.astype(np.float64), allow_pickle=False)
+    conventions = CONVENTIONS
+    if gs.stats.get("detector") == "contact-graspnet":
+        conventions = CONVENTIONS.split("; score")[0] + "; score = Contact-GraspNet's confidence (sigma not included)"
     info = {"n_grasps": int(len(gs.grasps)), "messages": list(gs.messages), "stats": gs.stats,
-            "support_plane": None if plane is None else [float(x) for x in plane], "conventions": CONVENTIONS,
+            "support_plane": None if plane is None else [float(x) for x in plane], "conventions": conventions,
             "files": {"grasps": "grasps.npy"}}
     write_json(out_dir / "grasps.json", info)
     return info
