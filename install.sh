@@ -20,4 +20,17 @@ PY=${PYTHON:-python3}
 .venv/bin/pip install -q --disable-pip-version-check -e ".[test]" 2>&1 | grep -v "^WARNING: Location" || true
 .venv/bin/python -c "import mg_factor, gtsam, pycolmap, open3d, torch, cv2" \
   || { echo "install.sh: installation incomplete (see pip output above)" >&2; exit 1; }
+# Optional: the learned grasp detector Contact-GraspNet (extra 'cgn', docs/grasps.md). cgn-pytorch pins ~57 exact
+# versions (torch 2.1.1, numpy 1.26), so it goes in with --no-deps after the packages it imports (the extra).
+# A failure here leaves the rest of the install working; the detector's tests then skip with the reason.
+cgn_log=$(mktemp)
+if .venv/bin/pip install -q --disable-pip-version-check -e ".[test,cgn]" >"$cgn_log" 2>&1 \
+   && .venv/bin/pip install -q --disable-pip-version-check --no-deps "cgn-pytorch==0.4.3" >>"$cgn_log" 2>&1 \
+   && .venv/bin/python -c "import cgn_pytorch.pointnet2" >>"$cgn_log" 2>&1; then
+  echo "install.sh: optional Contact-GraspNet detector installed (extra 'cgn')" >&2
+else
+  grep -v "^WARNING: Location" "$cgn_log" | tail -5 >&2 || true
+  echo "install.sh: warning: optional Contact-GraspNet detector not installed; its tests skip" >&2
+fi
+rm -f "$cgn_log"
 echo "install.sh: ready (.venv)" >&2
