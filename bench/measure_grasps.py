@@ -3,6 +3,10 @@ sparse, sigma filtering / ranking, and a view-count sweep.
 
     python bench/measure_grasps.py --out DIR [--seeds 0 1 2 3 4] [--families smooth pixel_noise]
                                    [--sweep-views 2 3 4 5 6 7 8 9] [--sweep-seeds 0] [--no-colmap]
+                                   [--detector antipodal|contact-graspnet] [--gt-only]
+
+``--detector contact-graspnet`` scores the learned detector (extra 'cgn') instead of the antipodal one;
+``--gt-only`` evaluates the ground-truth depth cloud alone (no pipeline runs, no figure).
 
 Per family (simulator preset / error family) and seed, two pipeline runs (scale source triangulation = A
 on, pose alignment = A off), each with refinement (B) and the unrefined fusion of the same depth, give the
@@ -57,14 +61,15 @@ def demo_config(family: str, seed: int, n_views: int, pipeline: PipelineConfig =
     return DemoConfig(seed=seed, n_views=n_views, family=family, pipeline=pipeline)
 
 
-def scene_cells(family: str, seed: int, n_views: int, config: GraspBenchConfig, colmap: bool) -> dict:
+def scene_cells(family: str, seed: int, n_views: int, config: GraspBenchConfig, colmap: bool,
+                gt_only: bool = False) -> dict:
     syn = make_tabletop_scene(seed, replace(DemoConfig().scene, n_views=n_views))
     ev = SceneGraspEvaluator(syn.object_meshes, config.evaluation)
     out = {"family": family, "seed": seed, "n_views": n_views, "cells": {}}
     gt = clouds_grasp_ap({"gt": gt_depth_cloud(syn.scene)}, syn.scene, None, ("plain",), config, ev,
                          {"gt": gt_depth_maps(syn.scene)})
     out["cells"]["gt"] = gt["gt"]
-    for source, (refined_name, unrefined_name) in CELL_RUNS.items():
+    for source, (refined_name, unrefined_name) in ({} if gt_only else CELL_RUNS).items():
         t = time.perf_counter()
         res = run_demo(demo_config(family, seed, n_views, replace(PipelineConfig(), scale_source=source)))
         out.setdefault("pipeline_s", {})[source] = time.perf_counter() - t
@@ -75,7 +80,7 @@ def scene_cells(family: str, seed: int, n_views: int, config: GraspBenchConfig, 
         out["cells"].update(r)
         if source == "triangulation":
             out["_ab_cloud"], out["_ab_depth"] = res.cloud, res.depth_refined
-    if colmap:
+    if colmap and not gt_only:
         c = colmap_cloud(syn.scene)
         out["cells"]["colmap_sparse"] = (clouds_grasp_ap({"c": c}, syn.scene, None, ("plain",), config, ev)["c"]
                                          if c is not None else None)
@@ -190,10 +195,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--sweep-views", type=int, nargs="*", default=[2, 3, 4, 5, 6, 7, 8, 9])
     ap.add_argument("--sweep-seeds", type=int, nargs="*", default=[0])
     ap.add_argument("--no-colmap", action="store_true")
+    ap.add_argument("--detector", default="antipodal", choices=["antipodal", "contact-graspnet"])
+    ap.add_argument("--gt-only", action="store_true", help="only the ground-truth depth cloud (no pipeline runs)")
     a = ap.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    config = GraspBenchConfig()
+    config = GraspBenchConfig(detector=a.detector)
     scenes, sweep_rows, figure_done = [], [], False
 
     def dump():
@@ -213,12 +220,12 @@ def main(argv=None) -> dict:
     for fam in a.families:
         for seed in a.seeds:
             t = time.perf_counter()
-            s = scene_cells(fam, seed, 5, config, not a.no_colmap)
-            if not figure_done:
+            s = scene_cells(fam, seed, 5, config, not a.no_colmap, a.gt_only)
+            if not figure_done and not a.gt_only:
                 plot_kept_rejected(out / "grasps_kept_rejected.png", s["_ab_cloud"], s["_syn"].scene, config,
                                    s["_ab_depth"])
                 figure_done = True
-            s.pop("_ab_cloud"), s.pop("_ab_depth"), s.pop("_syn")
+            s.pop("_ab_cloud", None), s.pop("_ab_depth", None), s.pop("_syn")
             scenes.append(s)
             print(f"{fam} seed {seed}: " + ", ".join(f"{c} {_val(v):.1f}" for c, v in s["cells"].items())
                   + f"  ({time.perf_counter() - t:.0f}s)", flush=True)

@@ -8,7 +8,7 @@ cloud alike; object ids come from the scene's instance labels through each point
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Mapping, Optional
 
 import numpy as np
@@ -16,7 +16,8 @@ import numpy as np
 from mg_factor.evaluation.grasp_quality import GraspEvalConfig, SceneGraspEvaluator
 from mg_factor.fuse import FuseConfig, FusedCloud, merge_duplicates, segmentation_masks, unproject_views
 from mg_factor.grasping.antipodal import AntipodalConfig
-from mg_factor.grasping.scene import depth_obstacles, grasps_for_views
+from mg_factor.grasping.contact_graspnet import ContactGraspNetConfig, unavailable_reason
+from mg_factor.grasping.scene import background_points, depth_obstacles, grasps_for_views
 from mg_factor.grasping.selection import SigmaRankConfig, filter_by_sigma, rank_by_sigma
 from mg_factor.grasps import GraspFilterConfig
 from mg_factor.types import DepthMaps, Scene
@@ -32,6 +33,10 @@ class GraspBenchConfig:
 
     generator: AntipodalConfig = field(default_factory=AntipodalConfig)
     """Antipodal generator."""
+    detector: str = "antipodal"
+    """Grasp detector: 'antipodal' (``generator``) or 'contact-graspnet' (``contact_graspnet``, extra 'cgn')."""
+    contact_graspnet: ContactGraspNetConfig = field(default_factory=ContactGraspNetConfig)
+    """Contact-GraspNet detector."""
     evaluation: GraspEvalConfig = field(default_factory=GraspEvalConfig)
     """GraspNet evaluation."""
     filter: GraspFilterConfig = field(default_factory=GraspFilterConfig)
@@ -63,6 +68,16 @@ def cloud_grasps(cloud: FusedCloud, scene: Scene, config: GraspBenchConfig = Gra
     obs = None
     if depth is not None:
         obs = depth_obstacles(depth.depth, [v.K for v in scene.views], Ts, inst, cloud.points, TABLE_PLANE)
+    if config.detector == "contact-graspnet":
+        from mg_factor.grasping.contact_graspnet import detect_for_views
+
+        # the network's table: background pixels of the same depth maps (none without them)
+        bg = (background_points(depth.depth, [v.K for v in scene.views], Ts, [np.asarray(m) == 0 for m in inst])
+              if depth is not None else None)
+        return detect_for_views(cloud.points, cloud.view, cloud.pixel, Ts, inst, TABLE_PLANE, bg, obs,
+                                config.contact_graspnet)
+    if config.detector != "antipodal":
+        raise ValueError(f"unknown detector {config.detector!r}")
     return grasps_for_views(cloud.points, cloud.view, cloud.pixel, Ts, inst, TABLE_PLANE, config.generator, obs)
 
 
@@ -109,8 +124,9 @@ def clouds_grasp_ap(clouds: Mapping[str, FusedCloud], scene: Scene, object_meshe
 
 
 GRASP_KEYS = ("grasp_ap", "grasp_p10", "grasp_ap_filtered", "grasp_p10_filtered", "grasp_ap_ranked",
-              "grasp_p10_ranked")
-"""Flat per-cell keys ``cell_grasp_metrics`` adds to ``mg-factor evaluate``'s ablation cells (percent)."""
+              "grasp_p10_ranked", "grasp_ap_cgn", "grasp_p10_cgn")
+"""Flat per-cell keys ``cell_grasp_metrics`` adds to ``mg-factor evaluate``'s ablation cells (percent); the
+``_cgn`` ones are Contact-GraspNet's (plain selection), present when the extra 'cgn' is installed."""
 
 
 def cell_grasp_metrics(scene: Scene, object_meshes, cloud: Optional[FusedCloud], depth: Optional[DepthMaps] = None,
@@ -125,6 +141,11 @@ def cell_grasp_metrics(scene: Scene, object_meshes, cloud: Optional[FusedCloud],
         if r.get(how) is not None:
             out["grasp_ap" + suffix] = r[how]["ap"]
             out["grasp_p10" + suffix] = r[how]["precision_at_10"]
+    if config.detector == "antipodal" and unavailable_reason() is None:
+        # both detectors where both are present
+        rc = clouds_grasp_ap({"c": cloud}, scene, object_meshes, ("plain",), replace(config, detector="contact-graspnet"),
+                             depths={"c": depth})["c"]["plain"]
+        out["grasp_ap_cgn"], out["grasp_p10_cgn"] = rc["ap"], rc["precision_at_10"]
     return out
 
 
@@ -137,15 +158,21 @@ def grasp_table_md(ablation: dict, gt: Optional[dict]) -> list:
     """Markdown lines: grasp AP / precision@10 per ablation cell (and sigma selections of AB) vs the GT cloud."""
     def f(x):
         return "n/a" if x is None or not np.isfinite(x) else f"{x:.1f}"
+    cgn = any("grasp_ap_cgn" in (m or {}) for m in [gt, *ablation.values()])
+
+    def more(m):       # Contact-GraspNet's columns, when it ran
+        return f" {f(m.get('grasp_ap_cgn'))} | {f(m.get('grasp_p10_cgn'))} |" if cgn else ""
     L = ["", "## Grasp AP (GraspNet-1Billion procedure on the exact meshes, percent; docs/grasps.md)", "",
-         "| cloud | AP | P@10 |", "|---|---|---|"]
+         "| cloud | AP | P@10 |" + (" Contact-GraspNet AP | Contact-GraspNet P@10 |" if cgn else ""),
+         "|---|---|---|" + ("---|---|" if cgn else "")]
     if gt:
-        L.append(f"| ground-truth depth | {f(gt.get('grasp_ap'))} | {f(gt.get('grasp_p10'))} |")
+        L.append(f"| ground-truth depth | {f(gt.get('grasp_ap'))} | {f(gt.get('grasp_p10'))} |" + more(gt))
     for c in ("none", "A", "B", "AB"):
         m = ablation.get(c, {})
-        L.append(f"| {c} | {f(m.get('grasp_ap'))} | {f(m.get('grasp_p10'))} |")
+        L.append(f"| {c} | {f(m.get('grasp_ap'))} | {f(m.get('grasp_p10'))} |" + more(m))
     ab = ablation.get("AB", {})
     for how in ("filtered", "ranked"):
         if f"grasp_ap_{how}" in ab:
-            L.append(f"| AB, {how} by sigma | {f(ab[f'grasp_ap_{how}'])} | {f(ab[f'grasp_p10_{how}'])} |")
+            L.append(f"| AB, {how} by sigma | {f(ab[f'grasp_ap_{how}'])} | {f(ab[f'grasp_p10_{how}'])} |"
+                     + (" | |" if cgn else ""))
     return L + [""]

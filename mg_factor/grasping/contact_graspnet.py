@@ -242,8 +242,10 @@ class ContactGraspNetConfig:
     """Input points at most (the network's training size; a seeded random subset beyond it) (default 20000)."""
     n_contacts: int = 2048
     """Farthest-point samples the network predicts a grasp at (its first set-abstraction centres, 2048)."""
-    confidence_threshold: float = 0.5
-    """Grasps below this network confidence are dropped (default 0.5, ``cgn_pytorch.inference``'s)."""
+    confidence_threshold: float = 0.23
+    """Grasps below this network confidence are dropped (default 0.23, the original Contact-GraspNet's
+    ``TEST.first_thres``; ``cgn_pytorch.inference`` uses 0.5: AP 54.3 vs 55.8 on the ground-truth clouds of
+    synthetic seeds 0-2)."""
     background_margin_m: float = 0.15
     """Background (table) points within this distance of the objects' bounding box join the network input
     (the network was trained on scenes with their table) (default 0.15)."""
