@@ -258,6 +258,18 @@ def test_cli_contact_graspnet_grasps_lie_on_objects_and_score_on_the_meshes(scen
 
 
 @needs_cgn
+def test_grasp_ap_evaluation_reports_both_detectors(scene_folder):
+    from mg_factor.evaluation.grasp_ap import grasp_table_md, gt_grasp_metrics
+
+    syn, _ = scene_folder
+    m = gt_grasp_metrics(syn.scene, syn.object_meshes)
+    # measured on this ground-truth cloud: antipodal 100.0, Contact-GraspNet 55.3 (as through the CLI)
+    assert m["grasp_ap"] > 90 and 40 < m["grasp_ap_cgn"] < m["grasp_ap"]
+    md = "\n".join(grasp_table_md({"AB": m}, m))
+    assert "Contact-GraspNet AP" in md and f"{m['grasp_ap_cgn']:.1f}" in md
+
+
+@needs_cgn
 @pytest.mark.slow
 def test_nearest_neighbour_radius_puts_grasps_on_the_table(scene_folder, monkeypatch):
     """Why radius keeps the first 64 by index: with the 64 nearest instead (what an unordered / sorted CPU
