@@ -293,6 +293,21 @@ def test_nearest_neighbour_radius_puts_grasps_on_the_table(scene_folder, monkeyp
     assert gs.stats["n_confident_on_objects"] / gs.stats["n_confident"] < 0.7
 
 
+@needs_cgn
+@pytest.mark.slow
+def test_ground_truth_cloud_ap_of_both_detectors_seeds_0_to_2():
+    """docs/grasps.md's table: mean AP over synthetic seeds 0-2 (5 views, ground-truth depth clouds), measured
+    antipodal 99.0, Contact-GraspNet 55.9."""
+    from mg_factor.datasets.synthetic import make_tabletop_scene
+    from mg_factor.demo import DemoConfig
+    from mg_factor.evaluation.grasp_ap import gt_grasp_metrics
+
+    m = [gt_grasp_metrics(s.scene, s.object_meshes)
+         for s in (make_tabletop_scene(k, replace(DemoConfig().scene, n_views=5)) for k in range(3))]
+    ap, ap_cgn = np.mean([x["grasp_ap"] for x in m]), np.mean([x["grasp_ap_cgn"] for x in m])
+    assert ap == pytest.approx(99.0, abs=1.0) and ap_cgn == pytest.approx(55.9, abs=3.0)
+
+
 def test_unavailable_detector_is_one_line(tmp_path, monkeypatch, capsys):
     from mg_factor.cli import main
 

@@ -244,7 +244,7 @@ class ContactGraspNetConfig:
     """Farthest-point samples the network predicts a grasp at (its first set-abstraction centres, 2048)."""
     confidence_threshold: float = 0.23
     """Grasps below this network confidence are dropped (default 0.23, the original Contact-GraspNet's
-    ``TEST.first_thres``; ``cgn_pytorch.inference`` uses 0.5: AP 54.3 vs 55.8 on the ground-truth clouds of
+    ``TEST.first_thres``; ``cgn_pytorch.inference`` uses 0.5: AP 54.3 vs 55.9 on the ground-truth clouds of
     synthetic seeds 0-2)."""
     background_margin_m: float = 0.15
     """Background (table) points within this distance of the objects' bounding box join the network input
