@@ -30,6 +30,7 @@ if .venv/bin/pip install -q --disable-pip-version-check -e ".[test,cgn]" >"$cgn_
   echo "install.sh: optional Contact-GraspNet detector installed (extra 'cgn')" >&2
 else
   grep -v "^WARNING: Location" "$cgn_log" | tail -5 >&2 || true
+  .venv/bin/pip uninstall -q -y cgn-pytorch >/dev/null 2>&1 || true   # a half install would fail, not skip, its tests
   echo "install.sh: warning: optional Contact-GraspNet detector not installed; its tests skip" >&2
 fi
 rm -f "$cgn_log"

@@ -308,6 +308,33 @@ def test_ground_truth_cloud_ap_of_both_detectors_seeds_0_to_2():
     assert ap == pytest.approx(99.0, abs=1.0) and ap_cgn == pytest.approx(55.9, abs=3.0)
 
 
+@needs_cgn
+def test_empty_or_sparse_cloud_gives_empty_group_and_message(tmp_path, capsys):
+    from mg_factor.cli import main
+    from mg_factor.fuse import FusedCloud
+    from mg_factor.io.atomic import write_npz
+    from mg_factor.io.outputs import write_cloud_npz
+
+    for n in (0, 5):
+        P = np.random.default_rng(0).normal(size=(n, 3)) * 0.01
+        gs = cg.detect_grasps(P, np.ones(n, np.int64), PLANE)
+        assert gs.grasps.shape == (0, 17) and "no grasps" in gs.messages[0]
+    # through the CLI: an empty cloud writes an empty GraspGroup and says why
+    write_cloud_npz(tmp_path / "fused.npz", FusedCloud(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0),
+                                                       np.zeros((0, 2)), ("0000",)))
+    write_npz(tmp_path / "depth" / "0000.npz", depth=np.zeros((4, 4), np.float32), sigma=np.zeros((4, 4), np.float32),
+              valid=np.zeros((4, 4), bool), conf=np.ones((4, 4), np.float32),
+              K=np.array([[100.0, 0, 2], [0, 100.0, 2], [0, 0, 1]]), T_world_cam=np.eye(4), name=np.array("0000"),
+              instance_ids=np.zeros((4, 4), np.int32))
+    assert main(["grasps", str(tmp_path), "--detector", "contact-graspnet"]) == 0
+    assert np.load(tmp_path / "grasps.npy").shape == (0, 17)
+    assert "no grasps" in capsys.readouterr().err
+    # points without an object label (all background): nothing to grasp, said so (before any inference)
+    P, table = box_on_table()
+    gs = cg.detect_grasps(P, np.zeros(len(P), np.int64), PLANE, background=table)
+    assert gs.grasps.shape == (0, 17) and "no object points" in gs.messages[0]
+
+
 def test_unavailable_detector_is_one_line(tmp_path, monkeypatch, capsys):
     from mg_factor.cli import main
 
