@@ -79,7 +79,7 @@ def unavailable_reason() -> Optional[str]:
 
 
 # --------------------------------------------------------------------------- pure-torch graph operators
-def _segments(batch, n: int, device):
+def _segments(batch, n: int):
     """(start, end) index pairs of a sorted batch vector (one segment when batch is None)."""
     import torch
 
@@ -106,7 +106,7 @@ def fps(src, batch=None, ratio: float = 0.5, random_start: bool = True, batch_si
     import torch
 
     out = []
-    for s, e in _segments(batch, src.shape[0], src.device):
+    for s, e in _segments(batch, src.shape[0]):
         n = e - s
         k = min(n, int(math.ceil(round(n * float(ratio), 6))))
         first = int(torch.randint(n, (1,)).item()) if random_start else 0
@@ -339,7 +339,11 @@ def predict(points: np.ndarray, n_contacts: int = 2048, seed: int = 0, device: s
         pts, poses, logit, width, _, _ = model(P[:, 3:], pcd_poses=P, batch=batch, idxs=idx,
                                                gripper_depth=PANDA_DEPTH_M, gripper_width=PANDA_WIDTH_M)
     poses = poses.reshape(-1, 4, 4).cpu().numpy().astype(np.float64)
-    return RawPredictions(index=idx.cpu().numpy(), contacts=pts.reshape(-1, 3).cpu().numpy().astype(np.float64),
+    contacts = pts.reshape(-1, 3).cpu().numpy().astype(np.float64)
+    # labels are looked up by index, so the network's contacts must be the sampled input points, in order
+    if not np.array_equal(contacts, np.asarray(points, np.float32)[idx.cpu().numpy()].astype(np.float64)):
+        raise RuntimeError("cgn_pytorch returned contacts that are not its farthest-point samples (package changed?)")
+    return RawPredictions(index=idx.cpu().numpy(), contacts=contacts,
                           baseline=poses[:, :3, 0].copy(), approach=poses[:, :3, 2].copy(),
                           width=width.reshape(-1).cpu().numpy().astype(np.float64),
                           confidence=torch.sigmoid(logit).reshape(-1).cpu().numpy().astype(np.float64),
@@ -442,7 +446,7 @@ def detect_grasps(points: np.ndarray, object_ids: Optional[np.ndarray] = None,
     if background is not None and len(background):
         B = np.asarray(background, np.float64).reshape(-1, 3)
         B = B[np.all(np.isfinite(B), axis=1)]
-        obj = P0[ids0 > 0] if np.any(ids0 > 0) else P0
+        obj = P0[ids0 > 0]
         lo, hi = obj.min(axis=0) - config.background_margin_m, obj.max(axis=0) + config.background_margin_m
         B = B[np.all((B > lo) & (B < hi), axis=1)]
         S, L = np.concatenate([P0, B]), np.concatenate([ids0, np.zeros(len(B), np.int64)])
