@@ -48,12 +48,15 @@ class KeyLayout:
         dim: scalar variables per depth key (D).
         n_poses: number of free pose keys (0 = poses fixed).
         colamd: order with COLAMD (poses constrained last) instead of the natural order.
+        n_last: the last ``n_last`` depth keys are constrained last too (before the poses): the correction
+            field's nodes, so eliminating the per-pixel keys fills in only the small node system.
     """
 
     n_vars: int
     dim: int = 1
     n_poses: int = 0
     colamd: bool = False
+    n_last: int = 0
 
     @property
     def n_keys(self) -> int:
@@ -304,9 +307,10 @@ def to_graph(system: BlockSystem, layout: KeyLayout,
 def ordering(graph: gtsam.GaussianFactorGraph, layout: KeyLayout) -> gtsam.Ordering:
     """Natural order (depth keys, then poses) or COLAMD with the poses constrained last."""
     if layout.colamd:
-        if layout.n_poses:
-            return gtsam.Ordering.ColamdConstrainedLastGaussianFactorGraph(
-                graph, [layout.pose_key(v) for v in range(layout.n_poses)])
+        last = list(range(layout.n_keys - layout.n_last, layout.n_keys)) + [layout.pose_key(v)
+                                                                             for v in range(layout.n_poses)]
+        if last:
+            return gtsam.Ordering.ColamdConstrainedLastGaussianFactorGraph(graph, last)
         return gtsam.Ordering.ColamdGaussianFactorGraph(graph)
     o = gtsam.Ordering()
     for k in range(layout.n_keys):

@@ -33,7 +33,7 @@ from typing import Optional
 import gtsam
 import numpy as np
 
-from mg_factor.factors import linear
+from mg_factor.factors import linear, node_schur
 from mg_factor.factors.consistency import Linearized, stage1_linearize, stage2_linearize
 from mg_factor.factors.linear import KeyLayout, ResidualTerm
 from mg_factor.factors.robust import huber_loss, huber_weight
@@ -84,7 +84,11 @@ class RefinementGraph:
         self.pose_sigma = pose_sigma
         self.prior_sigma = log_scale_prior_sigma if variables.log_scale else None
         self.depth_prior = None
-        """Per-pixel mode: ``factors.prior.LogDepthPrior`` (set by :meth:`with_depth_prior`), else None."""
+        """Per-pixel mode: ``factors.prior.LogDepthPrior`` or, with coupling, ``factors.coupling.CoupledLogDepthPrior``
+        (set by :meth:`with_depth_prior` / :meth:`with_coupling`), else None."""
+        self.coupling = None
+        """Per-pixel mode with coupling within a view: ``factors.coupling.CorrectionGrid`` (its nodes follow the
+        per-pixel variables in the state vector), else None."""
         N = len(scene) if self.free_poses else 0
         if variables.log_scale:
             self.layout = KeyLayout(variables.n_vars, 1, N, colamd=True)
@@ -208,20 +212,71 @@ class RefinementGraph:
         g.depth_prior = prior
         return g
 
-    def prior_term(self, theta, jac: bool = True):
-        """Unary terms, one per variable: (ResidualTerm or None, cost per variable)."""
+    def with_coupling(self, grid, prior) -> "RefinementGraph":
+        """The same graph with a per-view correction field ``grid`` (``factors.coupling.CorrectionGrid``) and
+        the coupled log-depth prior ``prior`` (``CoupledLogDepthPrior``); poses must be fixed."""
+        if self.free_poses:
+            raise ValueError("with_coupling: the correction field is for fixed poses")
+        g = RefinementGraph(self.scene, self.obs, self.vars, self.delta_3d, self.delta_2d, None,
+                            self.prior_sigma, self.layout.dim)
+        g.depth_prior, g.coupling = prior, grid
+        g.layout = KeyLayout(self.vars.n_vars + grid.n_nodes, self.layout.dim, 0, colamd=True)
+        return g
+
+    @property
+    def n_state(self) -> int:
+        """Length of the state vector: per-pixel (or region) variables, then the correction-field nodes."""
+        return self.vars.n_vars + (self.coupling.n_nodes if self.coupling is not None else 0)
+
+    def pack_components(self) -> np.ndarray:
+        """Component label of every state entry for key packing (contiguous labels; one component when the
+        correction field couples everything within and across views)."""
+        if self.coupling is not None:
+            # tracks as before, then one label per node row (rows stay inside keys where they fit)
+            c = self.coupling
+            rows = np.arange(c.n_nodes) // c.shape.nx
+            return np.r_[self.vars.component, int(self.vars.component.max(initial=-1)) + 1 + rows]
+        return self.vars.component if not self.vars.log_scale else np.arange(self.vars.n_vars)
+
+    def pack(self, state_index: np.ndarray):
+        """Key slots of the state entries ``state_index`` (sorted): (slot of each, number of slots, number of
+        trailing keys that hold correction-field nodes). Per-pixel variables are packed by track
+        (``linear.pack``); the nodes follow in keys of their own, one node row per key where it fits, so the
+        ordering can put them last."""
+        comp = self.pack_components()[state_index]
+        if self.coupling is None:
+            return (*linear.pack(comp, self.layout.dim), 0)
+        is_node = state_index >= self.vars.n_vars
+        D = self.layout.dim
+        s_pix, n_pix = linear.pack(comp[~is_node], D)
+        s_node, n_node = linear.pack(comp[is_node], D)
+        slot = np.empty(len(state_index), np.int64)
+        slot[~is_node], slot[is_node] = s_pix, s_node + n_pix
+        return slot, n_pix + n_node, n_node // D
+
+    def describe_var(self, index: int) -> str:
+        if self.coupling is not None and index >= self.vars.n_vars:
+            return self.coupling.describe(index)
+        return self.vars.describe(index)
+
+    def prior_terms(self, theta, jac: bool = True):
+        """Unary (and, with coupling, field) terms: (list of ResidualTerms, cost per entry, owner variable
+        of each cost entry). The first term, when present, is the per-variable prior (one row per variable)."""
+        n = self.vars.n_vars
+        if self.coupling is not None:
+            term, cost = self.depth_prior.term(theta, jac)
+            fterms, fcost, fown = self.coupling.terms(theta, self.depth_prior.scale, jac)
+            return [term, *fterms], np.r_[cost, fcost], np.r_[np.arange(n), fown]
         if self.depth_prior is not None:
             r, J, w, cost = self.depth_prior.linearize(theta, jac)
-            n = len(theta)
             Jt = J.reshape(n, 1, 1) if jac else None
-            return ResidualTerm(Linearized(r[:, None], Jt), w, np.arange(n)[:, None]), cost
+            return [ResidualTerm(Linearized(r[:, None], Jt), w, np.arange(n)[:, None])], cost, np.arange(n)
         if self.prior_sigma is None:
-            return None, np.zeros(0)
+            return [], np.zeros(0), np.zeros(0, np.int64)
         s = self.prior_sigma
-        n = len(theta)
         r = (theta / s)[:, None]
         term = ResidualTerm(Linearized(r, np.full((n, 1, 1), 1.0 / s)), np.ones(n), np.arange(n)[:, None])
-        return term, 0.5 * r[:, 0] ** 2
+        return [term], 0.5 * r[:, 0] ** 2, np.arange(n)
 
     def pose_priors(self, poses):
         """Linearised GTSAM PriorFactorPose3 terms (JacobianFactors) and their total cost."""
@@ -364,14 +419,15 @@ class LMSettings:
 def _terms_and_costs(graph: RefinementGraph, stage: int, theta, poses, jac=True, rows=None, prior_rows=None):
     term, cost, _ = (graph.stage1 if stage == 1 else graph.stage2)(theta, poses, jac, rows)
     terms, costs, owners = [term], [cost], [term.var[:, 0]]
-    pt, pc = graph.prior_term(theta)
-    if pt is not None:
-        if prior_rows is not None:
-            pt = ResidualTerm(Linearized(pt.lin.r[prior_rows], pt.lin.J_theta[prior_rows]), pt.weight[prior_rows],
-                              pt.var[prior_rows])
-            pc = pc[prior_rows]
-        terms.append(pt); costs.append(pc); owners.append(pt.var[:, 0])
-    return terms, np.concatenate(costs), np.concatenate(owners)
+    pts, pc, pown = graph.prior_terms(theta, jac)
+    if pts and prior_rows is not None and graph.coupling is None:
+        pt = pts[0]
+        pts = [ResidualTerm(Linearized(pt.lin.r[prior_rows], pt.lin.J_theta[prior_rows] if jac else None),
+                            pt.weight[prior_rows], pt.var[prior_rows])]
+        pc, pown = pc[prior_rows], pown[prior_rows]
+    terms += pts
+    costs.append(pc); owners.append(pown)
+    return terms, np.concatenate(costs), np.concatenate(owners).astype(np.int64)
 
 
 def _group_max(x, groups, G):
@@ -399,19 +455,20 @@ def _block_step(graph, terms, act_var, pack_comp, lam, groups, priors, solver, r
     """LM step of the active variables through the block-sparse system (GTSAM elimination or SciPy)."""
     n = len(act_var)
     avars = np.flatnonzero(act_var)
-    slot_local, n_slots = linear.pack(pack_comp[avars], graph.layout.dim)
+    slot_local, n_slots, n_last = graph.pack(avars)
     slot_of_var = np.full(n, -1, np.int64)
     slot_of_var[avars] = slot_local
     layout = KeyLayout(n_slots, graph.layout.dim, graph.layout.n_poses,
                        graph.layout.colamd or (not graph.vars.log_scale and n_slots and
-                                               np.bincount(pack_comp[avars]).max() > graph.layout.dim))
+                                               np.bincount(pack_comp[avars]).max() > graph.layout.dim),
+                       n_last)
     var_at = np.full(n_slots, -1, np.int64)
     var_at[slot_local] = avars
     # With a unary prior every variable has information; without one (the data-only graph), a variable
     # whose every factor has zero weight (all its Stage II halves behind a camera) is held: documented skip.
     empty = None if graph.has_prior else []
     system = linear.accumulate(_remap(terms, slot_of_var), layout, slot_local,
-                               lambda sl: graph.vars.describe(int(var_at[sl])), empty)
+                               lambda sl: graph.describe_var(int(var_at[sl])), empty)
     if empty:
         rep.held_without_information = max(rep.held_without_information, len(empty))
     lam_slot = np.zeros(n_slots)
@@ -444,15 +501,14 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
     theta = theta.copy()
     n = len(theta)
     groups_in = groups
-    if groups is None or graph.free_poses:
-        groups = np.zeros(n, np.int64)
+    if groups is None or graph.free_poses or graph.coupling is not None:
+        groups = np.zeros(n, np.int64)   # the correction field couples every variable of a view group
     G = int(groups.max()) + 1 if n else 1
-    pack_comp = V.component if not V.log_scale else np.arange(n)
+    pack_comp = graph.pack_components()
     # block ownership: a block belongs to the group of its first variable (Stage I: both are in one group)
     owner_blocks = V.var_a if stage == 1 else np.r_[V.var_a, V.var_b]
-    _, cost, _ = _terms_and_costs(graph, stage, theta, poses, jac=False)
+    _, cost, owner = _terms_and_costs(graph, stage, theta, poses, jac=False)
     priors, pcost = graph.pose_priors(poses)
-    owner = np.r_[owner_blocks, np.arange(n)] if graph.has_prior else owner_blocks
     gcost = np.bincount(groups[owner], cost, minlength=G)
     gcost[0] += pcost
     rep.cost_initial = float(gcost.sum())
@@ -463,9 +519,18 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
     for it in range(1, settings.max_iterations + 1):
         act_var = active[groups]
         rows = active[groups[owner_blocks]]
-        prior_rows = act_var if graph.has_prior else None
+        prior_rows = act_var[:V.n_vars] if graph.has_prior else None
         terms, _, own = _terms_and_costs(graph, stage, theta, poses, True, rows, prior_rows)
-        if schur:
+        if graph.coupling is not None:
+            # Coupled graph: the per-pixel depths eliminate onto the field nodes in closed form, GTSAM
+            # eliminates the node system (factors.node_schur)
+            ts = time.perf_counter()
+            system = node_schur.accumulate(terms, V.n_vars, graph.coupling.n_nodes)
+            dd, dc = node_schur.solve(system, V.component, lam[groups][:V.n_vars], float(lam[0]),
+                                      graph.layout.dim, graph.describe_var)
+            dx, dp = np.r_[dd, dc], np.zeros((0, 6))
+            rep.seconds_linear_solve += time.perf_counter() - ts
+        elif schur:
             # Free poses, every block sees one depth (Stage II): eliminate the depths onto the poses in
             # closed form; GTSAM solves the 6N pose system with the priors (linear.solve_pose_schur).
             ts = time.perf_counter()

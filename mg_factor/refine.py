@@ -49,6 +49,7 @@ from scipy.sparse.csgraph import connected_components
 from mg_factor.errors import DegenerateError, InputError
 from mg_factor.factors import solver as fsolver
 from mg_factor.factors.consistency import stage2_linearize
+from mg_factor.factors.coupling import CoupledLogDepthPrior, CorrectionGrid
 from mg_factor.factors.prior import LogDepthPrior, fit_confidence_sigma
 from mg_factor.factors.variables import (PixelVariables, SuperpixelVariables, build_observations,
                                          region_labels)
@@ -126,6 +127,22 @@ class RefineConfig:
     prior_sigma_floor_rel: float = 2e-4
     """Smallest prior sigma, relative depth (default 2e-4 = 0.1 mm at 0.5 m): keeps a near-perfect
     front end from freezing the depths."""
+    coupling: str = "grid"
+    """Per-pixel mode with the log-depth prior and fixed poses: 'grid' (default) adds a per-view log-depth
+    correction field on a coarse control grid (``factors.coupling``): the prior of each variable points at
+    Z_tilde exp(c_v(p)), membrane smoothness couples the nodes, and dense depth and sigma of every pixel come
+    from the estimate; 'none': no coupling, unmatched pixels get propagated corrections (``propagate_*``).
+    With free poses the grid is not used (the Stage II bundle adjustment eliminates one depth per block)."""
+    grid_spacing_px: float = 32.0
+    """Node spacing of the correction field, pixels (default 32: ~17 x 10 nodes at 512x288)."""
+    grid_smooth_sigma: float = 0.005
+    """Sigma of the difference of neighbouring nodes, log depth per node step (default 0.005 = 0.5 % per
+    32 px: loose for the network's low-frequency distortion, tight enough to pool many pixels)."""
+    grid_node_sigma: float = 0.2
+    """Sigma of the zero-mean prior on each node, log depth (default 0.2: only matters without matches)."""
+    prior_refits: int = 1
+    """With coupling: times the prior's sigma(C_hat) is refitted to the data-only residuals around the
+    estimated field and Stage I re-solved (variance-component iteration; default 1)."""
     key_dim: int = 16
     """Per-pixel mode: scalar depth variables packed per GTSAM key (default 16, measured fastest)."""
     solver: str = "gtsam"
@@ -147,6 +164,13 @@ class RefineConfig:
         if self.propagate_px < 0 or not self.propagate_sigma_px > 0 or not self.propagate_edge_rel > 0:
             raise InputError("RefineConfig: 'propagate_px' must be >= 0, 'propagate_sigma_px' and "
                              "'propagate_edge_rel' > 0")
+        if self.coupling not in ("grid", "none"):
+            raise InputError(f"RefineConfig: field 'coupling' is {self.coupling!r}, expected 'grid' or 'none'")
+        for name in ("grid_spacing_px", "grid_smooth_sigma", "grid_node_sigma"):
+            if not getattr(self, name) > 0:
+                raise InputError(f"RefineConfig: field '{name}' must be > 0, got {getattr(self, name)}")
+        if self.prior_refits < 0:
+            raise InputError("RefineConfig: field 'prior_refits' must be >= 0")
         if self.solver not in ("gtsam", "scipy"):
             raise InputError(f"RefineConfig: field 'solver' is {self.solver!r}, expected 'gtsam' or 'scipy'")
 
@@ -166,6 +190,7 @@ class RefineResult:
         reverted: (n_vars,) bool, per-pixel variables reset to Z_tilde as inconsistent (None otherwise).
         propagation: ``Propagation``: pixels without a variable that received a propagated correction
             (``RefineConfig.propagate_*``); None when off. ``mg_factor.uncertainty`` gives them a sigma.
+        field: ``FieldEstimate`` with coupling (``RefineConfig.coupling='grid'``), else None.
     """
 
     depth_stage1: DepthMaps
@@ -176,6 +201,25 @@ class RefineResult:
     theta: Optional[np.ndarray] = field(default=None, repr=False, compare=False)
     reverted: Optional[np.ndarray] = field(default=None, repr=False, compare=False)
     propagation: Optional["Propagation"] = field(default=None, repr=False, compare=False)
+    field: Optional["FieldEstimate"] = field(default=None, repr=False, compare=False)
+
+
+@dataclass(frozen=True)
+class FieldEstimate:
+    """The per-view correction field of the coupled graph (``factors.coupling``).
+
+    Attributes:
+        grid: the ``CorrectionGrid`` (node indices in ``RefineResult.theta``).
+        correction: per view H x W c_v(p) at the solution (log depth).
+        prior_sigma: per view H x W sigma(C_hat(p)) of the fitted prior model (log depth): a pixel's own
+            deviation from the corrected network depth Z_tilde exp(c_v(p)).
+        model: the fitted ``factors.prior.ConfidenceSigmaModel``.
+    """
+
+    grid: object
+    correction: tuple
+    prior_sigma: tuple
+    model: object = None
 
 
 @dataclass(frozen=True)
@@ -269,6 +313,25 @@ def propagated_depth(V, theta: np.ndarray, sources: Optional[np.ndarray], radius
     return maps, Propagation(int(radius_px), float(sigma_px), float(edge_rel), tuple(masks), tuple(conc), keep)
 
 
+def _propagate_residual(V, maps, resid, sources, config: RefineConfig) -> "Propagation":
+    """Coupled graph: multiply ``maps`` (in place) by exp of the edge-aware mean residual of nearby ``sources``
+    at pixels without a variable (``neighbour_average``); returns where (``Propagation``)."""
+    masks, conc = [], []
+    for v, (wsum, means, w2) in enumerate(neighbour_average(V, resid, sources, config.propagate_px,
+                                                            config.propagate_sigma_px, config.propagate_edge_rel)):
+        has_var = np.zeros(wsum.shape, bool)
+        has_var[V.pix_of_var[V.view_of_var == v]] = True
+        d = maps[v].reshape(-1)
+        m = (wsum >= MIN_PROPAGATION_WEIGHT) & ~has_var & (d > 0)
+        d[m] *= np.exp(means[m, 0])
+        cc = np.zeros(wsum.shape, np.float32)
+        cc[m] = w2[m] / wsum[m] ** 2
+        masks.append(m.reshape(V.hw))
+        conc.append(cc.reshape(V.hw))
+    return Propagation(int(config.propagate_px), float(config.propagate_sigma_px), float(config.propagate_edge_rel),
+                       tuple(masks), tuple(conc), np.asarray(sources, bool))
+
+
 def _view_groups(n: int, obs) -> list[list[int]]:
     if not len(obs):
         return [[v] for v in range(n)]
@@ -291,17 +354,30 @@ def _parallax_ok(scene, depth, obs, min_px: float) -> np.ndarray:
     return ok
 
 
-def _fit_depth_prior(V, theta_data, conf_maps, config: RefineConfig):
+def _fit_depth_prior(V, theta_data, conf_maps, config: RefineConfig, field_at_vars=None):
     """``LogDepthPrior`` of every variable with sigma(C_hat) fitted (``factors.prior.fit_confidence_sigma``)
-    to the log residual of the data-only solution at variables with two or more matches."""
+    to the log residual of the data-only solution at variables with two or more matches (around the
+    correction field ``field_at_vars`` (n_vars,) when given)."""
     conf = V._gather([np.asarray(c, np.float64) for c in conf_maps])
     n_obs = np.bincount(np.r_[V.var_a, V.var_b], minlength=V.n_vars)
     resid = np.log(np.maximum(theta_data, 1e-9) / V.theta0)
+    if field_at_vars is not None:
+        resid = resid - field_at_vars
     use = (n_obs >= 2) & (theta_data > 0)
     if use.sum() < 20:
         use = theta_data > 0
     model = fit_confidence_sigma(resid[use], conf[use], floor=config.prior_sigma_floor_rel)
     return LogDepthPrior(np.log(V.theta0), model.sigma(conf), config.prior_huber_k), model
+
+
+def _dense_depth(V, grid, theta) -> list:
+    """Coupled graph: Z_tilde exp(c_v(p)) at every pixel, the variable's value where one sits."""
+    n = V.n_vars
+    maps = [z0 * np.exp(c) for z0, c in zip(V.init_depth, grid.field_maps(theta))]
+    for v in range(len(maps)):
+        s = V.view_of_var == v
+        maps[v].reshape(-1)[V.pix_of_var[s]] = theta[:n][s]
+    return maps
 
 
 def _unit_variances(graph, theta, poses) -> tuple[float, float]:
@@ -399,23 +475,49 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
     graph1 = graph if not graph.free_poses else fsolver.RefinementGraph(
         scene, graph.obs, V, config.delta_3d_m, config.delta_2d_px, None, config.log_scale_prior_sigma, config.key_dim)
     theta1, poses1, rep1 = fsolver.levenberg_marquardt(graph1, 1, theta, poses, settings1, V.component, config.solver)
+    grid, field_est = None, None
     if config.mode == "pixel" and config.log_depth_prior:
         # MAP with the front end's depth: sigma(C_hat) is fitted to the data-only solution (every variable
         # the triangulation of its matches), then Stage I continues with the prior, and Stage II has it too.
         prior, model = _fit_depth_prior(V, theta1, depth.conf, config)
         s1, s2 = _unit_variances(graph, theta1, poses1)
         stats["prior_model"] = {**model.as_dict(), "s0_stage1_m": float(np.sqrt(s1)), "s0_stage2_px": float(np.sqrt(s2))}
-        graph1 = graph1.with_depth_prior(prior.scaled(s1))
-        if not graph.free_poses:
-            graph = graph.with_depth_prior(prior.scaled(s2))
-        # With free poses Stage II is a bundle adjustment whose scale and rigid gauge only the pose priors
-        # should fix; the depth prior (scaled with the uncertain poses' triangulation) would pull that gauge
-        # (measured: translation errors up to 13 mm instead of < 10 mm), so there it enters Stage I only.
-        theta1, poses1, rep1b = fsolver.levenberg_marquardt(graph1, 1, theta1, poses1, settings1, V.component,
-                                                            config.solver)
-        rep1.iterations += rep1b.iterations
-        rep1.cost_final, rep1.seconds = rep1b.cost_final, rep1.seconds + rep1b.seconds
-        rep1.seconds_linear_solve += rep1b.seconds_linear_solve
+        passes = []
+        if config.coupling == "grid" and not graph.free_poses:
+            # Coupling within a view: the prior points at Z_tilde exp(c_v(p)) with a smooth field c_v per view
+            # (factors.coupling); after each solve sigma(C_hat) is refitted to the data-only residuals
+            # around the field (the pixel's own deviation from it), then Stage I is solved again.
+            grid = CorrectionGrid(len(scene), scene.hw, config.grid_spacing_px, V.n_vars,
+                                  config.grid_smooth_sigma, config.grid_node_sigma)
+            idx, w = grid.weights(V.view_of_var, V.pix_of_var)
+            cprior = CoupledLogDepthPrior(np.log(V.theta0), prior.sigma, config.prior_huber_k, idx, w)
+            theta_data = theta1
+            theta1 = np.r_[theta1, np.zeros(grid.n_nodes)]
+            for refit in range(1 + config.prior_refits):
+                if refit:
+                    prior, model = _fit_depth_prior(V, theta_data, depth.conf, config,
+                                                    grid.field(theta1, V.view_of_var, V.pix_of_var))
+                    cprior = cprior.with_sigma(prior.sigma)
+                graph1 = graph1.with_coupling(grid, cprior.scaled(s1))
+                passes.append(fsolver.levenberg_marquardt(graph1, 1, theta1, poses1, settings1, None, config.solver))
+                theta1, poses1 = passes[-1][0], passes[-1][1]
+            graph = graph.with_coupling(grid, cprior.scaled(s2))
+            stats["prior_model"].update({"refitted": model.as_dict(), "grid_nodes": int(grid.n_nodes),
+                                         "grid_spacing_px": float(config.grid_spacing_px)})
+        else:
+            graph1 = graph1.with_depth_prior(prior.scaled(s1))
+            if not graph.free_poses:
+                graph = graph.with_depth_prior(prior.scaled(s2))
+            # With free poses Stage II is a bundle adjustment whose scale and rigid gauge only the pose priors
+            # should fix; the depth prior (scaled with the uncertain poses' triangulation) would pull that
+            # gauge (measured: translation errors up to 13 mm instead of < 10 mm), so it enters Stage I only.
+            passes.append(fsolver.levenberg_marquardt(graph1, 1, theta1, poses1, settings1, V.component,
+                                                      config.solver))
+            theta1, poses1 = passes[-1][0], passes[-1][1]
+        for _, _, rep1b in passes:
+            rep1.iterations += rep1b.iterations
+            rep1.cost_final, rep1.seconds = rep1b.cost_final, rep1.seconds + rep1b.seconds
+            rep1.seconds_linear_solve += rep1b.seconds_linear_solve
     stats["after_stage1"] = _reproj_stats(graph, theta1, poses1)
     progress.log(f"refine stage I: {rep1.iterations} iterations, cost {rep1.cost_initial:.4g} -> {rep1.cost_final:.4g}")
     theta2, poses2, rep2 = fsolver.levenberg_marquardt(graph, 2, theta1, poses1, settings2,
@@ -441,7 +543,11 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
         bad = best > config.delta_2d_px
         if reverted is not None:
             bad |= reverted
-        theta2 = np.where(bad, V.theta0, theta2)
+        # a variable none of whose matches agrees keeps the front end's depth: with coupling the corrected
+        # one, Z_tilde exp(c_v(p)), which is what its unmatched neighbours get
+        back = V.theta0 if grid is None else V.theta0 * np.exp(grid.field(theta2, V.view_of_var, V.pix_of_var))
+        theta2 = theta2.copy()
+        theta2[:V.n_vars] = np.where(bad, back, theta2[:V.n_vars])
         n_reverted = int(bad.sum())
         reverted = bad
     stats["after_stage2"] = _reproj_stats(graph, theta2, poses2)
@@ -453,8 +559,30 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
     stats["final_cost"] = {"stage1": rep1.cost_final, "stage2": rep2.cost_final}
     stats["timings_s"] = timings
     conf = depth.conf
-    d1 = DepthMaps(tuple(np.maximum(d, 0) for d in V.depth_maps(theta1)), conf)
     propagation = None
+    if grid is not None:
+        d1 = DepthMaps(tuple(np.maximum(d, 0) for d in _dense_depth(V, grid, theta1)), conf)
+        maps2 = _dense_depth(V, grid, theta2)
+        field_est = FieldEstimate(grid, tuple(grid.field_maps(theta2)),
+                                  tuple(model.sigma(np.asarray(c, np.float64)) for c in conf), model)
+        if config.propagate_px > 0:
+            # The network's error also has a short-range part the coarse field cannot hold (measured: the
+            # log-depth error of neighbouring pixels correlates at 0.44 at 1 px and 0.19 at 4 px on
+            # pixel_noise): near consistent variables, the pixel's residual around the field is predicted by
+            # the edge-aware mean of theirs (log theta - log Z_tilde - c_v), on top of the field.
+            t = time.perf_counter()
+            sources = worst <= config.delta_2d_px
+            if reverted is not None:
+                sources &= ~reverted
+            resid = np.log(np.maximum(theta2[:V.n_vars], 1e-12) / V.theta0) - grid.field(theta2, V.view_of_var,
+                                                                                        V.pix_of_var)
+            propagation = _propagate_residual(V, maps2, resid, sources, config)
+            stats["n_propagated"] = int(sum(int(m.sum()) for m in propagation.mask))
+            timings["propagation"] = time.perf_counter() - t
+        d2 = DepthMaps(tuple(np.maximum(d, 0) for d in maps2), conf)
+        return RefineResult(d1, d2, tuple(np.asarray(T) for T in poses2), stats, graph, theta2, reverted,
+                            propagation, field_est)
+    d1 = DepthMaps(tuple(np.maximum(d, 0) for d in V.depth_maps(theta1)), conf)
     if config.mode == "pixel" and config.propagate_px > 0:
         t = time.perf_counter()
         # sources: variables all of whose matches are Huber inliers (an outlier match that the kernel only

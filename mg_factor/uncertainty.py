@@ -156,15 +156,16 @@ def _information_graph(graph, theta, poses, min_information, terms=None):
     V = graph.vars
     if terms is None:
         terms, _, _ = _terms_and_costs(graph, 2, theta, poses, True)
-    comp = V.component if not V.log_scale else np.arange(V.n_vars)
-    slot, n_slots = linear.pack(comp, graph.layout.dim)
+    comp = graph.pack_components()
+    slot, n_slots, n_last = graph.pack(np.arange(graph.n_state))
     big = (not V.log_scale) and V.n_vars and np.bincount(comp).max() > graph.layout.dim
-    layout = KeyLayout(n_slots, graph.layout.dim, graph.layout.n_poses, graph.layout.colamd or bool(big))
+    layout = KeyLayout(n_slots, graph.layout.dim, graph.layout.n_poses, graph.layout.colamd or bool(big),
+                       n_last)
     var_at = np.full(n_slots, -1, np.int64)
-    var_at[slot] = np.arange(V.n_vars)
+    var_at[slot] = np.arange(graph.n_state)
     # data-only graph (no unary prior): refine_depths reverted the variables without information; they are
     # held here (their sigma is the unrefined depth's, ``_reverted_sigma``)
-    system = linear.accumulate(_remap(terms, slot), layout, slot, lambda sl: V.describe(int(var_at[sl])),
+    system = linear.accumulate(_remap(terms, slot), layout, slot, lambda sl: graph.describe_var(int(var_at[sl])),
                                None if graph.has_prior else [])
     system = linear.damped(system, layout, np.zeros(n_slots), 0.0, min_diag=min_information)
     priors, _ = graph.pose_priors(poses)
@@ -417,7 +418,7 @@ def _unpropagated_sigma(V, rel_err, propagation, sig_z) -> None:
         sig_z[v].reshape(-1)[m] = rel_err[v][m] * z0[m]
 
 
-def _propagated_sigma(V, theta, sd, reverted, propagation, depth_maps, sig_z) -> None:
+def _propagated_sigma(V, theta, sd, reverted, propagation, depth_maps, sig_z, values=None) -> None:
     """Sigma of pixels that received a propagated correction (``refine.Propagation``), in place.
 
     Such a pixel's depth is ``Z_tilde(p) exp(c_bar)``, ``c_bar`` the weighted mean log correction ``c`` of its
@@ -431,7 +432,8 @@ def _propagated_sigma(V, theta, sd, reverted, propagation, depth_maps, sig_z) ->
     """
     pool_px = float(max(propagation.radius_px, 1))
     keep = ~reverted if getattr(propagation, "sources", None) is None else np.asarray(propagation.sources, bool)
-    c = np.log(np.maximum(theta, 1e-12) / np.maximum(V.theta0, 1e-12))
+    theta = theta[:V.n_vars]
+    c = np.log(np.maximum(theta, 1e-12) / np.maximum(V.theta0, 1e-12)) if values is None else values
     rel2 = (sd / np.maximum(theta, 1e-12)) ** 2
     H, W = V.hw
     for v in range(len(V.init_depth)):
@@ -456,6 +458,72 @@ def _propagated_sigma(V, theta, sd, reverted, propagation, depth_maps, sig_z) ->
         sig_z[v].reshape(-1)[m] = rel * np.asarray(depth_maps[v], np.float64).reshape(-1)[m]
 
 
+def _field_variance_maps(grid, Sig_cc: np.ndarray) -> list:
+    """Per view H x W marginal variance of the correction c_v(p) = w(p)^T c_cell (unit s0^2): the 4 x 4
+    covariance of each grid cell's nodes from the node covariance, then the quadratic form per pixel."""
+    from mg_factor.factors.coupling import bilinear
+    sh = grid.shape
+    H, W = sh.H, sh.W
+    v, u = np.mgrid[0:H, 0:W]
+    idx, w = bilinear(sh, u.ravel(), v.ravel())
+    out = []
+    for view in range(grid.n_views):
+        nodes = view * sh.n + idx                                  # (HW, 4) into Sig_cc
+        S = Sig_cc[nodes[:, :, None], nodes[:, None, :]]            # (HW, 4, 4)
+        out.append(np.maximum(np.einsum("pi,pij,pj->p", w, S, w), 0.0).reshape(H, W))
+    return out
+
+
+def residual_interpolation_gain(V, theta, grid, prop) -> float:
+    """How much the residual interpolation of propagated pixels shrinks their error, measured by leave-one-out
+    on the source variables themselves: MAD(e - e_loo) / MAD(e), with e = log theta - log Z_tilde - c_v(p)
+    and e_loo the edge-aware mean of the *other* sources around it (the same weights the propagation uses).
+    Capped at 1 (an interpolation that does not help is not credited); 1 with too few sources."""
+    from mg_factor.refine import neighbour_average
+    resid = np.log(np.maximum(theta[:V.n_vars], 1e-12) / V.theta0) - grid.field(theta, V.view_of_var, V.pix_of_var)
+    src = np.asarray(prop.sources, bool)
+    e_all, d_all = [], []
+    for v, (wsum, means, _) in enumerate(neighbour_average(V, resid, src, prop.radius_px, prop.sigma_px,
+                                                           prop.edge_rel)):
+        s = np.flatnonzero((V.view_of_var == v) & src)
+        px = V.pix_of_var[s]
+        wo = wsum[px] - 1.0                                     # own weight is exp(0) = 1
+        ok = wo >= 0.05
+        loo = (wsum[px][ok] * means[px, 0][ok] - resid[s][ok]) / wo[ok]
+        e_all.append(resid[s][ok]); d_all.append(resid[s][ok] - loo)
+    if not e_all or sum(len(e) for e in e_all) < 50:
+        return 1.0
+    e, d = np.concatenate(e_all), np.concatenate(d_all)
+    mad = lambda x: float(np.median(np.abs(x - np.median(x))))
+    return float(min(1.0, mad(d) / max(mad(e), 1e-12)))
+
+
+def _coupled_sigma(result, V, sd, reverted, s02, Sig_cc) -> list:
+    """z-sigma maps of the coupled graph: variables keep their marginal; every other pixel (and a reverted
+    variable, which took the field's value) gets the predictive sigma of Z_tilde exp(c_v(p)):
+    Z* sqrt(s0^2 Var(c_v(p)) + sigma(C_hat(p))^2), the field's marginal plus the pixel's own deviation from
+    the corrected network depth under the fitted prior model."""
+    fe = result.field
+    var_c = _field_variance_maps(fe.grid, Sig_cc)
+    H, W = V.hw
+    prop = getattr(result, "propagation", None)
+    gain = 1.0
+    if prop is not None:
+        gain = residual_interpolation_gain(V, result.theta, fe.grid, prop)
+    out = []
+    for v, (vc, ps) in enumerate(zip(var_c, fe.prior_sigma)):
+        z = np.asarray(result.depth_refined.depth[v], np.float64)
+        rel2 = np.asarray(ps, np.float64) ** 2
+        if prop is not None:
+            rel2 = np.where(np.asarray(prop.mask[v], bool), rel2 * gain ** 2, rel2)
+        rel = np.sqrt(s02 * vc + rel2)
+        sig = np.where(z > 0, z * rel, 0.0).reshape(-1)
+        s = np.flatnonzero((V.view_of_var == v) & ~reverted)
+        sig[V.pix_of_var[s]] = sd[s]
+        out.append(sig.reshape(H, W))
+    return out
+
+
 def _ray_norms(K: np.ndarray, H: int, W: int) -> np.ndarray:
     uv = pixel_grid(H, W).reshape(-1, 2)
     return np.linalg.norm(pixel_rays(uv, K), axis=1).reshape(H, W)
@@ -476,14 +544,21 @@ def depth_sigmas(result, config: UncertaintyConfig = UncertaintyConfig()) -> Dep
     else:
         reverted = np.zeros(V.n_vars, bool)
     terms, _, _ = _terms_and_costs(graph, 2, theta, poses, True)
-    gfg, layout, slot, _, _ = _information_graph(graph, theta, poses, config.min_information, terms)
-    bn = linear.eliminate(gfg, layout, graph.describe_key)
-    diag, cov, _ = _selected_inverse(bn, layout)
+    if graph.coupling is not None:
+        # coupled graph: depths eliminated onto the field nodes in closed form, GTSAM the node system
+        from mg_factor.factors import node_schur
+        var_h, Sig_cc = node_schur.marginals(node_schur.accumulate(terms, V.n_vars, graph.coupling.n_nodes),
+                                             V.component, graph.layout.dim, config.min_information)
+    else:
+        gfg, layout, slot, _, _ = _information_graph(graph, theta, poses, config.min_information, terms)
+        bn = linear.eliminate(gfg, layout, graph.describe_key)
+        diag, cov, _ = _selected_inverse(bn, layout)
+        D = layout.dim
+        var_h = np.einsum("kii->ki", diag).reshape(-1)[slot]
     Sig = _half_noise(graph, theta, poses, config.endpoint_noise)
     f, s02, dof, F = _calibration(graph, terms[0], terms[1] if len(terms) > 1 else None, Sig, config)
-    D = layout.dim
     scale = s02 * f * F                                  # per-variable factor on [H^-1]_ii
-    var = np.einsum("kii->ki", diag).reshape(-1)[slot] * scale
+    var = var_h[:V.n_vars] * scale
     cov_world = None
     if graph.free_poses and not V.log_scale:
         cov_world = np.zeros((V.n_vars, 3, 3))
@@ -514,12 +589,21 @@ def depth_sigmas(result, config: UncertaintyConfig = UncertaintyConfig()) -> Dep
                 cov_world[var_i] = J[n_] @ C @ J[n_].T * s02
     sd = np.sqrt(np.maximum(var, 0))
     rel_err = None
-    if not V.log_scale and (reverted.any() or getattr(result, "propagation", None) is not None):
+    if getattr(result, "field", None) is not None:
+        sig_z = _coupled_sigma(result, V, sd, reverted, s02, Sig_cc)
+        if reverted.any():
+            for v in range(len(sig_z)):
+                s = np.flatnonzero((V.view_of_var == v) & reverted)
+                sd[s] = sig_z[v].reshape(-1)[V.pix_of_var[s]]
+            var = np.where(reverted, sd ** 2, var)
+    elif not V.log_scale and (reverted.any() or getattr(result, "propagation", None) is not None):
         rel_err = _unrefined_rel_error(V, theta, reverted, config.reverted_window_px)
-    if reverted.any():
+    if rel_err is not None and reverted.any():
         sd[reverted] = _reverted_sigma(V, rel_err, reverted)
         var = np.where(reverted, sd ** 2, var)
-    if V.log_scale:
+    if getattr(result, "field", None) is not None:
+        pass
+    elif V.log_scale:
         scale_sig = V.var_maps(sd, 0.0)
         sig_z = [sm * z for sm, z in zip(scale_sig, V.depth_maps(theta))]
     else:

@@ -230,7 +230,7 @@ def test_prior_makes_the_estimate_depend_on_the_network_depth(case):
     scaled = DepthMaps((dz.depth[0] * 1.03,) + tuple(dz.depth[1:]), dz.conf)
     out = {}
     for prior in (True, False):
-        cfg = RefineConfig(log_depth_prior=prior)
+        cfg = RefineConfig(log_depth_prior=prior, coupling="none")
         a = refine_depths(scene, dz, m, cfg)
         b = refine_depths(scene, scaled, m, cfg)
         ok = masks[0] & (a.depth_refined.depth[0] > 0)
@@ -240,3 +240,26 @@ def test_prior_makes_the_estimate_depend_on_the_network_depth(case):
     assert out[True][0] > 2 * max(out[False][0], 1e-5)      # the prior carries Z_tilde's information
     assert out[True][0] < 0.5 * np.log(1.03)                 # ...but the matches still dominate
     assert out[True][1] <= 1.1 * out[False][1] and out[True][1] < 0.7 * out[True][2]
+
+
+def test_correction_field_absorbs_a_view_scale_error(case):
+    """With coupling within a view, a per-view rescaling of Z_tilde (smooth: the kind of error the field
+    models) is taken up by that view's correction field: the field comes out at -log(1.03) on the
+    rescaled view and ~0 on the others, the refined depth of the matched pixels barely moves (< 5 % of the
+    rescaling), and the error against the truth stays as low as without the rescaling."""
+    scene, dz, m = case
+    masks = match_masks(m, len(scene), scene.hw)
+    scaled = DepthMaps((dz.depth[0] * 1.03,) + tuple(dz.depth[1:]), dz.conf)
+    cfg = RefineConfig()
+    a = refine_depths(scene, dz, m, cfg)
+    b = refine_depths(scene, scaled, m, cfg)
+    assert a.field is not None and b.field is not None
+    dc = [float(np.median(cb - ca)) for ca, cb in zip(a.field.correction, b.field.correction)]
+    assert abs(dc[0] + np.log(1.03)) < 0.1 * np.log(1.03)
+    assert all(abs(d) < 0.1 * np.log(1.03) for d in dc[1:])
+    ok = masks[0] & (a.depth_refined.depth[0] > 0)
+    shift = np.median(np.log(b.depth_refined.depth[0][ok] / a.depth_refined.depth[0][ok]))
+    assert abs(shift) < 0.05 * np.log(1.03)
+    ea = depth_metrics(scene, a.depth_refined, m, masks)["abs_rel"]
+    eb = depth_metrics(scene, b.depth_refined, m, masks)["abs_rel"]
+    assert eb <= 1.1 * ea

@@ -1,0 +1,202 @@
+"""Gauss-Newton steps and marginals of the coupled graph: per-pixel depths eliminated in closed form onto the
+correction-field nodes, the node system eliminated by GTSAM.
+
+State ``x = [d, c]``: ``n_pix`` per-pixel depth variables, then ``n_nodes`` field nodes
+(``factors.coupling``). The Hessian ``H = [[A, B], [B^T, C]]`` has a pixel block ``A`` that is block diagonal
+by track (correspondences link only the variables of one connected component, and the prior is unary in
+``d``), with the variables of a component numbered contiguously (``factors.variables.PixelVariables``) and
+components of a few dozen variables at most. So ``A^-1`` is a batch of small dense inverses, and each step is
+
+    S = C - B^T A^-1 B,   S dc = g_c - B^T A^-1 g_d   (GTSAM: HessianFactors over node keys, eliminated)
+    dd = A^-1 (g_d - B dc)                                   (back-substitution)
+
+the same reduction as the free-pose Stage II (``linear.solve_pose_schur``), with the nodes in the role of
+the poses. Handing GTSAM the full graph instead (10^5 scalar depths packed into keys, each key touching
+several node keys) fills in every conditional with ~10 node keys: measured 3 s per elimination plus 1 s of
+Python factor construction for 96k variables, against well under a second here.
+
+Marginals: ``Sigma_cc = S^-1`` from GTSAM's Bayes net of the node system (selected inversion, every node key
+in one clique), and for a depth ``Var(d_i) = [A^-1]_ii + x_i^T Sigma_cc x_i`` with ``x_i`` the i-th row of
+``A^-1 B`` (exact).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import gtsam
+import numpy as np
+import scipy.sparse as sp
+
+from mg_factor.errors import DegenerateError
+
+
+@dataclass
+class CoupledSystem:
+    """Gauss-Newton system of the coupled graph split into pixel / node blocks.
+
+    A (n_pix x n_pix, csr, block diagonal by component), B (n_pix x n_nodes, csr), C (n_nodes x n_nodes,
+    dense), g_d (n_pix,), g_c (n_nodes,) = -gradient, f = r^T W r.
+    """
+
+    A: sp.csr_matrix
+    B: sp.csr_matrix
+    C: np.ndarray
+    g_d: np.ndarray
+    g_c: np.ndarray
+    f: float
+
+
+def accumulate(terms: Sequence, n_pix: int, n_nodes: int) -> CoupledSystem:
+    """Sum J^T W J and J^T W r of ``terms`` (``linear.ResidualTerm``; var indices into [d, c], -1 = none)."""
+    n = n_pix + n_nodes
+    rows, cols, vals = [], [], []
+    grad = np.zeros(n)
+    f = 0.0
+    for t in terms:
+        if len(t.weight) == 0:
+            continue
+        sw = np.sqrt(t.weight)
+        Jt = t.lin.J_theta * sw[:, None, None]
+        rw = t.lin.r * sw[:, None]
+        f += float(np.sum(rw * rw))
+        nt = Jt.shape[2]
+        for a in range(nt):
+            va = t.var[:, a]
+            ok_a = va >= 0
+            grad += np.bincount(va[ok_a], np.einsum("nm,nm->n", Jt[:, :, a], rw)[ok_a], minlength=n)
+            for b in range(nt):
+                vb = t.var[:, b]
+                ok = ok_a & (vb >= 0)
+                rows.append(va[ok]); cols.append(vb[ok])
+                vals.append(np.einsum("nm,nm->n", Jt[:, :, a], Jt[:, :, b])[ok])
+    H = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)).tocsr()
+    A = H[:n_pix, :n_pix].tocsr()
+    B = H[:n_pix, n_pix:].tocsr()
+    C = H[n_pix:, n_pix:].toarray()
+    return CoupledSystem(A, B, C, -grad[:n_pix], -grad[n_pix:], f)
+
+
+def block_inverse(A: sp.csr_matrix, component: np.ndarray, describe=None) -> sp.csr_matrix:
+    """Inverse of the block-diagonal ``A`` whose blocks are the contiguous runs of ``component`` (batched by
+    block size). A block that is not positive definite is a ``DegenerateError`` naming a variable."""
+    n = A.shape[0]
+    starts = np.flatnonzero(np.r_[True, component[1:] != component[:-1]])
+    sizes = np.diff(np.r_[starts, n])
+    block_of = np.repeat(np.arange(len(starts)), sizes)
+    local = np.arange(n) - starts[block_of]
+    coo = A.tocoo()
+    if np.any(block_of[coo.row] != block_of[coo.col]):
+        raise ValueError("block_inverse: A couples variables of different components")
+    out_r, out_c, out_v = [], [], []
+    for s in np.unique(sizes):
+        bs = np.flatnonzero(sizes == s)
+        pos = np.full(len(starts), -1)
+        pos[bs] = np.arange(len(bs))
+        sel = pos[block_of[coo.row]] >= 0
+        M = np.zeros((len(bs), s, s))
+        M[pos[block_of[coo.row[sel]]], local[coo.row[sel]], local[coo.col[sel]]] = coo.data[sel]
+        try:
+            L = np.linalg.cholesky(M)
+        except np.linalg.LinAlgError:
+            bad = next(b for b in bs if np.any(np.linalg.eigvalsh(M[pos[b]]) <= 0))
+            what = describe(int(starts[bad])) if describe else f"variable {int(starts[bad])}"
+            raise DegenerateError(f"refinement: the linear system is singular (a variable is unconstrained: "
+                                  f"{what})") from None
+        Li = np.linalg.inv(L)
+        Minv = np.swapaxes(Li, 1, 2) @ Li
+        r0 = starts[bs][:, None, None] + np.arange(s)[None, :, None]
+        c0 = starts[bs][:, None, None] + np.arange(s)[None, None, :]
+        out_r.append(np.broadcast_to(r0, Minv.shape).ravel())
+        out_c.append(np.broadcast_to(c0, Minv.shape).ravel())
+        out_v.append(Minv.ravel())
+    return sp.csr_matrix((np.concatenate(out_v), (np.concatenate(out_r), np.concatenate(out_c))), shape=(n, n))
+
+
+def _node_graph(S: np.ndarray, rhs: np.ndarray, dim: int) -> tuple[gtsam.GaussianFactorGraph, int]:
+    """HessianFactors of the dense node system over keys of ``dim`` nodes (the last key padded)."""
+    m = len(rhs)
+    K = -(-m // dim)
+    Sp = np.eye(K * dim)
+    Sp[:m, :m] = S
+    rp = np.zeros(K * dim)
+    rp[:m] = rhs
+    graph = gtsam.GaussianFactorGraph()
+    z = np.zeros(dim)
+    zz = np.zeros((dim, dim))
+    for k in range(K):
+        sk = slice(k * dim, (k + 1) * dim)
+        graph.add(gtsam.HessianFactor(k, Sp[sk, sk], rp[sk], 0.0))
+        for l in range(k + 1, K):
+            sl = slice(l * dim, (l + 1) * dim)
+            if np.any(Sp[sk, sl]):
+                graph.add(gtsam.HessianFactor(k, l, zz, Sp[sk, sl], z, zz, z, 0.0))
+    return graph, K
+
+
+def _eliminate(graph, K: int, describe=None):
+    o = gtsam.Ordering()
+    for k in range(K):
+        o.push_back(k)
+    try:
+        return graph.eliminateSequential(o)
+    except RuntimeError as exc:
+        raise DegenerateError("refinement: the correction-field system is singular ("
+                              f"{describe(str(exc)) if describe else str(exc).splitlines()[0]})") from exc
+
+
+def solve(system: CoupledSystem, component: np.ndarray, lam_d, lam_c, dim: int = 16, describe=None,
+          min_diag: float = 1e-12):
+    """Levenberg-Marquardt step (H_kk += lam (H_kk + min_diag) + min_diag): (dd (n_pix,), dc (n_nodes,))."""
+    A = system.A.copy()
+    dA = A.diagonal()
+    if np.any(dA <= 0):
+        i = int(np.flatnonzero(dA <= 0)[0])
+        raise DegenerateError(f"refinement: a variable without information (no factor with a non-zero weight "
+                              f"sees it): {describe(i) if describe else i}")
+    A.setdiag(dA + np.asarray(lam_d) * (dA + min_diag) + min_diag)
+    Ainv = block_inverse(A, component, describe)
+    C = system.C.copy()
+    dC = np.diag(C).copy()
+    C[np.diag_indices_from(C)] = dC + lam_c * (dC + min_diag) + min_diag
+    X = (Ainv @ system.B).tocsr()                              # A^-1 B
+    S = C - (system.B.T @ X).toarray()
+    S = 0.5 * (S + S.T)
+    rhs = system.g_c - X.T @ system.g_d
+    graph, K = _node_graph(S, rhs, dim)
+    vv = _eliminate(graph, K).optimize()
+    dc = vv.vector(list(range(K))).ravel()[:len(rhs)]
+    dd = Ainv @ (system.g_d - system.B @ dc)
+    return dd, dc
+
+
+def marginals(system: CoupledSystem, component: np.ndarray, dim: int = 16, min_diag: float = 1e-12):
+    """Marginal variances of the depths (n_pix,) and the node covariance Sigma_cc (n_nodes, n_nodes) of the
+    undamped system (unit variance factor)."""
+    from mg_factor.uncertainty import _selected_inverse
+    from mg_factor.factors.linear import KeyLayout
+    A = system.A.copy()
+    A.setdiag(A.diagonal() + min_diag)
+    Ainv = block_inverse(A, component)
+    C = system.C + min_diag * np.eye(len(system.C))
+    X = (Ainv @ system.B).tocsr()
+    S = C - (system.B.T @ X).toarray()
+    S = 0.5 * (S + S.T)
+    m = len(S)
+    graph, K = _node_graph(S, np.zeros(m), dim)
+    bn = _eliminate(graph, K)
+    diag, cov, _ = _selected_inverse(bn, KeyLayout(K * dim, dim))
+    Sig = np.zeros((K * dim, K * dim))
+    for k in range(K):
+        Sig[k * dim:(k + 1) * dim, k * dim:(k + 1) * dim] = diag[k]
+    for (a, b), blk in cov.items():
+        if a != b and a < K and b < K:
+            Sig[a * dim:(a + 1) * dim, b * dim:(b + 1) * dim] = blk
+            Sig[b * dim:(b + 1) * dim, a * dim:(a + 1) * dim] = blk.T
+    Sig = Sig[:m, :m]
+    var_d = Ainv.diagonal().copy()
+    # x_i^T Sigma x_i for the rows of X, in chunks (X is sparse, Sigma dense and small)
+    for s0 in range(0, X.shape[0], 8192):
+        Xi = X[s0:s0 + 8192]
+        var_d[s0:s0 + 8192] += np.asarray((Xi @ Sig) * Xi.toarray()).sum(axis=1) if Xi.nnz else 0.0
+    return var_d, Sig
