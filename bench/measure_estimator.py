@@ -138,7 +138,7 @@ def print_rows(rows):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--families", nargs="+", default=list(FAMILIES))
+    ap.add_argument("--families", nargs="*", default=list(FAMILIES))
     ap.add_argument("--seeds", nargs="+", type=int, default=[0])
     ap.add_argument("--views", type=int, default=5)
     ap.add_argument("--matcher", default="dense", choices=("dense", "ground_truth"))

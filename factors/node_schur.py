@@ -27,6 +27,7 @@ from typing import Sequence
 import gtsam
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from mg_factor.errors import DegenerateError
 
@@ -77,40 +78,95 @@ def accumulate(terms: Sequence, n_pix: int, n_nodes: int) -> CoupledSystem:
     return CoupledSystem(A, B, C, -grad[:n_pix], -grad[n_pix:], f)
 
 
-def block_inverse(A: sp.csr_matrix, component: np.ndarray, describe=None) -> sp.csr_matrix:
-    """Inverse of the block-diagonal ``A`` whose blocks are the contiguous runs of ``component`` (batched by
-    block size). A block that is not positive definite is a ``DegenerateError`` naming a variable."""
-    n = A.shape[0]
-    starts = np.flatnonzero(np.r_[True, component[1:] != component[:-1]])
-    sizes = np.diff(np.r_[starts, n])
-    block_of = np.repeat(np.arange(len(starts)), sizes)
-    local = np.arange(n) - starts[block_of]
-    coo = A.tocoo()
-    if np.any(block_of[coo.row] != block_of[coo.col]):
-        raise ValueError("block_inverse: A couples variables of different components")
-    out_r, out_c, out_v = [], [], []
-    for s in np.unique(sizes):
-        bs = np.flatnonzero(sizes == s)
-        pos = np.full(len(starts), -1)
-        pos[bs] = np.arange(len(bs))
-        sel = pos[block_of[coo.row]] >= 0
-        M = np.zeros((len(bs), s, s))
-        M[pos[block_of[coo.row[sel]]], local[coo.row[sel]], local[coo.col[sel]]] = coo.data[sel]
-        try:
-            L = np.linalg.cholesky(M)
-        except np.linalg.LinAlgError:
-            bad = next(b for b in bs if np.any(np.linalg.eigvalsh(M[pos[b]]) <= 0))
-            what = describe(int(starts[bad])) if describe else f"variable {int(starts[bad])}"
-            raise DegenerateError(f"refinement: the linear system is singular (a variable is unconstrained: "
-                                  f"{what})") from None
-        Li = np.linalg.inv(L)
-        Minv = np.swapaxes(Li, 1, 2) @ Li
-        r0 = starts[bs][:, None, None] + np.arange(s)[None, :, None]
-        c0 = starts[bs][:, None, None] + np.arange(s)[None, None, :]
-        out_r.append(np.broadcast_to(r0, Minv.shape).ravel())
-        out_c.append(np.broadcast_to(c0, Minv.shape).ravel())
-        out_v.append(Minv.ravel())
-    return sp.csr_matrix((np.concatenate(out_v), (np.concatenate(out_r), np.concatenate(out_c))), shape=(n, n))
+MAX_DENSE_COMPONENT = 64
+"""Components up to this many variables are inverted densely in batches; larger ones (real captures: chains
+of dense matches form components of 10^4 variables) get a sparse LU (``scipy.sparse.linalg.splu``)."""
+
+
+def _runs(component: np.ndarray):
+    n = len(component)
+    starts = np.flatnonzero(np.r_[True, component[1:] != component[:-1]]) if n else np.zeros(0, np.int64)
+    return starts, np.diff(np.r_[starts, n])
+
+
+class PixelBlock:
+    """Solves with the block-diagonal pixel block ``A`` (blocks: contiguous runs of ``component``).
+
+    Small blocks: batched dense Cholesky inverses, kept as one sparse matrix ``small_inv`` (zero on the rows
+    of large blocks). Large blocks: sparse LU each. A block that is not positive definite is a
+    ``DegenerateError`` naming a variable.
+    """
+
+    def __init__(self, A: sp.csr_matrix, component: np.ndarray, describe=None):
+        n = A.shape[0]
+        starts, sizes = _runs(component)
+        self.n = n
+        self.big = [(int(a), int(b)) for a, b in zip(starts, sizes) if b > MAX_DENSE_COMPONENT]
+        block_of = np.repeat(np.arange(len(starts)), sizes)
+        local = np.arange(n) - starts[block_of]
+        coo = A.tocoo()
+        if np.any(block_of[coo.row] != block_of[coo.col]):
+            raise ValueError("PixelBlock: A couples variables of different components")
+        out_r, out_c, out_v = [], [], []
+        for s in np.unique(sizes[sizes <= MAX_DENSE_COMPONENT]):
+            bs = np.flatnonzero(sizes == s)
+            pos = np.full(len(starts), -1)
+            pos[bs] = np.arange(len(bs))
+            sel = pos[block_of[coo.row]] >= 0
+            M = np.zeros((len(bs), s, s))
+            M[pos[block_of[coo.row[sel]]], local[coo.row[sel]], local[coo.col[sel]]] = coo.data[sel]
+            try:
+                L = np.linalg.cholesky(M)
+            except np.linalg.LinAlgError:
+                bad = next(b for b in bs if np.any(np.linalg.eigvalsh(M[pos[b]]) <= 0))
+                self._singular(int(starts[bad]), describe)
+            Li = np.linalg.inv(L)
+            Minv = np.swapaxes(Li, 1, 2) @ Li
+            r0 = starts[bs][:, None, None] + np.arange(s)[None, :, None]
+            c0 = starts[bs][:, None, None] + np.arange(s)[None, None, :]
+            out_r.append(np.broadcast_to(r0, Minv.shape).ravel())
+            out_c.append(np.broadcast_to(c0, Minv.shape).ravel())
+            out_v.append(Minv.ravel())
+        cat = lambda xs, dt=float: np.concatenate(xs) if xs else np.zeros(0, dt)
+        self.small_inv = sp.csr_matrix((cat(out_v), (cat(out_r, int), cat(out_c, int))), shape=(n, n))
+        self.lu = []
+        for a, s in self.big:
+            blk = A[a:a + s, a:a + s].tocsc()
+            try:
+                lu = spla.splu(blk)
+            except RuntimeError:
+                self._singular(a, describe)
+            if np.any(lu.U.diagonal() == 0):
+                self._singular(a, describe)
+            self.lu.append(lu)
+
+    @staticmethod
+    def _singular(var: int, describe):
+        what = describe(var) if describe else f"variable {var}"
+        raise DegenerateError(f"refinement: the linear system is singular (a variable is unconstrained: {what})")
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """A^-1 b for a vector b (n,)."""
+        x = self.small_inv @ b
+        for (a, s), lu in zip(self.big, self.lu):
+            x[a:a + s] = lu.solve(np.ascontiguousarray(b[a:a + s]))
+        return x
+
+    def big_columns(self, B: sp.csr_matrix):
+        """Per large block: (row slice, touched node columns, A_c^-1 B_c dense (s x k))."""
+        for (a, s), lu in zip(self.big, self.lu):
+            Bc = B[a:a + s]
+            cols = np.unique(Bc.indices)
+            yield slice(a, a + s), cols, lu.solve(Bc[:, cols].toarray())
+
+
+def _reduced(system: CoupledSystem, blk: PixelBlock, C: np.ndarray):
+    """Schur complement S = C - B^T A^-1 B and the sparse A^-1 B of the small blocks."""
+    X = (blk.small_inv @ system.B).tocsr()
+    S = C - (system.B.T @ X).toarray()
+    for sl, cols, Xc in blk.big_columns(system.B):
+        S[np.ix_(cols, cols)] -= system.B[sl][:, cols].T @ Xc
+    return 0.5 * (S + S.T), X
 
 
 def _node_graph(S: np.ndarray, rhs: np.ndarray, dim: int) -> tuple[gtsam.GaussianFactorGraph, int]:
@@ -134,7 +190,7 @@ def _node_graph(S: np.ndarray, rhs: np.ndarray, dim: int) -> tuple[gtsam.Gaussia
     return graph, K
 
 
-def _eliminate(graph, K: int, describe=None):
+def _eliminate(graph, K: int):
     o = gtsam.Ordering()
     for k in range(K):
         o.push_back(k)
@@ -142,7 +198,7 @@ def _eliminate(graph, K: int, describe=None):
         return graph.eliminateSequential(o)
     except RuntimeError as exc:
         raise DegenerateError("refinement: the correction-field system is singular ("
-                              f"{describe(str(exc)) if describe else str(exc).splitlines()[0]})") from exc
+                              f"{str(exc).splitlines()[0]})") from exc
 
 
 def solve(system: CoupledSystem, component: np.ndarray, lam_d, lam_c, dim: int = 16, describe=None,
@@ -155,33 +211,32 @@ def solve(system: CoupledSystem, component: np.ndarray, lam_d, lam_c, dim: int =
         raise DegenerateError(f"refinement: a variable without information (no factor with a non-zero weight "
                               f"sees it): {describe(i) if describe else i}")
     A.setdiag(dA + np.asarray(lam_d) * (dA + min_diag) + min_diag)
-    Ainv = block_inverse(A, component, describe)
+    blk = PixelBlock(A, component, describe)
     C = system.C.copy()
     dC = np.diag(C).copy()
     C[np.diag_indices_from(C)] = dC + lam_c * (dC + min_diag) + min_diag
-    X = (Ainv @ system.B).tocsr()                              # A^-1 B
-    S = C - (system.B.T @ X).toarray()
-    S = 0.5 * (S + S.T)
-    rhs = system.g_c - X.T @ system.g_d
+    S, _ = _reduced(system, blk, C)
+    y = blk.solve(system.g_d)                                   # A^-1 g_d
+    rhs = system.g_c - system.B.T @ y
     graph, K = _node_graph(S, rhs, dim)
     vv = _eliminate(graph, K).optimize()
     dc = vv.vector(list(range(K))).ravel()[:len(rhs)]
-    dd = Ainv @ (system.g_d - system.B @ dc)
+    dd = blk.solve(system.g_d - system.B @ dc)
     return dd, dc
 
 
-def marginals(system: CoupledSystem, component: np.ndarray, dim: int = 16, min_diag: float = 1e-12):
+def marginals(system: CoupledSystem, component: np.ndarray, diag_Ainv: np.ndarray, dim: int = 16,
+              min_diag: float = 1e-12):
     """Marginal variances of the depths (n_pix,) and the node covariance Sigma_cc (n_nodes, n_nodes) of the
-    undamped system (unit variance factor)."""
+    undamped system (unit variance factor). ``diag_Ainv``: diagonal of A^-1 (from GTSAM's selected inversion
+    of the pixel block, ``mg_factor.uncertainty``)."""
     from mg_factor.uncertainty import _selected_inverse
     from mg_factor.factors.linear import KeyLayout
     A = system.A.copy()
     A.setdiag(A.diagonal() + min_diag)
-    Ainv = block_inverse(A, component)
+    blk = PixelBlock(A, component)
     C = system.C + min_diag * np.eye(len(system.C))
-    X = (Ainv @ system.B).tocsr()
-    S = C - (system.B.T @ X).toarray()
-    S = 0.5 * (S + S.T)
+    S, X = _reduced(system, blk, C)
     m = len(S)
     graph, K = _node_graph(S, np.zeros(m), dim)
     bn = _eliminate(graph, K)
@@ -189,14 +244,17 @@ def marginals(system: CoupledSystem, component: np.ndarray, dim: int = 16, min_d
     Sig = np.zeros((K * dim, K * dim))
     for k in range(K):
         Sig[k * dim:(k + 1) * dim, k * dim:(k + 1) * dim] = diag[k]
-    for (a, b), blk in cov.items():
+    for (a, b), blk_ in cov.items():
         if a != b and a < K and b < K:
-            Sig[a * dim:(a + 1) * dim, b * dim:(b + 1) * dim] = blk
-            Sig[b * dim:(b + 1) * dim, a * dim:(a + 1) * dim] = blk.T
+            Sig[a * dim:(a + 1) * dim, b * dim:(b + 1) * dim] = blk_
+            Sig[b * dim:(b + 1) * dim, a * dim:(a + 1) * dim] = blk_.T
     Sig = Sig[:m, :m]
-    var_d = Ainv.diagonal().copy()
-    # x_i^T Sigma x_i for the rows of X, in chunks (X is sparse, Sigma dense and small)
+    var_d = np.asarray(diag_Ainv, np.float64).copy()
+    # x_i^T Sigma x_i for the rows of A^-1 B: sparse rows of the small blocks in chunks, dense per large block
     for s0 in range(0, X.shape[0], 8192):
         Xi = X[s0:s0 + 8192]
-        var_d[s0:s0 + 8192] += np.asarray((Xi @ Sig) * Xi.toarray()).sum(axis=1) if Xi.nnz else 0.0
+        if Xi.nnz:
+            var_d[s0:s0 + 8192] += np.asarray((Xi @ Sig) * Xi.toarray()).sum(axis=1)
+    for sl, cols, Xc in blk.big_columns(system.B):
+        var_d[sl] += np.einsum("ik,ik->i", Xc @ Sig[np.ix_(cols, cols)], Xc)
     return var_d, Sig

@@ -11,6 +11,17 @@ by robust regression of the data-only solution's log residuals on confidence (``
 solved data-only first (it is convex in the depths with poses fixed), the model is fitted to it, then Stage I
 continues with the prior and Stage II has it too. With free poses the prior enters Stage I only.
 
+Coupling within a view (``coupling='grid'``, default with fixed poses; ``factors.coupling``): every view gets
+a log-depth correction field c_v on a control grid (``grid_spacing_px``), the prior of each variable points
+at Z_tilde exp(c_v(p)), and membrane smoothness plus a weak zero-mean prior hold the nodes. The matches of
+all pixels of a view then inform one smooth field (the network's error is mostly smooth within a view), the
+per-pixel variables are residuals around it, and sigma(C_hat) is refitted to the data-only residuals around
+the field (``prior_refits``). Each LM step eliminates the depths onto the nodes in closed form and GTSAM
+eliminates the node system (``factors.node_schur``). Dense depth: Z_tilde exp(c_v(p)) at every pixel, the
+variable where one sits, and near consistent variables the edge-aware mean of their residuals around the
+field on top (the error's short-range part, which a coarse field cannot hold). Stage II is off by default
+(``n_2d``, chosen by measurement).
+
 Solve path (chosen by measurement, ``bench/bench_refine.py``): each Levenberg-Marquardt iteration
 linearises all correspondences in bulk with numpy, hands the Gauss-Newton system to GTSAM as
 ``HessianFactor``s, and GTSAM orders and eliminates it (``factors.linear``). The same factors exist as
@@ -74,10 +85,17 @@ class RefineConfig:
     """Stage II Huber threshold on each reprojection error, pixels (default 3.0, paper)."""
     n_3d: int = 100
     """Stage I maximum iterations (default 100, paper N_3D); stops earlier on convergence."""
-    n_2d: int = 100
-    """Stage II maximum iterations (default 100, paper N_2D); stops earlier on convergence."""
-    rel_cost_tol: float = 1e-5
-    """Convergence: relative cost decrease of a variable group below this (unitless, default 1e-5)."""
+    n_2d: int = 0
+    """Stage II maximum iterations (paper N_2D = 100); stops earlier on convergence. Default 0, chosen by
+    measurement (bench/measure_estimator.py, every family, seed 0, coupled graph): Stage II raised the
+    matched-pixel median error on every family (e.g. smooth 0.29 -> 0.33 mm, mixed 1.25 -> 1.61 mm, with
+    Stage I alone 0.28 / 1.30 after the revert step), because each reprojection half sees only its source
+    depth and the pair's 3D link is lost. Its factors still give the noise model of the marginals
+    (``mg_factor.uncertainty``). With free poses (``pose_sigma``) Stage II is the bundle adjustment that
+    refines them, so there 0 means 100."""
+    rel_cost_tol: float = 1e-4
+    """Convergence: relative cost decrease of a variable group below this (unitless, default 1e-4; measured
+    on the coupled graph: the same depth errors as 1e-5 to 0.01 mm in half the iterations)."""
     rel_step_tol: float = 1e-5
     """Convergence: largest step of a group below this, relative depth (default 1e-5)."""
     lambda_initial: float = 1e-4
@@ -214,12 +232,16 @@ class FieldEstimate:
         prior_sigma: per view H x W sigma(C_hat(p)) of the fitted prior model (log depth): a pixel's own
             deviation from the corrected network depth Z_tilde exp(c_v(p)).
         model: the fitted ``factors.prior.ConfidenceSigmaModel``.
+        data_residual: (n_vars,) log theta_data - log Z_tilde - c_v(p) of the data-only Stage I solution (each
+            variable the triangulation of its matches) around the final field: held-out evidence of a pixel's
+            deviation from the field, for the predictive sigmas (``mg_factor.uncertainty.predictive_scale``).
     """
 
     grid: object
     correction: tuple
     prior_sigma: tuple
     model: object = None
+    data_residual: Optional[np.ndarray] = field(default=None, repr=False, compare=False)
 
 
 @dataclass(frozen=True)
@@ -468,7 +490,8 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
     poses = [T.copy() for T in graph.poses0]
     theta = V.theta0.copy()
     settings1 = fsolver.LMSettings(config.n_3d, config.rel_cost_tol, config.rel_step_tol, config.lambda_initial)
-    settings2 = fsolver.LMSettings(config.n_2d, config.rel_cost_tol, config.rel_step_tol, config.lambda_initial)
+    n_2d = config.n_2d if (config.n_2d > 0 or config.pose_sigma is None) else 100
+    settings2 = fsolver.LMSettings(n_2d, config.rel_cost_tol, config.rel_step_tol, config.lambda_initial)
     stats["before"] = _reproj_stats(graph, theta, poses)
     # Stage I always holds the poses fixed: with free poses a 3D-distance objective is minimised by
     # shrinking the rig (a scale bias); poses are refined in Stage II, whose reprojection error is a BA.
@@ -563,8 +586,9 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
     if grid is not None:
         d1 = DepthMaps(tuple(np.maximum(d, 0) for d in _dense_depth(V, grid, theta1)), conf)
         maps2 = _dense_depth(V, grid, theta2)
+        data_res = np.log(np.maximum(theta_data, 1e-12) / V.theta0) - grid.field(theta2, V.view_of_var, V.pix_of_var)
         field_est = FieldEstimate(grid, tuple(grid.field_maps(theta2)),
-                                  tuple(model.sigma(np.asarray(c, np.float64)) for c in conf), model)
+                                  tuple(model.sigma(np.asarray(c, np.float64)) for c in conf), model, data_res)
         if config.propagate_px > 0:
             # The network's error also has a short-range part the coarse field cannot hold (measured: the
             # log-depth error of neighbouring pixels correlates at 0.44 at 1 px and 0.19 at 4 px on

@@ -180,6 +180,23 @@ def _information_graph(graph, theta, poses, min_information, terms=None):
     return linear.to_graph(system, layout, priors), layout, slot, s02, dof
 
 
+def _pixel_block_inverse_diag(graph, terms, config) -> np.ndarray:
+    """Coupled graph: diagonal of A^-1, A the per-pixel block of the information (the field nodes held), by
+    GTSAM elimination and selected inversion of the per-pixel system (packed by track, as uncoupled)."""
+    V = graph.vars
+    n = V.n_vars
+    pix_terms = [linear.ResidualTerm(t.lin, t.weight, np.where(t.var < n, t.var, -1), t.pose) for t in terms]
+    D = graph.layout.dim
+    slot, n_slots = linear.pack(V.component, D)
+    layout = KeyLayout(n_slots, D, 0, bool(n and np.bincount(V.component).max() > D))
+    system = linear.accumulate(_remap(pix_terms, slot), layout, slot,
+                               lambda sl: graph.describe_var(int(np.flatnonzero(slot == sl)[0])))
+    system = linear.damped(system, layout, np.zeros(n_slots), 0.0, min_diag=config.min_information)
+    bn = linear.eliminate(linear.to_graph(system, layout), layout, graph.describe_key)
+    diag, _, _ = _selected_inverse(bn, layout)
+    return np.einsum("kii->ki", diag).reshape(-1)[slot]
+
+
 def _batched_inverse_upper(R: np.ndarray) -> np.ndarray:
     """Inverse of a batch of upper-triangular matrices (B, D, D) by vectorised back substitution
     (several times faster than ``np.linalg.inv`` for GTSAM's 16 x 16 R blocks); LU for anything else."""
@@ -474,15 +491,34 @@ def _field_variance_maps(grid, Sig_cc: np.ndarray) -> list:
     return out
 
 
-def residual_interpolation_gain(V, theta, grid, prop) -> float:
-    """How much the residual interpolation of propagated pixels shrinks their error, measured by leave-one-out
-    on the source variables themselves: MAD(e - e_loo) / MAD(e), with e = log theta - log Z_tilde - c_v(p)
-    and e_loo the edge-aware mean of the *other* sources around it (the same weights the propagation uses).
-    Capped at 1 (an interpolation that does not help is not credited); 1 with too few sources."""
+COVERAGE_LEVEL = 0.9545
+"""Two-sided 2-sigma probability of a Gaussian: the coverage the predictive sigmas are calibrated to."""
+
+
+def predictive_scale(V, theta, grid, prop, prior_sigma_var: np.ndarray, data_residual) -> tuple[float, float]:
+    """Scale factors of sigma(C_hat) for pixels without a variable, by leave-one-out cross-validation on the
+    consistent variables themselves (no ground truth). With e = log theta - log Z_tilde - c_v(p) a variable's
+    refined residual around the field, e_d the same for its data-only solution (the triangulation of its
+    matches: held-out evidence of the pixel's true deviation, not shrunk by the prior) and e_loo the
+    edge-aware mean of the *other* sources' e around it (what the propagation would give that pixel),
+
+        k_prop  = q(|e_d - e_loo| / sigma(C_hat), level) / 2,    k_field = q(|e_d| / sigma(C_hat), level) / 2,
+
+    so that 2 k sigma(C_hat) covers ``COVERAGE_LEVEL`` of the held-out residuals: propagated pixels (their
+    residual predicted from neighbours) and field-only pixels (residual unknown). The quantile, not the MAD,
+    sets the scale, so heavy-tailed errors widen the interval instead of being under-covered. (1, 1) with
+    fewer than 50 sources."""
     from mg_factor.refine import neighbour_average
     resid = np.log(np.maximum(theta[:V.n_vars], 1e-12) / V.theta0) - grid.field(theta, V.view_of_var, V.pix_of_var)
-    src = np.asarray(prop.sources, bool)
-    e_all, d_all = [], []
+    e_d = resid if data_residual is None else np.asarray(data_residual, np.float64)
+    src = np.asarray(prop.sources, bool) if prop is not None else np.ones(V.n_vars, bool)
+    z_f = np.abs(e_d[src]) / prior_sigma_var[src]
+    if len(z_f) < 50:
+        return 1.0, 1.0
+    k_field = float(np.quantile(z_f, COVERAGE_LEVEL) / 2)
+    if prop is None:
+        return k_field, k_field
+    d_all = []
     for v, (wsum, means, _) in enumerate(neighbour_average(V, resid, src, prop.radius_px, prop.sigma_px,
                                                            prop.edge_rel)):
         s = np.flatnonzero((V.view_of_var == v) & src)
@@ -490,12 +526,10 @@ def residual_interpolation_gain(V, theta, grid, prop) -> float:
         wo = wsum[px] - 1.0                                     # own weight is exp(0) = 1
         ok = wo >= 0.05
         loo = (wsum[px][ok] * means[px, 0][ok] - resid[s][ok]) / wo[ok]
-        e_all.append(resid[s][ok]); d_all.append(resid[s][ok] - loo)
-    if not e_all or sum(len(e) for e in e_all) < 50:
-        return 1.0
-    e, d = np.concatenate(e_all), np.concatenate(d_all)
-    mad = lambda x: float(np.median(np.abs(x - np.median(x))))
-    return float(min(1.0, mad(d) / max(mad(e), 1e-12)))
+        d_all.append(np.abs(e_d[s][ok] - loo) / prior_sigma_var[s][ok])
+    d = np.concatenate(d_all) if d_all else np.zeros(0)
+    k_prop = float(np.quantile(d, COVERAGE_LEVEL) / 2) if len(d) >= 50 else k_field
+    return k_prop, k_field
 
 
 def _coupled_sigma(result, V, sd, reverted, s02, Sig_cc) -> list:
@@ -507,17 +541,39 @@ def _coupled_sigma(result, V, sd, reverted, s02, Sig_cc) -> list:
     var_c = _field_variance_maps(fe.grid, Sig_cc)
     H, W = V.hw
     prop = getattr(result, "propagation", None)
-    gain = 1.0
-    if prop is not None:
-        gain = residual_interpolation_gain(V, result.theta, fe.grid, prop)
+    sig_var = np.empty(V.n_vars)
+    for v, ps in enumerate(fe.prior_sigma):
+        sel = V.view_of_var == v
+        sig_var[sel] = np.asarray(ps, np.float64).reshape(-1)[V.pix_of_var[sel]]
+    k_prop, k_field = predictive_scale(V, result.theta, fe.grid, prop, sig_var, fe.data_residual)
     out = []
     for v, (vc, ps) in enumerate(zip(var_c, fe.prior_sigma)):
         z = np.asarray(result.depth_refined.depth[v], np.float64)
-        rel2 = np.asarray(ps, np.float64) ** 2
+        rel2 = (k_field * np.asarray(ps, np.float64)) ** 2
         if prop is not None:
-            rel2 = np.where(np.asarray(prop.mask[v], bool), rel2 * gain ** 2, rel2)
+            rel2 = np.where(np.asarray(prop.mask[v], bool), (k_prop * np.asarray(ps, np.float64)) ** 2, rel2)
         rel = np.sqrt(s02 * vc + rel2)
         sig = np.where(z > 0, z * rel, 0.0).reshape(-1)
+        if prop is not None:
+            # Within the propagation radius of variables, a pixel none of them supports (edge-aware weights
+            # ~0) sits at a depth edge or is a flying pixel (measured on seed 0: 18-24 mm median error against
+            # ~1 mm for propagated pixels). Its true depth may be either side's, so 2 sigma spans the farthest
+            # nearby variable depth: sigma >= max |Z - Z_var| / 2 over the variables within the radius.
+            R = prop.radius_px
+            sel = V.view_of_var == v
+            zmax = np.zeros(H * W, np.float32)
+            zmin = np.full(H * W, np.inf, np.float32)
+            zmax[V.pix_of_var[sel]] = result.theta[:V.n_vars][sel]
+            zmin[V.pix_of_var[sel]] = result.theta[:V.n_vars][sel]
+            ker = np.ones((2 * R + 1, 2 * R + 1), np.uint8)
+            zmax = cv2.dilate(zmax.reshape(H, W), ker).reshape(-1)
+            zmin = cv2.erode(zmin.reshape(H, W), ker, borderValue=np.inf).reshape(-1)
+            has = np.zeros(H * W, bool)
+            has[V.pix_of_var[sel]] = True
+            edge = (zmax > 0) & ~has & ~np.asarray(prop.mask[v], bool).reshape(-1) & (sig > 0)
+            zf = z.reshape(-1)[edge]
+            spread = np.maximum(np.abs(zmax[edge] - zf), np.abs(zf - zmin[edge]))
+            sig[edge] = np.maximum(sig[edge], 0.5 * spread)
         s = np.flatnonzero((V.view_of_var == v) & ~reverted)
         sig[V.pix_of_var[s]] = sd[s]
         out.append(sig.reshape(H, W))
@@ -548,7 +604,8 @@ def depth_sigmas(result, config: UncertaintyConfig = UncertaintyConfig()) -> Dep
         # coupled graph: depths eliminated onto the field nodes in closed form, GTSAM the node system
         from mg_factor.factors import node_schur
         var_h, Sig_cc = node_schur.marginals(node_schur.accumulate(terms, V.n_vars, graph.coupling.n_nodes),
-                                             V.component, graph.layout.dim, config.min_information)
+                                             V.component, _pixel_block_inverse_diag(graph, terms, config),
+                                             graph.layout.dim, config.min_information)
     else:
         gfg, layout, slot, _, _ = _information_graph(graph, theta, poses, config.min_information, terms)
         bn = linear.eliminate(gfg, layout, graph.describe_key)

@@ -144,6 +144,14 @@ def real_capture_metrics(result: PipelineResult, config: PipelineConfig, table_w
     metrics["confident_pixels"] = {k: depth_metrics(scene, d, result.matches, conf_masks)
                                    for k, d in stages.items() if d is not None}
     metrics["confident_pixels"]["pixels"] = f"matched and C_hat > tau_C = {config.fuse.tau_c:g}"
+    unc = getattr(result, "uncertainty", None)
+    if unc is not None and result.pixel_sets is not None:
+        from mg_factor.evaluation.metrics import sensor_noise_calibration
+        cal = sensor_noise_calibration(scene, result.depth_refined, unc.sigma_depth, result.matches,
+                                       result.pixel_sets.fused)
+        if cal is not None:
+            cal["pixels"] = "fused"
+            result.report.setdefault("uncertainty", {})["sensor_calibration"] = cal
     labelled = all(v.instance_ids is not None for v in scene.views)
     if labelled and table_world:
         fmask = valid_masks(result.scene_refined, result.depth_refined, result.matches,

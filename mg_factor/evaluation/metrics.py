@@ -252,3 +252,46 @@ def table_plane_residual(scene: Scene, depth: DepthMaps, masks: Sequence[np.ndar
     return {"n_points": int(len(z)), "median_abs_mm": float(np.median(np.abs(z)) * 1e3),
             "median_z_mm": float(np.median(z) * 1e3), "rms_mm": float(np.sqrt(np.mean(z ** 2)) * 1e3),
             "sensor_median_abs_mm": float(np.median(np.abs(zs)) * 1e3), "select_band_mm": select_band_m * 1e3}
+
+
+def sensor_noise_calibration(scene: Scene, depth: DepthMaps, sigma_z: Sequence[np.ndarray],
+                             matches: Sequence[Correspondences], masks: Sequence[np.ndarray]) -> Optional[dict]:
+    """Calibration of sigma against *sensor* depth with the sensor's own noise accounted for (issue 11, item 6).
+
+    The sensor's noise is measured from its cross-view disagreement: for every correspondence (x_i, x_j), the
+    sensor point of x_i is moved into view j and its z compared with view j's sensor depth at x_j; with
+    independent, depth-proportional noise the relative difference has variance 2 sigma_rel^2, so
+    sigma_sensor_rel = 1.4826 MAD(dz / z) / sqrt(2) (robust to wrong matches). On the pixels ``masks``:
+    ``coverage_2sigma`` counts |z - z_sensor| <= 2 sigma (the estimate's sigma alone) and
+    ``coverage_2sigma_with_sensor`` |z - z_sensor| <= 2 sqrt(sigma^2 + (sigma_sensor_rel z)^2), the
+    figure that is comparable to the synthetic coverage. None without sensor depth.
+    """
+    if any(v.depth is None for v in scene.views):
+        return None
+    rel = []
+    for m in matches:
+        vi, vj = scene.views[m.i], scene.views[m.j]
+        zi, zj = _nearest(vi.depth, m.uv_i), _nearest(vj.depth, m.uv_j)
+        ok = (zi > 0) & (zj > 0)
+        if not ok.any():
+            continue
+        Xw = transform(vi.T_world_cam, backproject(m.uv_i[ok], zi[ok].astype(np.float64), vi.K))
+        zc = transform(np.linalg.inv(vj.T_world_cam), Xw)[:, 2]
+        rel.append((zc - zj[ok]) / zj[ok])
+    if not rel:
+        return None
+    r = np.concatenate(rel)
+    sig_s = float(1.4826 * np.median(np.abs(r - np.median(r))) / np.sqrt(2))
+    e, s, z = [], [], []
+    for v, d, sg, mk in zip(scene.views, depth.depth, sigma_z, masks):
+        ok = np.asarray(mk, bool) & (v.depth > 0) & (d > 0) & (np.asarray(sg) > 0)
+        e.append(np.abs(d - v.depth)[ok]); s.append(np.asarray(sg)[ok]); z.append(v.depth[ok])
+    e, s, z = map(np.concatenate, (e, s, z))
+    if not len(e):
+        return None
+    from scipy.stats import spearmanr
+    tot = np.sqrt(s ** 2 + (sig_s * z) ** 2)
+    return {"sigma_sensor_rel": sig_s, "sigma_sensor_mm_at_median_depth": float(sig_s * np.median(z) * 1e3),
+            "n_sensor_pairs": int(len(r)), "n_pixels": int(len(e)),
+            "coverage_2sigma": float(np.mean(e <= 2 * s)), "coverage_2sigma_with_sensor": float(np.mean(e <= 2 * tot)),
+            "spearman_with_sensor": float(spearmanr(tot, e).correlation) if len(e) > 2 else float("nan")}
