@@ -1,0 +1,139 @@
+"""Coupling within a view (factors/coupling.py) and the closed-form depth elimination onto the field nodes
+(factors/node_schur.py): bilinear field, the coupled prior against its CustomFactor and numerical
+derivatives, and the reduced solve / marginals against a dense solve of the full system."""
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import scipy.sparse as sp
+
+from mg_factor.factors import node_schur
+from mg_factor.factors.consistency import Linearized
+from mg_factor.factors.coupling import (CorrectionGrid, CoupledLogDepthPrior, GridShape, bilinear,
+                                        coupled_prior_error, make_coupled_prior_factor)
+from mg_factor.factors.linear import ResidualTerm
+from mg_factor.factors.robust import huber_loss
+
+RNG = np.random.default_rng(3)
+
+
+def test_bilinear_field_reproduces_a_linear_field_exactly():
+    sh = GridShape(90, 130, 32.0)
+    assert sh.nx == 6 and sh.ny == 4                       # nodes at 0, 32, ..., 160 >= 129
+    gy, gx = np.divmod(np.arange(sh.n), sh.nx)
+    nodes = 0.01 + 1e-4 * gx * 32 - 2e-4 * gy * 32          # c = a + b u + d v at the nodes
+    u, v = RNG.uniform(0, 129, 500), RNG.uniform(0, 89, 500)
+    idx, w = bilinear(sh, u, v)
+    assert np.allclose(w.sum(1), 1) and np.all(w >= 0)
+    assert np.allclose((nodes[idx] * w).sum(1), 0.01 + 1e-4 * u - 2e-4 * v, atol=1e-12)
+
+
+def test_grid_terms_are_the_stated_noise_models():
+    g = CorrectionGrid(2, (64, 96), 32.0, offset=5, smooth_sigma=0.005, node_sigma=0.2)
+    theta = np.r_[np.ones(5), RNG.normal(0, 0.01, g.n_nodes)]
+    (smooth, node), cost, owner = g.terms(theta, scale=2.0)
+    n_edges = 2 * ((g.shape.nx - 1) * g.shape.ny + g.shape.nx * (g.shape.ny - 1))
+    assert len(smooth.weight) == n_edges and len(node.weight) == g.n_nodes
+    a, b = smooth.var[:, 0], smooth.var[:, 1]
+    assert np.allclose(smooth.lin.r[:, 0], (theta[a] - theta[b]) / 0.005)
+    assert np.allclose(cost, 2.0 * 0.5 * np.r_[((theta[a] - theta[b]) / 0.005) ** 2, (theta[5:] / 0.2) ** 2])
+    assert set(np.unique(owner)) <= set(range(5, 5 + g.n_nodes))
+    # no edge crosses from one view's grid into the other's
+    assert np.all((a - 5) // g.shape.n == (b - 5) // g.shape.n)
+
+
+def test_coupled_prior_matches_its_custom_factor_and_numerical_derivatives():
+    n = 6
+    z0 = RNG.uniform(0.4, 0.9, n)
+    node_idx = n + RNG.integers(0, 10, (n, 4))
+    node_w = RNG.dirichlet(np.ones(4), n)
+    sig = RNG.uniform(0.002, 0.02, n)
+    prior = CoupledLogDepthPrior(np.log(z0), sig, 2.0, node_idx, node_w)
+    theta = np.r_[z0 * np.exp(RNG.normal(0, 0.03, n)), RNG.normal(0, 0.01, 10)]
+    term, cost = prior.term(theta)
+    for i in range(n):
+        keys = [i, *node_idx[i]]
+        vals = gtsam.Values()
+        for k in range(n + 10):
+            vals.insert(k, np.array([theta[k]]))
+        f = make_coupled_prior_factor(keys, z0[i], node_w[i], sig[i], 2.0)
+        assert np.isclose(f.error(vals), cost[i], rtol=1e-9)
+        # analytic Jacobians of the error function vs central differences
+        H = [np.zeros((1, 1)) for _ in range(5)]
+        coupled_prior_error(float(np.log(z0[i])), node_w[i], f, vals, H)
+        for c, k in enumerate(keys):
+            d = np.zeros(n + 10)
+            d[k] = 1e-6
+            vp, vm = gtsam.Values(), gtsam.Values()
+            for q in range(n + 10):
+                vp.insert(q, np.array([theta[q] + d[q]])); vm.insert(q, np.array([theta[q] - d[q]]))
+            num = (coupled_prior_error(float(np.log(z0[i])), node_w[i], f, vp, None)
+                   - coupled_prior_error(float(np.log(z0[i])), node_w[i], f, vm, None)) / 2e-6
+            if np.count_nonzero(np.array(keys) == k) == 1:      # repeated node keys sum their columns
+                assert np.isclose(H[c][0, 0], num[0], rtol=1e-5, atol=1e-6)
+                assert np.isclose(term.lin.J_theta[i, 0, c] * sig[i], H[c][0, 0], rtol=1e-9)
+    assert np.allclose(huber_loss(np.abs(term.lin.r[:, 0]), 2.0), cost)
+
+
+def _random_coupled_system(n_small=40, big=80, n_nodes=12):
+    """Block-diagonal pixel block (blocks of 1-4 variables, and one of ``big`` variables, over the dense
+    limit), random couplings to the nodes; SPD overall."""
+    sizes = list(RNG.integers(1, 5, n_small)) + [big]
+    comp = np.repeat(np.arange(len(sizes)), sizes)
+    n = len(comp)
+    H = np.zeros((n + n_nodes, n + n_nodes))
+    s0 = 0
+    for s in sizes:
+        M = RNG.normal(size=(s + 2, s))
+        if s == big:                                           # a sparse chain, like a long track
+            M = np.zeros((2 * s, s))
+            M[np.arange(s), np.arange(s)] = 1.0
+            M[s + np.arange(s - 1), np.arange(s - 1)] = 1.0
+            M[s + np.arange(s - 1), np.arange(1, s)] = -1.0
+        H[s0:s0 + s, s0:s0 + s] = M.T @ M + 0.1 * np.eye(s)
+        s0 += s
+    Bm = np.zeros((n, n_nodes))
+    for i in range(n):
+        Bm[i, RNG.choice(n_nodes, 2, replace=False)] = RNG.normal(0, 0.3, 2)
+    H[:n, n:], H[n:, :n] = Bm, Bm.T
+    C = RNG.normal(size=(n_nodes + 3, n_nodes))
+    H[n:, n:] = C.T @ C + Bm.T @ Bm + np.eye(n_nodes)
+    g = RNG.normal(size=n + n_nodes)
+    sysm = node_schur.CoupledSystem(sp.csr_matrix(H[:n, :n]), sp.csr_matrix(Bm), H[n:, n:].copy(), g[:n], g[n:], 0.0)
+    return sysm, comp, H, g
+
+
+def test_node_schur_step_equals_the_dense_solve():
+    sysm, comp, H, g = _random_coupled_system()
+    assert any(s > node_schur.MAX_DENSE_COMPONENT for s in np.bincount(comp))   # the sparse-LU path runs
+    n = len(comp)
+    dd, dc = node_schur.solve(sysm, comp, np.zeros(n), 0.0, dim=5, min_diag=0.0)
+    x = np.linalg.solve(H, g)
+    assert np.allclose(np.r_[dd, dc], x, rtol=1e-8, atol=1e-10)
+
+
+def test_node_schur_marginals_equal_the_dense_inverse():
+    sysm, comp, H, _ = _random_coupled_system()
+    n = len(comp)
+    Hi = np.linalg.inv(H)
+    A_inv_diag = np.diag(np.linalg.inv(H[:n, :n]))
+    var_d, Sig = node_schur.marginals(sysm, comp, A_inv_diag, dim=5, min_diag=0.0)
+    assert np.allclose(var_d, np.diag(Hi)[:n], rtol=1e-8)
+    assert np.allclose(Sig, Hi[n:, n:], rtol=1e-8, atol=1e-12)
+
+
+def test_node_schur_accumulate_matches_dense_normal_equations():
+    n_pix, n_nodes = 7, 4
+    r = RNG.normal(size=(5, 1))
+    J = RNG.normal(size=(5, 1, 3))
+    var = np.array([[0, 7, 8], [1, 8, 9], [2, 9, 10], [3, 7, 10], [6, 8, 7]])
+    w = RNG.uniform(0.5, 2, 5)
+    sysm = node_schur.accumulate([ResidualTerm(Linearized(r, J), w, var)], n_pix, n_nodes)
+    Jd = np.zeros((5, n_pix + n_nodes))
+    for k in range(5):
+        for c in range(3):
+            Jd[k, var[k, c]] += J[k, 0, c]
+    Hd = Jd.T @ (w[:, None] * Jd)
+    gd = -Jd.T @ (w * r[:, 0])
+    assert np.allclose(sysm.A.toarray(), Hd[:n_pix, :n_pix]) and np.allclose(sysm.B.toarray(), Hd[:n_pix, n_pix:])
+    assert np.allclose(sysm.C, Hd[n_pix:, n_pix:]) and np.allclose(np.r_[sysm.g_d, sysm.g_c], gd)
