@@ -112,7 +112,8 @@ class RefineConfig:
     (all its matches violate the epipolar geometry) keeps its initial depth (default True)."""
     propagate_px: int = 4
     """Per-pixel mode: pixels without a variable within this distance (pixels, disc of radius + 0.5) of
-    consistent variables of their view get the variables' log correction log(Z*/Z_tilde), averaged with
+    consistent variables of their view get the variables' log correction log(Z*/Z_tilde) -- with coupling,
+    their residual around the correction field, added to the field -- averaged with
     edge-aware weights (:func:`neighbour_average`), so Z* is dense around a strided matcher's grid
     (default 4 = the matcher's stride; 0 = off: such pixels keep Z_tilde). The correction is smooth within
     a surface (it removes the network's smooth distortion), so this carries the refinement to the pixels
