@@ -54,7 +54,15 @@ correction ``log(Z* / Z_tilde)`` of the non-reverted variables of the same view 
 ``reverted_window_px``), times their depth -- the expected error of an unrefined depth there. The same
 holds for pixels within the propagation radius that received no correction (they keep ``Z_tilde`` too).
 
-**Propagated pixels** (``refine.Propagation``: pixels between the matcher's grid that received the
+**Coupled graph** (``RefineResult.field``, the default): the depths are eliminated onto the correction-field
+nodes in closed form (``factors.node_schur``): ``Var(d_i) = [A^-1]_ii + x_i^T Sigma_cc x_i`` with ``[A^-1]_ii``
+from GTSAM's elimination and selected inversion of the per-pixel block and ``Sigma_cc`` from GTSAM's Bayes net
+of the node system, then the sandwich / variance factors as below. Every pixel without a variable gets the
+predictive sigma ``Z sqrt(s0^2 Var(c_v(p)) + (k sigma(C_hat(p)))^2)``, with k calibrated by leave-one-out on
+the variables' data-only residuals (``predictive_scale``); edge pixels that no nearby variable supports get
+at least half the spread of the nearby variable depths (``_coupled_sigma``).
+
+**Propagated pixels** (uncoupled graph; ``refine.Propagation``: pixels between the matcher's grid that received the
 edge-aware mean correction of nearby consistent variables) keep the per-pixel noise of ``Z_tilde`` and
 inherit a share of their neighbours' errors; see ``_propagated_sigma`` for the decomposition.
 
