@@ -31,17 +31,12 @@ from pathlib import Path
 
 import numpy as np
 
+from mg_factor.apps.batch import _get  # nested report lookup, None where a key is missing
+
 FAMILIES = ("smooth", "pixel_noise", "flat_descriptors", "heavy_tail", "warp_bias", "edge_bleed", "weak_conf",
             "mixed")
 BACKEND_STAGES = ("scale_recovery", "refinement", "uncertainty", "fusion")
 
-
-def _get(d, *keys):
-    for k in keys:
-        if not isinstance(d, dict) or k not in d:
-            return None
-        d = d[k]
-    return d
 
 
 def _override(pipeline, sets):

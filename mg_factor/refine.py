@@ -393,10 +393,11 @@ def _fit_depth_prior(V, theta_data, conf_maps, config: RefineConfig, field_at_va
     return LogDepthPrior(np.log(V.theta0), model.sigma(conf), config.prior_huber_k), model
 
 
-def _dense_depth(V, grid, theta) -> list:
-    """Coupled graph: Z_tilde exp(c_v(p)) at every pixel, the variable's value where one sits."""
+def _dense_depth(V, field_maps, theta) -> list:
+    """Coupled graph: Z_tilde exp(c_v(p)) at every pixel (``field_maps``: c_v), the variable's value where one
+    sits."""
     n = V.n_vars
-    maps = [z0 * np.exp(c) for z0, c in zip(V.init_depth, grid.field_maps(theta))]
+    maps = [z0 * np.exp(c) for z0, c in zip(V.init_depth, field_maps)]
     for v in range(len(maps)):
         s = V.view_of_var == v
         maps[v].reshape(-1)[V.pix_of_var[s]] = theta[:n][s]
@@ -585,10 +586,12 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
     conf = depth.conf
     propagation = None
     if grid is not None:
-        d1 = DepthMaps(tuple(np.maximum(d, 0) for d in _dense_depth(V, grid, theta1)), conf)
-        maps2 = _dense_depth(V, grid, theta2)
-        data_res = np.log(np.maximum(theta_data, 1e-12) / V.theta0) - grid.field(theta2, V.view_of_var, V.pix_of_var)
-        field_est = FieldEstimate(grid, tuple(grid.field_maps(theta2)),
+        d1 = DepthMaps(tuple(np.maximum(d, 0) for d in _dense_depth(V, grid.field_maps(theta1), theta1)), conf)
+        corr2 = grid.field_maps(theta2)
+        maps2 = _dense_depth(V, corr2, theta2)
+        field_at_vars = grid.field(theta2, V.view_of_var, V.pix_of_var)
+        data_res = np.log(np.maximum(theta_data, 1e-12) / V.theta0) - field_at_vars
+        field_est = FieldEstimate(grid, tuple(corr2),
                                   tuple(model.sigma(np.asarray(c, np.float64)) for c in conf), model, data_res)
         if config.propagate_px > 0:
             # The network's error also has a short-range part the coarse field cannot hold (measured: the
@@ -599,8 +602,7 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
             sources = worst <= config.delta_2d_px
             if reverted is not None:
                 sources &= ~reverted
-            resid = np.log(np.maximum(theta2[:V.n_vars], 1e-12) / V.theta0) - grid.field(theta2, V.view_of_var,
-                                                                                        V.pix_of_var)
+            resid = np.log(np.maximum(theta2[:V.n_vars], 1e-12) / V.theta0) - field_at_vars
             propagation = _propagate_residual(V, maps2, resid, sources, config)
             stats["n_propagated"] = int(sum(int(m.sum()) for m in propagation.mask))
             timings["propagation"] = time.perf_counter() - t

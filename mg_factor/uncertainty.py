@@ -443,7 +443,7 @@ def _unpropagated_sigma(V, rel_err, propagation, sig_z) -> None:
         sig_z[v].reshape(-1)[m] = rel_err[v][m] * z0[m]
 
 
-def _propagated_sigma(V, theta, sd, reverted, propagation, depth_maps, sig_z, values=None) -> None:
+def _propagated_sigma(V, theta, sd, reverted, propagation, depth_maps, sig_z) -> None:
     """Sigma of pixels that received a propagated correction (``refine.Propagation``), in place.
 
     Such a pixel's depth is ``Z_tilde(p) exp(c_bar)``, ``c_bar`` the weighted mean log correction ``c`` of its
@@ -457,8 +457,7 @@ def _propagated_sigma(V, theta, sd, reverted, propagation, depth_maps, sig_z, va
     """
     pool_px = float(max(propagation.radius_px, 1))
     keep = ~reverted if getattr(propagation, "sources", None) is None else np.asarray(propagation.sources, bool)
-    theta = theta[:V.n_vars]
-    c = np.log(np.maximum(theta, 1e-12) / np.maximum(V.theta0, 1e-12)) if values is None else values
+    c = np.log(np.maximum(theta, 1e-12) / np.maximum(V.theta0, 1e-12))
     rel2 = (sd / np.maximum(theta, 1e-12)) ** 2
     H, W = V.hw
     for v in range(len(V.init_depth)):

@@ -7,6 +7,10 @@ Measured on a 2-core machine (defaults: stereo SGBM prediction, DIS-flow corresp
 |---|---|---|---|---|
 | GraspNet scene_0000, views 16+135, RealSense+Kinect | 43985 | 5.63 -> 4.02 | 0.700 -> 0.797 | ~3 s (8 s wall) |
 | tabletop_box, 5 coverage-sampled views (seed 0)      | 50254 | 5.01 -> 4.70 | 0.720 -> 0.762 | ~13 s (19 s wall) |
+
+(table from the uncoupled graph; with the coupled MAP graph, bench/measure_estimator.py --families --real:
+GraspNet 5.63 -> 4.01 mm, tabletop_box 5.01 -> 4.25 mm; sensor-noise calibration, 2-sigma coverage on the fused
+pixels with the sensor's noise added: 0.80 and 0.67, sigma alone 0.32 and 0.50.)
 """
 from __future__ import annotations
 
@@ -40,6 +44,13 @@ def assert_refinement_improves(report, max_refined_mm, min_refined_acc):
     assert m["refined"]["consistency_mm"] < m["scaled"]["consistency_mm"]
     # Stereo depth is metric already (metric poses): triangulation scales stay within 2 % of 1.
     assert np.allclose(report["scale"]["per_view"], 1.0, atol=0.02)
+    # Calibration against sensor depth with the sensor's own noise (from its cross-view disagreement) added:
+    # the sensor is 0.6-1.0 % of depth; counting it raises the coverage (measured 0.67 / 0.80, sigma alone
+    # 0.50 / 0.32 on tabletop_box / GraspNet)
+    cal = report["uncertainty"]["sensor_calibration"]
+    assert 0.002 < cal["sigma_sensor_rel"] < 0.02 and cal["n_pixels"] > 5000
+    assert cal["coverage_2sigma_with_sensor"] > cal["coverage_2sigma"] + 0.1
+    assert cal["coverage_2sigma_with_sensor"] > 0.6
 
 
 @pytest.mark.realdata
@@ -65,7 +76,7 @@ def test_graspnet_both_cameras(tmp_path):
 def test_tabletop_box_five_sampled_views(tmp_path):
     r = reconstruct(tmp_path, BOX, "--views", "5", "--seed", "0")
     assert len(r["views"]) == 5
-    assert_refinement_improves(r, max_refined_mm=5.0, min_refined_acc=0.74)
+    assert_refinement_improves(r, max_refined_mm=4.6, min_refined_acc=0.74)   # measured 4.25 mm
     assert "table_plane" not in r["metrics"]  # no labels, world frame is not the table
     # Correspondence budget: was ~1M raw matches and 160 s of refinement at a 1 px grid (124k now).
     # (the wall-time goals of these two runs are in bench/bench_walltime.py)

@@ -265,6 +265,27 @@ def _grasps_for_pair(p1, p2, alpha, obj_id, tree_all: cKDTree, P_all: np.ndarray
     return rows
 
 
+def check_cloud_inputs(who: str, points, object_ids, support_plane, min_points: int):
+    """Validation shared by the grasp detectors: (P0 N x 3, unit support plane or None, message or None).
+
+    A cloud with fewer than ``min_points`` finite points is not an error: it gives a message and no grasps.
+    Wrongly shaped ``object_ids`` or an invalid ``support_plane`` is an ``InputError`` naming ``who``.
+    """
+    P0 = np.asarray(points, np.float64).reshape(-1, 3)
+    if len(P0) < min_points or not np.all(np.isfinite(P0)):
+        return P0, None, f"cloud has {len(P0)} points (need >= {min_points} finite points): no grasps"
+    if object_ids is not None and np.shape(object_ids) != (len(P0),):
+        raise InputError(f"{who}: object_ids has shape {np.shape(object_ids)}, expected ({len(P0)},)")
+    plane = None
+    if support_plane is not None:
+        plane = np.asarray(support_plane, np.float64).reshape(4)
+        nn = np.linalg.norm(plane[:3])
+        if not nn > 0 or not np.all(np.isfinite(plane)):
+            raise InputError(f"{who}: support_plane must be a finite (nx, ny, nz, d) with n != 0")
+        plane = plane / nn
+    return P0, plane, None
+
+
 def generate_grasps(points: np.ndarray, object_ids: Optional[np.ndarray] = None,
                     view: Optional[np.ndarray] = None, camera_centers: Optional[np.ndarray] = None,
                     support_plane: Optional[np.ndarray] = None,
@@ -289,19 +310,12 @@ def generate_grasps(points: np.ndarray, object_ids: Optional[np.ndarray] = None,
     _check(config)
     t0 = time.perf_counter()
     msgs: list[str] = []
-    P0 = np.asarray(points, np.float64).reshape(-1, 3)
+    P0, support_plane, msg = check_cloud_inputs("generate_grasps", points, object_ids, support_plane,
+                                                config.min_object_points)
     stats: dict = {"n_points": len(P0)}
-    if len(P0) < config.min_object_points or not np.all(np.isfinite(P0)):
-        msgs.append(f"cloud has {len(P0)} points (need >= {config.min_object_points} finite points): no grasps")
+    if msg:
+        msgs.append(msg)
         return GraspSet(EMPTY.copy(), tuple(msgs), stats)
-    if object_ids is not None and np.shape(object_ids) != (len(P0),):
-        raise InputError(f"generate_grasps: object_ids has shape {np.shape(object_ids)}, expected ({len(P0)},)")
-    if support_plane is not None:
-        support_plane = np.asarray(support_plane, np.float64).reshape(4)
-        nn = np.linalg.norm(support_plane[:3])
-        if not nn > 0 or not np.all(np.isfinite(support_plane)):
-            raise InputError("generate_grasps: support_plane must be a finite (nx, ny, nz, d) with n != 0")
-        support_plane = support_plane / nn
     keep = voxel_representatives(P0, config.voxel_m)
     P = P0[keep]
     ids = (cluster_objects(P) if object_ids is None else np.asarray(object_ids, np.int64)[keep])

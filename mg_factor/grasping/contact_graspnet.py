@@ -52,7 +52,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from mg_factor.errors import InputError
-from mg_factor.grasping.antipodal import GraspSet, cluster_objects, voxel_representatives
+from mg_factor.grasping.antipodal import GraspSet, check_cloud_inputs, cluster_objects, voxel_representatives
 from mg_factor.grasping.gripper import EMPTY, GripperGeometry, below_plane, check_against_points, grasp_rows, nms
 
 PANDA_DEPTH_M = 0.1034
@@ -414,20 +414,12 @@ def detect_grasps(points: np.ndarray, object_ids: Optional[np.ndarray] = None,
     _check(config)
     t0 = time.perf_counter()
     msgs: list[str] = []
-    P0 = np.asarray(points, np.float64).reshape(-1, 3)
+    P0, plane, msg = check_cloud_inputs("detect_grasps", points, object_ids, support_plane,
+                                        config.min_object_points)
     stats: dict = {"detector": "contact-graspnet", "n_points": len(P0)}
-    if len(P0) < config.min_object_points or not np.all(np.isfinite(P0)):
-        msgs.append(f"cloud has {len(P0)} points (need >= {config.min_object_points} finite points): no grasps")
+    if msg:
+        msgs.append(msg)
         return GraspSet(EMPTY.copy(), tuple(msgs), stats)
-    if object_ids is not None and np.shape(object_ids) != (len(P0),):
-        raise InputError(f"detect_grasps: object_ids has shape {np.shape(object_ids)}, expected ({len(P0)},)")
-    plane = None
-    if support_plane is not None:
-        plane = np.asarray(support_plane, np.float64).reshape(4)
-        nn = np.linalg.norm(plane[:3])
-        if not nn > 0 or not np.all(np.isfinite(plane)):
-            raise InputError("detect_grasps: support_plane must be a finite (nx, ny, nz, d) with n != 0")
-        plane = plane / nn
     if object_ids is None:
         # without labels: the table (within 5 mm of the plane) is background, the rest DBSCAN objects
         ids0 = np.zeros(len(P0), np.int64)
