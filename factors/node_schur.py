@@ -48,33 +48,73 @@ class CoupledSystem:
     f: float
 
 
-def accumulate(terms: Sequence, n_pix: int, n_nodes: int) -> CoupledSystem:
-    """Sum J^T W J and J^T W r of ``terms`` (``linear.ResidualTerm``; var indices into [d, c], -1 = none)."""
+def _pairs(var: np.ndarray):
+    """Hessian entries of one term's rows, in row-major (row, a, b) order: (row index of H, column index of H,
+    mask over the (n, nt, nt) products) for the variables ``var`` (n, nt), -1 = none."""
+    R = np.broadcast_to(var[:, :, None], var.shape + (var.shape[1],))
+    Cc = np.broadcast_to(var[:, None, :], R.shape)
+    ok = (R >= 0) & (Cc >= 0)
+    return R[ok], Cc[ok], ok
+
+
+class SystemPattern:
+    """Sparsity structure of :func:`accumulate`'s Hessian for one set of term variables (reused by every LM
+    iteration: the structure depends only on which variables the terms touch). Summing duplicate entries
+    becomes a ``bincount`` into the CSR positions, instead of a COO -> CSR conversion per iteration."""
+
+    def __init__(self, terms: Sequence, n_pix: int, n_nodes: int):
+        n = n_pix + n_nodes
+        self.n_pix, self.n_nodes = n_pix, n_nodes
+        self.vars = [t.var.copy() for t in terms if len(t.weight)]
+        self.masks = []
+        keys = []
+        for v in self.vars:
+            r, c, ok = _pairs(v)
+            self.masks.append(ok)
+            keys.append(r.astype(np.int64) * n + c)
+        key = np.concatenate(keys) if keys else np.zeros(0, np.int64)
+        uniq, self.pos = np.unique(key, return_inverse=True)   # sorted: row-major = CSR order
+        self.nnz = len(uniq)
+        r, c = uniq // n, uniq % n
+        pix_r, pix_c = r < n_pix, c < n_pix
+        self.sel_A = np.flatnonzero(pix_r & pix_c)
+        self.sel_B = np.flatnonzero(pix_r & ~pix_c)
+        self.sel_C = np.flatnonzero(~pix_r & ~pix_c)
+        ptr = lambda rr: np.r_[0, np.cumsum(np.bincount(rr, minlength=n_pix))]
+        self.A_struct = (c[self.sel_A], ptr(r[self.sel_A]))
+        self.B_struct = (c[self.sel_B] - n_pix, ptr(r[self.sel_B]))
+        self.C_rc = (r[self.sel_C] - n_pix, c[self.sel_C] - n_pix)
+
+    def matches(self, terms: Sequence) -> bool:
+        v = [t.var for t in terms if len(t.weight)]
+        return len(v) == len(self.vars) and all(a.shape == b.shape and np.array_equal(a, b)
+                                                for a, b in zip(v, self.vars))
+
+
+def accumulate(terms: Sequence, n_pix: int, n_nodes: int, pattern: "SystemPattern | None" = None) -> CoupledSystem:
+    """Sum J^T W J and J^T W r of ``terms`` (``linear.ResidualTerm``; var indices into [d, c], -1 = none).
+
+    ``pattern``: the :class:`SystemPattern` of these terms' variables (built here when None)."""
     n = n_pix + n_nodes
-    rows, cols, vals = [], [], []
+    if pattern is None:
+        pattern = SystemPattern(terms, n_pix, n_nodes)
+    vals = []
     grad = np.zeros(n)
     f = 0.0
-    for t in terms:
-        if len(t.weight) == 0:
-            continue
+    for t, ok in zip((t for t in terms if len(t.weight)), pattern.masks):
         sw = np.sqrt(t.weight)
         Jt = t.lin.J_theta * sw[:, None, None]
         rw = t.lin.r * sw[:, None]
         f += float(np.sum(rw * rw))
-        nt = Jt.shape[2]
-        for a in range(nt):
-            va = t.var[:, a]
-            ok_a = va >= 0
-            grad += np.bincount(va[ok_a], np.einsum("nm,nm->n", Jt[:, :, a], rw)[ok_a], minlength=n)
-            for b in range(nt):
-                vb = t.var[:, b]
-                ok = ok_a & (vb >= 0)
-                rows.append(va[ok]); cols.append(vb[ok])
-                vals.append(np.einsum("nm,nm->n", Jt[:, :, a], Jt[:, :, b])[ok])
-    H = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)).tocsr()
-    A = H[:n_pix, :n_pix].tocsr()
-    B = H[:n_pix, n_pix:].tocsr()
-    C = H[n_pix:, n_pix:].toarray()
+        g = np.einsum("nma,nm->na", Jt, rw)
+        has = t.var >= 0
+        grad += np.bincount(t.var[has], g[has], minlength=n)
+        vals.append(np.einsum("nma,nmb->nab", Jt, Jt)[ok])
+    h = np.bincount(pattern.pos, np.concatenate(vals) if vals else np.zeros(0), minlength=pattern.nnz)
+    A = sp.csr_matrix((h[pattern.sel_A], *pattern.A_struct), shape=(n_pix, n_pix))
+    B = sp.csr_matrix((h[pattern.sel_B], *pattern.B_struct), shape=(n_pix, n_nodes))
+    C = np.zeros((n_nodes, n_nodes))
+    C[pattern.C_rc] = h[pattern.sel_C]
     return CoupledSystem(A, B, C, -grad[:n_pix], -grad[n_pix:], f)
 
 
@@ -89,46 +129,82 @@ def _runs(component: np.ndarray):
     return starts, np.diff(np.r_[starts, n])
 
 
+class BlockPattern:
+    """Index arrays of :class:`PixelBlock` for one CSR structure of ``A`` and one ``component`` labelling,
+    computed once and reused while the structure is unchanged (every LM iteration of one solve)."""
+
+    def __init__(self, indices: np.ndarray, indptr: np.ndarray, component: np.ndarray):
+        n = len(indptr) - 1
+        self.n = n
+        self.indices, self.indptr = indices, indptr
+        starts, sizes = _runs(component)
+        self.starts = starts
+        self.big = [(int(a), int(b)) for a, b in zip(starts, sizes) if b > MAX_DENSE_COMPONENT]
+        block_of = np.repeat(np.arange(len(starts)), sizes)
+        local = np.arange(n) - starts[block_of]
+        row = np.repeat(np.arange(n), np.diff(indptr))
+        col = indices
+        if np.any(block_of[row] != block_of[col]):
+            raise ValueError("PixelBlock: A couples variables of different components")
+        diag = np.flatnonzero(row == col)
+        self.diag_pos = diag if len(diag) == n else None
+        self.groups = []            # (size, blocks, positions in A.data, flat positions in the batch)
+        out_r, out_c = [], []
+        for sz in np.unique(sizes[sizes <= MAX_DENSE_COMPONENT]):
+            bs = np.flatnonzero(sizes == sz)
+            pos = np.full(len(starts), -1)
+            pos[bs] = np.arange(len(bs))
+            sel = np.flatnonzero(pos[block_of[row]] >= 0)
+            dest = (pos[block_of[row[sel]]] * sz + local[row[sel]]) * sz + local[col[sel]]
+            self.groups.append((int(sz), bs, sel, dest))
+            r0 = starts[bs][:, None, None] + np.arange(sz)[None, :, None]
+            c0 = starts[bs][:, None, None] + np.arange(sz)[None, None, :]
+            out_r.append(np.broadcast_to(r0, (len(bs), sz, sz)).ravel())
+            out_c.append(np.broadcast_to(c0, (len(bs), sz, sz)).ravel())
+        cat = lambda xs: np.concatenate(xs) if xs else np.zeros(0, np.int64)
+        r, c = cat(out_r), cat(out_c)
+        self.inv_perm = np.lexsort((c, r))                      # batch order -> CSR order
+        self.inv_indices = c[self.inv_perm]
+        self.inv_indptr = np.r_[0, np.cumsum(np.bincount(r, minlength=n))]
+
+    def matches(self, A: sp.csr_matrix) -> bool:
+        return (A.shape[0] == self.n and len(A.indices) == len(self.indices)
+                and np.array_equal(A.indptr, self.indptr) and np.array_equal(A.indices, self.indices))
+
+
 class PixelBlock:
     """Solves with the block-diagonal pixel block ``A`` (blocks: contiguous runs of ``component``).
 
     Small blocks: batched dense Cholesky inverses, kept as one sparse matrix ``small_inv`` (zero on the rows
     of large blocks). Large blocks: sparse LU each. A block that is not positive definite is a
-    ``DegenerateError`` naming a variable.
+    ``DegenerateError`` naming a variable. ``pattern``: a :class:`BlockPattern` of ``A``'s structure (built
+    here when None or when it does not match).
     """
 
-    def __init__(self, A: sp.csr_matrix, component: np.ndarray, describe=None):
+    def __init__(self, A: sp.csr_matrix, component: np.ndarray, describe=None, pattern: "BlockPattern | None" = None):
+        A = A.tocsr()
+        if not A.has_sorted_indices:
+            A.sort_indices()
+        if pattern is None or not pattern.matches(A):
+            pattern = BlockPattern(A.indices, A.indptr, component)
+        self.pattern = pattern
         n = A.shape[0]
-        starts, sizes = _runs(component)
         self.n = n
-        self.big = [(int(a), int(b)) for a, b in zip(starts, sizes) if b > MAX_DENSE_COMPONENT]
-        block_of = np.repeat(np.arange(len(starts)), sizes)
-        local = np.arange(n) - starts[block_of]
-        coo = A.tocoo()
-        if np.any(block_of[coo.row] != block_of[coo.col]):
-            raise ValueError("PixelBlock: A couples variables of different components")
-        out_r, out_c, out_v = [], [], []
-        for s in np.unique(sizes[sizes <= MAX_DENSE_COMPONENT]):
-            bs = np.flatnonzero(sizes == s)
-            pos = np.full(len(starts), -1)
-            pos[bs] = np.arange(len(bs))
-            sel = pos[block_of[coo.row]] >= 0
-            M = np.zeros((len(bs), s, s))
-            M[pos[block_of[coo.row[sel]]], local[coo.row[sel]], local[coo.col[sel]]] = coo.data[sel]
+        self.big = pattern.big
+        vals = []
+        for sz, bs, sel, dest in pattern.groups:
+            M = np.zeros(len(bs) * sz * sz)
+            M[dest] = A.data[sel]
+            M = M.reshape(len(bs), sz, sz)
             try:
                 L = np.linalg.cholesky(M)
             except np.linalg.LinAlgError:
-                bad = next(b for b in bs if np.any(np.linalg.eigvalsh(M[pos[b]]) <= 0))
-                self._singular(int(starts[bad]), describe)
+                bad = next(b for i, b in enumerate(bs) if np.any(np.linalg.eigvalsh(M[i]) <= 0))
+                self._singular(int(pattern.starts[bad]), describe)
             Li = np.linalg.inv(L)
-            Minv = np.swapaxes(Li, 1, 2) @ Li
-            r0 = starts[bs][:, None, None] + np.arange(s)[None, :, None]
-            c0 = starts[bs][:, None, None] + np.arange(s)[None, None, :]
-            out_r.append(np.broadcast_to(r0, Minv.shape).ravel())
-            out_c.append(np.broadcast_to(c0, Minv.shape).ravel())
-            out_v.append(Minv.ravel())
-        cat = lambda xs, dt=float: np.concatenate(xs) if xs else np.zeros(0, dt)
-        self.small_inv = sp.csr_matrix((cat(out_v), (cat(out_r, int), cat(out_c, int))), shape=(n, n))
+            vals.append((np.swapaxes(Li, 1, 2) @ Li).ravel())
+        data = np.concatenate(vals)[pattern.inv_perm] if vals else np.zeros(0)
+        self.small_inv = sp.csr_matrix((data, pattern.inv_indices, pattern.inv_indptr), shape=(n, n))
         self.lu = []
         for a, s in self.big:
             blk = A[a:a + s, a:a + s].tocsc()
@@ -201,17 +277,48 @@ def _eliminate(graph, K: int):
                               f"{str(exc).splitlines()[0]})") from exc
 
 
-def solve(system: CoupledSystem, component: np.ndarray, lam_d, lam_c, dim: int = 16, describe=None,
-          min_diag: float = 1e-12):
-    """Levenberg-Marquardt step (H_kk += lam (H_kk + min_diag) + min_diag): (dd (n_pix,), dc (n_nodes,))."""
-    A = system.A.copy()
-    dA = A.diagonal()
+@dataclass
+class PatternCache:
+    """Sparsity patterns reused across the LM iterations of one coupled solve (the terms' variables and
+    so the structure of ``A`` do not change between iterations)."""
+
+    system: "SystemPattern | None" = None
+    block: "BlockPattern | None" = None
+
+    def system_pattern(self, terms: Sequence, n_pix: int, n_nodes: int) -> SystemPattern:
+        if self.system is None or not self.system.matches(terms):
+            self.system = SystemPattern(terms, n_pix, n_nodes)
+        return self.system
+
+
+def _damped_pixel_block(A: sp.csr_matrix, new_diag: np.ndarray, pattern: "BlockPattern | None") -> sp.csr_matrix:
+    A = A.copy()
+    if pattern is not None and pattern.diag_pos is not None and pattern.matches(A):
+        A.data[pattern.diag_pos] = new_diag
+    else:
+        A.setdiag(new_diag)
+    return A
+
+
+NODE_KEY_DIM = 32
+"""Field nodes per GTSAM key of the node system. Fewer, larger keys cut the Python-side factor construction
+(one HessianFactor per non-zero key pair) and GTSAM's per-key overhead: measured on an 850-node system
+(5 views), factor construction plus elimination took 110 ms at 32 nodes per key against 260 ms at 16."""
+
+
+def solve(system: CoupledSystem, component: np.ndarray, lam_d, lam_c, dim: int = NODE_KEY_DIM, describe=None,
+          min_diag: float = 1e-12, cache: "PatternCache | None" = None):
+    """Levenberg-Marquardt step (H_kk += lam (H_kk + min_diag) + min_diag): (dd (n_pix,), dc (n_nodes,)).
+    ``cache``: patterns kept between the calls of one LM solve (optional)."""
+    dA = system.A.diagonal()
     if np.any(dA <= 0):
         i = int(np.flatnonzero(dA <= 0)[0])
         raise DegenerateError(f"refinement: a variable without information (no factor with a non-zero weight "
                               f"sees it): {describe(i) if describe else i}")
-    A.setdiag(dA + np.asarray(lam_d) * (dA + min_diag) + min_diag)
-    blk = PixelBlock(A, component, describe)
+    cache = cache if cache is not None else PatternCache()
+    A = _damped_pixel_block(system.A, dA + np.asarray(lam_d) * (dA + min_diag) + min_diag, cache.block)
+    blk = PixelBlock(A, component, describe, cache.block)
+    cache.block = blk.pattern
     C = system.C.copy()
     dC = np.diag(C).copy()
     C[np.diag_indices_from(C)] = dC + lam_c * (dC + min_diag) + min_diag
@@ -225,7 +332,7 @@ def solve(system: CoupledSystem, component: np.ndarray, lam_d, lam_c, dim: int =
     return dd, dc
 
 
-def marginals(system: CoupledSystem, component: np.ndarray, diag_Ainv: np.ndarray, dim: int = 16,
+def marginals(system: CoupledSystem, component: np.ndarray, diag_Ainv: np.ndarray, dim: int = NODE_KEY_DIM,
               min_diag: float = 1e-12):
     """Marginal variances of the depths (n_pix,) and the node covariance Sigma_cc (n_nodes, n_nodes) of the
     undamped system (unit variance factor). ``diag_Ainv``: diagonal of A^-1 (from GTSAM's selected inversion

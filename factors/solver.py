@@ -488,12 +488,13 @@ def _block_step(graph, terms, act_var, pack_comp, lam, groups, priors, solver, r
 
 def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, poses: list,
                         settings: LMSettings, groups: Optional[np.ndarray], solver: str = "gtsam",
-                        log=None):
+                        log=None, patterns: Optional[node_schur.PatternCache] = None):
     """Minimise Stage ``stage`` (1 or 2) from (theta, poses); returns (theta, poses, StageReport).
 
     ``groups`` (n_vars,) labels independent variable groups (None or free poses = one group). Each
     iteration only the correspondences and variables of still-active groups are linearised and solved.
     ``solver`` = 'gtsam' (GTSAM elimination; the product path) or 'scipy' (benchmark reference).
+    ``patterns``: coupled graph, sparsity patterns to reuse (e.g. across the passes of one refinement).
     """
     t0 = time.perf_counter()
     rep = StageReport()
@@ -516,6 +517,7 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
     active = np.ones(G, bool)
     it = 0
     schur = graph.free_poses and stage == 2 and solver == "gtsam"
+    patterns = patterns if patterns is not None else node_schur.PatternCache()  # reused across iterations
     for it in range(1, settings.max_iterations + 1):
         act_var = active[groups]
         rows = active[groups[owner_blocks]]
@@ -525,9 +527,10 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
             # Coupled graph: the per-pixel depths eliminate onto the field nodes in closed form, GTSAM
             # eliminates the node system (factors.node_schur)
             ts = time.perf_counter()
-            system = node_schur.accumulate(terms, V.n_vars, graph.coupling.n_nodes)
+            pat = patterns.system_pattern(terms, V.n_vars, graph.coupling.n_nodes)
+            system = node_schur.accumulate(terms, V.n_vars, graph.coupling.n_nodes, pat)
             dd, dc = node_schur.solve(system, V.component, lam[groups][:V.n_vars], float(lam[0]),
-                                      graph.layout.dim, graph.describe_var)
+                                      describe=graph.describe_var, cache=patterns)
             dx, dp = np.r_[dd, dc], np.zeros((0, 6))
             rep.seconds_linear_solve += time.perf_counter() - ts
         elif schur:

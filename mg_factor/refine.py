@@ -61,6 +61,7 @@ from mg_factor.errors import DegenerateError, InputError
 from mg_factor.factors import solver as fsolver
 from mg_factor.factors.consistency import stage2_linearize
 from mg_factor.factors.coupling import CoupledLogDepthPrior, CorrectionGrid
+from mg_factor.factors.node_schur import PatternCache
 from mg_factor.factors.prior import LogDepthPrior, fit_confidence_sigma
 from mg_factor.factors.variables import (PixelVariables, SuperpixelVariables, build_observations,
                                          region_labels)
@@ -517,6 +518,7 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
             idx, w = grid.weights(V.view_of_var, V.pix_of_var)
             cprior = CoupledLogDepthPrior(np.log(V.theta0), prior.sigma, config.prior_huber_k, idx, w)
             theta_data = theta1
+            patterns = PatternCache()   # one sparsity structure for every coupled pass
             theta1 = np.r_[theta1, np.zeros(grid.n_nodes)]
             for refit in range(1 + config.prior_refits):
                 if refit:
@@ -524,7 +526,8 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
                                                     grid.field(theta1, V.view_of_var, V.pix_of_var))
                     cprior = cprior.with_sigma(prior.sigma)
                 graph1 = graph1.with_coupling(grid, cprior.scaled(s1))
-                passes.append(fsolver.levenberg_marquardt(graph1, 1, theta1, poses1, settings1, None, config.solver))
+                passes.append(fsolver.levenberg_marquardt(graph1, 1, theta1, poses1, settings1, None, config.solver,
+                                                          patterns=patterns))
                 theta1, poses1 = passes[-1][0], passes[-1][1]
             graph = graph.with_coupling(grid, cprior.scaled(s2))
             stats["prior_model"].update({"refitted": model.as_dict(), "grid_nodes": int(grid.n_nodes),

@@ -612,7 +612,7 @@ def depth_sigmas(result, config: UncertaintyConfig = UncertaintyConfig()) -> Dep
         from mg_factor.factors import node_schur
         var_h, Sig_cc = node_schur.marginals(node_schur.accumulate(terms, V.n_vars, graph.coupling.n_nodes),
                                              V.component, _pixel_block_inverse_diag(graph, terms, config),
-                                             graph.layout.dim, config.min_information)
+                                             min_diag=config.min_information)
     else:
         gfg, layout, slot, _, _ = _information_graph(graph, theta, poses, config.min_information, terms)
         bn = linear.eliminate(gfg, layout, graph.describe_key)

@@ -147,3 +147,28 @@ def test_six_scene_batch_on_two_worker_local_cluster(tmp_path):
     s = run_batch(parse_source("synthetic:6"), out, TINY, ex)
     assert time.perf_counter() - t < 5.0
     assert (s["n_skipped"], s["n_workers"]) == (6, 0)
+
+
+def test_batch_cli_passes_family_matcher_and_pose_sigma(tmp_path, monkeypatch):
+    import math
+
+    import mg_factor.apps.batch as batch
+    from mg_factor.cli import main
+
+    seen = {}
+
+    def fake_run_batch(tasks, out, cfg, ex):
+        seen["cfg"] = cfg
+        return {"n_scenes": 0, "n_ok": 0, "n_skipped": 0, "n_failed": 0, "wall_s": 0.0, "scenes_per_hour": 0.0,
+                "scenes": []}
+
+    monkeypatch.setattr(batch, "run_batch", fake_run_batch)
+    assert main(["batch", "synthetic:1", "--out", str(tmp_path / "b"), "--family", "warp_bias", "--matcher",
+                 "ground_truth", "--frontend-matcher", "disparity", "--pose-sigma", "0.5", "5", "--quiet"]) == 0
+    cfg = seen["cfg"]
+    assert (cfg.family, cfg.matcher, cfg.frontend_matcher) == ("warp_bias", "ground_truth", "disparity")
+    assert cfg.pose_sigma == pytest.approx((math.radians(0.5), 0.005))
+    # the hash follows the new settings: a batch with another family reruns its synthetic scenes
+    task = SceneTask("a", "synthetic", seed=0)
+    assert cfg.task_hash(task) != replace(cfg, family=None).task_hash(task)
+    assert main(["batch", "synthetic:1", "--out", str(tmp_path / "b"), "--pose-sigma", "0", "5"]) == 2

@@ -27,6 +27,7 @@ import gc
 import hashlib
 import io
 import json
+import math
 import os
 import re
 import resource
@@ -560,8 +561,22 @@ def _size(text: str) -> tuple:
     return int(m[1]), int(m[2])
 
 
+def _positive_float(text: str) -> float:
+    import argparse
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a number") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"'{text}' must be a finite number > 0")
+    return v
+
+
 def add_batch_parser(sub) -> None:
     """Register ``mg-factor batch``."""
+    from mg_factor.frontends.simulator import FAMILIES
+
     d = BatchConfig()
     b = sub.add_parser("batch", help="many scenes (synthetic:N, a GraspNet-1Billion root, a folder or list of "
                        "capture folders) as Dask tasks; resumable; DIR/summary.{csv,json,md}")
@@ -581,6 +596,15 @@ def add_batch_parser(sub) -> None:
                    help="synthetic image size (default: 512x288)")
     b.add_argument("--preset", default=d.preset, choices=["smooth", "pixel_noise"],
                    help="synthetic simulator preset (default: %(default)s)")
+    b.add_argument("--family", default=None, choices=[*FAMILIES, "random"],
+                   help="synthetic front-end error family (docs/simulator.md); overrides --preset; 'random' draws "
+                        "the family per seed")
+    b.add_argument("--matcher", default=d.matcher, choices=["dense", "ground_truth"],
+                   help="synthetic correspondences (default: %(default)s)")
+    b.add_argument("--frontend-matcher", default=d.frontend_matcher, choices=["flow", "disparity"],
+                   help="capture stereo correspondences (default: %(default)s)")
+    b.add_argument("--pose-sigma", nargs=2, type=_positive_float, metavar=("ROT_DEG", "TRANS_MM"), default=None,
+                   help="refine the poses jointly with these prior sigmas; default: poses fixed")
     b.add_argument("--plots", action="store_true", help="write the figures per scene (default off)")
     b.add_argument("--compress", action="store_true", help="deflate the .npz outputs (default off)")
     b.add_argument("--scheduler", default=None,
@@ -601,8 +625,11 @@ def cmd_batch(args) -> int:
         except ValueError:
             raise InputError(f"--view-ids '{args.view_ids}' is not a comma-separated list of integers") from None
     cfg = BatchConfig(n_views=args.views, view_ids=ids, view_seed=args.seed, long_side_px=args.long_side,
-                      synthetic_size=tuple(args.synthetic_size), preset=args.preset, plots=args.plots,
-                      compress=args.compress)
+                      synthetic_size=tuple(args.synthetic_size), preset=args.preset, family=args.family,
+                      matcher=args.matcher, frontend_matcher=args.frontend_matcher,
+                      pose_sigma=None if args.pose_sigma is None else
+                      (math.radians(args.pose_sigma[0]), args.pose_sigma[1] / 1000.0),
+                      plots=args.plots, compress=args.compress)
     tasks = parse_source(args.source, args.scenes, args.split, tuple(dict.fromkeys(args.camera)))
     summary = run_batch(tasks, args.out, cfg, ExecutorConfig(scheduler=args.scheduler, n_workers=args.workers,
                                                              progress=not args.quiet))
