@@ -19,7 +19,8 @@ A grasp is removed when
 * its contacts are uncertain (``uncertain_contacts``): the points a finger meets first are those within
   ``contact_band_m`` of the extreme closing coordinate on each side (smallest y for the left finger, largest y
   for the right); the contact sigma of a side is the median sigma of its patch, and the grasp's is the larger
-  of the two sides. It must not exceed ``max_contact_sigma_m``.
+  of the two sides. It must not exceed ``max_contact_sigma_m`` (default 0.1 m, a sanity bound only: every
+  tighter threshold measured, 5-50 mm, lowered grasp AP on some simulator family, see the field).
 
 Points with sigma = 0 (unknown) are ignored for the sigma statistic; a grasp whose contact patches have no
 known sigma is marked ``sigma_unknown`` and kept unless ``reject_unknown_sigma``.
@@ -51,9 +52,14 @@ class GraspFilterConfig:
     """Minimum number of cloud points inside the closing region (default 20). graspnetAPI calls a grasp empty
     below 10 points on its 5-8 mm voxelised cloud; the default fused cloud (2 mm merge voxel) is denser, and
     20 points is about 0.8 cm^2 of observed surface."""
-    max_contact_sigma_m: float = 0.005
+    max_contact_sigma_m: float = 0.1
     """Largest allowed contact sigma (median sigma of a finger's contact patch, worse side), metres (default
-    0.005: at 2 sigma = 1 cm the contact could lie a finger width -- graspnetAPI's 0.01 m -- off)."""
+    0.1, the gripper's largest opening: a contact known no better than that says nothing about where the
+    finger lands). Not tighter because contact sigma does not predict failure: contact patches lie at the
+    objects' silhouettes, where the calibrated sigma spans the depth jump, yet the jaws still close on the
+    surface. Measured on the AB cloud (``bench/measure_grasps.py``, 8 simulator families, seeds 0-2, 5 views):
+    5 mm lowered AP by 42.6 points on pixel_noise, 20 mm by 5.1 on weak_conf, 50 mm by 1.1 on weak_conf.
+    Use ``mg_factor.grasping.selection.rank_by_sigma`` (support weighted by sigma) instead."""
     contact_band_m: float = 0.005
     """Thickness of each finger's contact patch along the closing direction y, metres (default 0.005)."""
     depth_base_m: float = 0.02
@@ -174,24 +180,7 @@ def _contact_sigma(y: np.ndarray, s: np.ndarray, band: float) -> tuple[float, fl
     return out[0], out[1]
 
 
-def filter_grasps(grasps: np.ndarray, cloud: FusedCloud, config: GraspFilterConfig = GraspFilterConfig(),
-                  T_cloud_grasps: Optional[np.ndarray] = None) -> GraspFilterResult:
-    """Filter grasps by the support and uncertainty of the cloud inside their closing regions.
-
-    Args:
-        grasps: N x 17 GraspGroup array, in the cloud's frame unless ``T_cloud_grasps`` is given.
-        cloud: fused cloud (points, sigma).
-        config: thresholds.
-        T_cloud_grasps: optional 4x4 rigid transform from the grasps' frame (e.g. a camera) to the cloud's
-            (world) frame, e.g. that camera's ``T_world_cam``.
-    """
-    from scipy.spatial import cKDTree  # here, not at import: the CLI imports this module to build its parser
-
-    from mg_factor.types import check_rigid
-
-    # In-memory arrays may come from other grippers: only absurd (unit-error) widths are refused here;
-    # GraspGroup files (load_grasps) are held to graspnetAPI's 0.1 m.
-    g = check_grasp_array(grasps, tol=config.rotation_tol, max_width_m=1.0)
+def _check_config(config: GraspFilterConfig) -> None:
     # Written so that NaN fails every test (NaN < 0 is False and would pass a plain "< 0" check).
     checks = {"min_points": config.min_points >= 0, "max_contact_sigma_m": 0 < config.max_contact_sigma_m < np.inf,
               "contact_band_m": 0 <= config.contact_band_m < np.inf, "depth_base_m": 0 <= config.depth_base_m < 1,
@@ -200,6 +189,16 @@ def filter_grasps(grasps: np.ndarray, cloud: FusedCloud, config: GraspFilterConf
     if bad:
         raise InputError(f"GraspFilterConfig: field(s) {', '.join(f'{k} = {getattr(config, k)!r}' for k in bad)} out of "
                          "range (min_points >= 0, 0 < max_contact_sigma_m, 0 <= contact_band_m, all finite)")
+
+
+def _closing_regions(g: np.ndarray, cloud: FusedCloud, config: GraspFilterConfig,
+                     T_cloud_grasps: Optional[np.ndarray] = None) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per grasp of a checked N x 17 array: (indices of the cloud points inside its closing region, their
+    gripper coordinates)."""
+    from scipy.spatial import cKDTree  # here, not at import: the CLI imports this module to build its parser
+
+    from mg_factor.types import check_rigid
+
     n = len(g)
     R = g[:, 4:13].reshape(-1, 3, 3)
     t = g[:, 13:16]
@@ -213,19 +212,50 @@ def filter_grasps(grasps: np.ndarray, cloud: FusedCloud, config: GraspFilterConf
     # Ball around each closing box (centre on the approach axis) to pre-select candidate points.
     centre = t + R[:, :, 0] * ((x0 + x1) / 2)[:, None]
     radius = 0.5 * np.sqrt((x1 - x0) ** 2 + width ** 2 + height ** 2) + 1e-9
-
-    n_points = np.zeros(n, np.int64)
-    csig = np.full((n, 2), np.nan)
-    reasons = []
     tree = cKDTree(cloud.points) if len(cloud) else None
     cand = tree.query_ball_point(centre, radius, workers=-1) if (tree is not None and n) else [[] for _ in range(n)]
+    out = []
     for k in range(n):
         idx = np.asarray(cand[k], dtype=np.int64)
+        q = np.zeros((0, 3))
         if len(idx):
             q = (cloud.points[idx] - t[k]) @ R[k]          # gripper coordinates (graspnetAPI: (p - t) @ R)
             inside = ((q[:, 0] > x0) & (q[:, 0] < x1[k]) & (np.abs(q[:, 1]) <= width[k] / 2)
                       & (np.abs(q[:, 2]) < height[k] / 2))
             q, idx = q[inside], idx[inside]
+        out.append((idx, q))
+    return out
+
+
+def closing_region_points(grasps: np.ndarray, cloud: FusedCloud, config: GraspFilterConfig = GraspFilterConfig(),
+                          T_cloud_grasps: Optional[np.ndarray] = None) -> list[np.ndarray]:
+    """Indices of the cloud points inside each grasp's closing region (the module docstring's box; depth
+    base and height from ``config``)."""
+    g = check_grasp_array(grasps, tol=config.rotation_tol, max_width_m=1.0)
+    _check_config(config)
+    return [idx for idx, _ in _closing_regions(g, cloud, config, T_cloud_grasps)]
+
+
+def filter_grasps(grasps: np.ndarray, cloud: FusedCloud, config: GraspFilterConfig = GraspFilterConfig(),
+                  T_cloud_grasps: Optional[np.ndarray] = None) -> GraspFilterResult:
+    """Filter grasps by the support and uncertainty of the cloud inside their closing regions.
+
+    Args:
+        grasps: N x 17 GraspGroup array, in the cloud's frame unless ``T_cloud_grasps`` is given.
+        cloud: fused cloud (points, sigma).
+        config: thresholds.
+        T_cloud_grasps: optional 4x4 rigid transform from the grasps' frame (e.g. a camera) to the cloud's
+            (world) frame, e.g. that camera's ``T_world_cam``.
+    """
+    # In-memory arrays may come from other grippers: only absurd (unit-error) widths are refused here;
+    # GraspGroup files (load_grasps) are held to graspnetAPI's 0.1 m.
+    g = check_grasp_array(grasps, tol=config.rotation_tol, max_width_m=1.0)
+    _check_config(config)
+    n = len(g)
+    n_points = np.zeros(n, np.int64)
+    csig = np.full((n, 2), np.nan)
+    reasons = []
+    for k, (idx, q) in enumerate(_closing_regions(g, cloud, config, T_cloud_grasps)):
         n_points[k] = len(idx)
         if len(idx) < max(config.min_points, 1):
             reasons.append("too_few_points")

@@ -220,25 +220,52 @@ def test_cli_grasps_on_empty_cloud_writes_empty_group(tmp_path, capsys):
 
 def test_sigma_ranking_moves_uncertain_contacts_down():
     from mg_factor.grasping.selection import SigmaRankConfig, filter_by_sigma, rank_by_sigma
+    from mg_factor.grasps import GraspFilterConfig, filter_grasps
 
     P = cube_points()
     g = generate_grasps(P, np.ones(len(P), np.int64), support_plane=PLANE).grasps
     R = g[:, 4:13].reshape(-1, 3, 3)
     along_y = np.abs(R[:, 1, 1]) > 0.9                      # closing on the y = +-2 cm faces
     assert along_y.any() and (~along_y).any()
-    sigma = np.full(len(P), 0.001)
-    sigma[np.abs(P[:, 1]) > CUBE / 2 - 1e-9] = 0.01          # the y faces are badly observed
     n = len(P)
+    # Uniform sigma: n_eff = n_points / (1 + (sigma / 3 mm)^2), score' = score (1 - exp(-n_eff / 160)).
+    n_pts = filter_grasps(g, FusedCloud(P, np.full((n, 3), 128), np.zeros(n), np.zeros(n), np.zeros((n, 2))),
+                          GraspFilterConfig(min_points=1)).n_points
+    assert n_pts.min() > 0
+    for s_m in (0.001, 0.006):
+        cloud = FusedCloud(P, np.full((n, 3), 128), np.full(n, s_m), np.zeros(n), np.zeros((n, 2)), ("v0",))
+        want = g[:, 0] * (1 - np.exp(-n_pts / (1 + (s_m / 0.003) ** 2) / 160))
+        np.testing.assert_allclose(rank_by_sigma(g, cloud)[:, 0], np.sort(want)[::-1])
+    # The y faces badly observed (10 mm): grasps closing on them lose support weight.
+    yface = np.abs(P[:, 1]) > CUBE / 2 - 1e-9
+    sigma = np.where(yface, 0.01, 0.001)
     cloud = FusedCloud(P, np.full((n, 3), 128), sigma, np.zeros(n), np.zeros((n, 2)), ("v0",))
+
+    def count(mask):
+        m = int(mask.sum())
+        return filter_grasps(g, FusedCloud(P[mask], np.full((m, 3), 128), np.zeros(m), np.zeros(m),
+                                           np.zeros((m, 2))), GraspFilterConfig(min_points=0)).n_points
+
+    n_eff = count(~yface) / (1 + (1 / 3) ** 2) + count(yface) / (1 + (10 / 3) ** 2)
+
+    def by_input(ranked):          # each output row's score, in the input's order (rows match on columns 1-16)
+        j = [int(np.flatnonzero(np.all(np.isclose(ranked[:, 1:], row[1:]), axis=1))[0]) for row in g]
+        return ranked[j, 0]
+
     ranked = rank_by_sigma(g, cloud)
-    Rr = ranked[:, 4:13].reshape(-1, 3, 3)
-    k = int((~along_y).sum())
-    assert np.all(np.abs(Rr[:k, 1, 1]) < 0.9) and np.all(np.abs(Rr[k:, 1, 1]) > 0.9)
-    # discount 1 / (1 + (10 mm / 3 mm)^2) on the uncertain ones, 1 / (1 + (1/3)^2) on the others
-    np.testing.assert_allclose(np.sort(ranked[k:, 0])[::-1], np.sort(g[along_y, 0])[::-1] / (1 + (10 / 3) ** 2))
-    np.testing.assert_allclose(np.sort(ranked[:k, 0])[::-1], np.sort(g[~along_y, 0])[::-1] / (1 + (1 / 3) ** 2))
-    kept = filter_by_sigma(g, cloud)
-    assert len(kept) == k
+    factor = by_input(ranked) / g[:, 0]
+    np.testing.assert_allclose(factor, 1 - np.exp(-n_eff / 160))
+    uniform = 1 - np.exp(-n_pts / (1 + (1 / 3) ** 2) / 160)      # every point at 1 mm
+    assert np.all(factor[along_y] < uniform[along_y] - 0.05) and factor[along_y].mean() < factor[~along_y].mean()
+    # The optional contact-sigma discount: 1 / (1 + (10 / 3)^2) more on the uncertain ones.
+    both = by_input(rank_by_sigma(g, cloud, SigmaRankConfig(contact_sigma_ref_m=0.003))) / by_input(ranked)
+    np.testing.assert_allclose(both[along_y], 1 / (1 + (10 / 3) ** 2))
+    np.testing.assert_allclose(both[~along_y], 1 / (1 + (1 / 3) ** 2))
+    # The filter's default contact bound (0.1 m) keeps them all; a 5 mm bound removes the y closings.
+    assert len(filter_by_sigma(g, cloud)) == len(g)
+    assert len(filter_by_sigma(g, cloud, GraspFilterConfig(max_contact_sigma_m=0.005))) == int((~along_y).sum())
     assert rank_by_sigma(np.zeros((0, 17)), cloud).shape == (0, 17)
-    with pytest.raises(Exception):
-        rank_by_sigma(g, cloud, SigmaRankConfig(sigma_ref_m=0))
+    for bad in (SigmaRankConfig(sigma_ref_m=0), SigmaRankConfig(support_ref_points=float("nan")),
+                SigmaRankConfig(contact_sigma_ref_m=-1.0)):
+        with pytest.raises(Exception, match="SigmaRankConfig"):
+            rank_by_sigma(g, cloud, bad)

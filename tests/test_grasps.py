@@ -70,18 +70,21 @@ def test_low_sigma_kept_empty_and_uncertain_removed(tmp_path):
         top_grasp(x=0.3),                         # empty space -> removed
         top_grasp(x=0.3, width=0.2, depth=0.04),  # wide, deep, still empty
     ])
-    res = filter_grasps(grasps, cloud)
+    strict = GraspFilterConfig(max_contact_sigma_m=0.005)
+    res = filter_grasps(grasps, cloud, strict)
     assert res.reasons == ("uncertain_contacts", "kept", "too_few_points", "too_few_points")
     assert res.keep.tolist() == [False, True, False, False]
     np.testing.assert_allclose(res.contact_sigma_m[0], [0.001, 0.02])
     np.testing.assert_allclose(res.contact_sigma_m[1], [0.001, 0.001])     # the uncertain top is not a contact
     assert res.n_points[2] == 0
-    # Looser threshold keeps the first; stricter min_points removes the second.
+    # Looser thresholds keep the first (the default 0.1 m is a sanity bound); stricter min_points removes the
+    # second.
     assert filter_grasps(grasps, cloud, GraspFilterConfig(max_contact_sigma_m=0.03)).keep[0]
+    assert filter_grasps(grasps, cloud).keep.tolist() == [True, True, False, False]
     assert not filter_grasps(grasps, cloud, GraspFilterConfig(min_points=10 ** 6)).keep[1]
     # Files: kept rows (.npy, dtype preserved) and the reason table.
     out = tmp_path / "kept.npy"
-    write_filter_outputs(out, filter_grasps(grasps.astype(np.float32), cloud))
+    write_filter_outputs(out, filter_grasps(grasps.astype(np.float32), cloud, strict))
     kept = np.load(out)
     assert kept.dtype == np.float32 and kept.shape == (1, 17) and np.allclose(kept[0], grasps[1])
     rows = list(csv.DictReader(open(reasons_path(out))))

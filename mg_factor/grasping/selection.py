@@ -1,47 +1,86 @@
-"""Uncertainty-aware grasp selection: filter (``mg_factor.grasps.filter_grasps``) or rank by contact sigma.
+"""Uncertainty-aware grasp selection: filter (``mg_factor.grasps.filter_grasps``) or rank by sigma-weighted support.
 
-Ranking discounts each grasp's score by the uncertainty of what its fingers will touch::
+Ranking multiplies each grasp's score by the chance that its closing region really holds surface to close
+on, estimated from the cloud points inside it (``mg_factor.grasps`` docstring: the box the fingers sweep)::
 
-    score' = score / (1 + (sigma_c / sigma_ref)^2)
+    n_eff  = sum_i 1 / (1 + (sigma_i / sigma_ref)^2)        (points of unknown sigma, 0, count 1)
+    score' = score * (1 - exp(-n_eff / n_ref))
 
-with sigma_c the contact sigma of ``filter_grasps`` (the median sigma of each finger's contact patch, worse
-side) and ``sigma_ref`` (default 3 mm) the sigma at which the score halves. Grasps whose patches have no
-known sigma keep their score. Nothing is removed; the order changes, so the top-k an evaluation (or a robot)
-takes prefers well-observed contacts.
+A point counts half when its sigma equals ``sigma_ref`` (default 3 mm, the generator's smallest finger
+clearance ``AntipodalConfig.min_clearance_m``: beyond it the point may lie in the finger's path rather than
+between the fingers). ``n_ref`` (default 160) is graspnetAPI's empty-grasp test carried over to the fused
+cloud: it needs 10 model points at its 8 mm voxel between the fingers, about 6.4 cm^2 of surface, which is
+160 points at the default 2 mm fusion merge voxel. Grasps on well-observed surfaces keep their score
+(n_eff >> n_ref); grasps whose fingers would close on a few, uncertain points fall back. Nothing is
+removed; the order changes, so the top-k an evaluation (or a robot) takes prefers supported contacts.
+
+Why support and not the contact patch's sigma: the contact patches lie at the objects' silhouettes,
+where the calibrated sigma spans the depth jump while the jaws still close on the surface, so contact
+sigma separates failing from succeeding grasps barely better than chance, and discounting by it
+(``contact_sigma_ref_m``, off by default) lowered AP on the smooth family (measured, docs/grasps.md).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Optional
 
 import numpy as np
 
 from mg_factor.errors import InputError
-from mg_factor.grasps import GraspFilterConfig, filter_grasps
+from mg_factor.grasps import GraspFilterConfig, closing_region_points, filter_grasps
 
 
 @dataclass(frozen=True)
 class SigmaRankConfig:
-    """Ranking by contact sigma."""
+    """Ranking by sigma-weighted support (module docstring)."""
 
     sigma_ref_m: float = 0.003
-    """Contact sigma at which the score halves, metres (default 0.003)."""
+    """Point sigma at which a closing-region point counts half in n_eff, metres (default 0.003, the
+    generator's smallest finger clearance)."""
+    support_ref_points: float = 160.0
+    """n_ref: n_eff at which the score keeps 1 - 1/e = 63 % (default 160: graspnetAPI's 10 model points at
+    8 mm, i.e. 6.4 cm^2 of surface, on the 2 mm fusion merge voxel)."""
+    contact_sigma_ref_m: Optional[float] = None
+    """Optional further discount 1 / (1 + (sigma_c / this)^2), sigma_c the worse finger's contact-patch
+    sigma (``filter_grasps``), metres; None (default): off. Measured with 3 mm (seeds 0-2, 5 views): AP
+    -1.7 on smooth, +2.4 on pixel_noise."""
     filter: GraspFilterConfig = field(default_factory=lambda: GraspFilterConfig(min_points=1))
-    """Contact-patch settings (band, height); min_points 1 so that every grasp gets a sigma."""
+    """Closing-region geometry (depth base, height) and contact-patch band; min_points 1 so that every
+    grasp gets a contact sigma."""
+
+
+def support_weights(sigma: np.ndarray, sigma_ref_m: float) -> np.ndarray:
+    """Each point's weight in n_eff: 1 / (1 + (sigma / sigma_ref)^2); 1 for unknown sigma (0)."""
+    s = np.asarray(sigma, float)
+    return np.where(s > 0, 1.0 / (1.0 + (s / sigma_ref_m) ** 2), 1.0)
+
+
+def effective_support(grasps: np.ndarray, cloud, config: SigmaRankConfig = SigmaRankConfig()) -> np.ndarray:
+    """n_eff per grasp: the sigma-weighted count of cloud points inside its closing region."""
+    w = support_weights(cloud.sigma, config.sigma_ref_m)
+    return np.array([w[idx].sum() for idx in closing_region_points(grasps, cloud, config.filter)], float)
 
 
 def rank_by_sigma(grasps: np.ndarray, cloud, config: SigmaRankConfig = SigmaRankConfig()) -> np.ndarray:
-    """Grasps with discounted scores, sorted by them (best first)."""
-    if not config.sigma_ref_m > 0:
-        raise InputError("SigmaRankConfig: sigma_ref_m must be > 0")
+    """Grasps with their scores multiplied by 1 - exp(-n_eff / n_ref) (and the optional contact-sigma
+    discount), sorted by them (best first)."""
+    c = config
+    if not (c.sigma_ref_m > 0 and c.support_ref_points > 0 and np.isfinite(c.sigma_ref_m)
+            and np.isfinite(c.support_ref_points)):
+        raise InputError(f"SigmaRankConfig: sigma_ref_m ({c.sigma_ref_m!r}) and support_ref_points "
+                         f"({c.support_ref_points!r}) must be finite and > 0")
+    if c.contact_sigma_ref_m is not None and not 0 < c.contact_sigma_ref_m < np.inf:
+        raise InputError(f"SigmaRankConfig: contact_sigma_ref_m ({c.contact_sigma_ref_m!r}) must be None or > 0")
     g = np.asarray(grasps, np.float64).reshape(-1, 17).copy()
     if len(g) == 0:
         return g
-    res = filter_grasps(g, cloud, config.filter)
-    cs = res.contact_sigma_m
-    known = ~np.all(np.isnan(cs), axis=1)
-    sig = np.zeros(len(g))
-    sig[known] = np.nanmax(cs[known], axis=1)
-    g[:, 0] = g[:, 0] / (1.0 + (sig / config.sigma_ref_m) ** 2)
+    g[:, 0] *= 1.0 - np.exp(-effective_support(g, cloud, c) / c.support_ref_points)
+    if c.contact_sigma_ref_m is not None:
+        cs = filter_grasps(g, cloud, c.filter).contact_sigma_m
+        known = ~np.all(np.isnan(cs), axis=1)
+        sig = np.zeros(len(g))
+        sig[known] = np.nanmax(cs[known], axis=1)
+        g[:, 0] /= 1.0 + (sig / c.contact_sigma_ref_m) ** 2
     return g[np.argsort(-g[:, 0], kind="stable")]
 
 
