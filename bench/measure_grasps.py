@@ -122,9 +122,9 @@ def write_markdown(path: Path, summary: dict, sweep: dict) -> None:
         for c in cells:
             if f"{c}/plain/ap" in t:
                 L.append(f"| {c} | {t[f'{c}/plain/ap']:.1f} | {t[f'{c}/plain/precision_at_10']:.1f} |")
-        for how in ("filtered", "ranked"):
+        for how, label in (("filtered", "AB, default filter"), ("ranked", "AB, ranked by sigma-weighted support")):
             if f"AB/{how}/ap" in t:
-                L.append(f"| AB {how} by sigma | {t[f'AB/{how}/ap']:.1f} | {t[f'AB/{how}/precision_at_10']:.1f} |")
+                L.append(f"| {label} | {t[f'AB/{how}/ap']:.1f} | {t[f'AB/{how}/precision_at_10']:.1f} |")
         if "gt/plain/ap" in t and "AB/plain/ap" in t:
             L += ["", f"AB / GT AP = {t['AB/plain/ap'] / max(t['gt/plain/ap'], 1e-9):.3f}"]
         L.append("")
@@ -155,12 +155,15 @@ def plot_sweep(path: Path, sweep: dict) -> None:
 
 
 def plot_kept_rejected(path: Path, cloud: FusedCloud, scene, config: GraspBenchConfig, depth=None) -> None:
-    """Top view of the AB cloud (coloured by sigma) with its 40 best grasps: kept by the sigma filter
-    (green) or rejected (red); each grasp drawn as its jaw line and approach tick."""
+    """Top view of the AB cloud (coloured by sigma) with its 40 best grasps, each drawn as its jaw line and
+    approach tick: solid and coloured by the ranking's support factor 1 - exp(-n_eff / n_ref)
+    (``mg_factor.grasping.selection``; green = supported, red = ranked down), dashed black when the default
+    filter rejects it."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from mg_factor.grasping.selection import effective_support
     from mg_factor.grasps import filter_grasps
 
     g = cloud_grasps(cloud, scene, config, depth).grasps[:40]
@@ -170,15 +173,18 @@ def plot_kept_rejected(path: Path, cloud: FusedCloud, scene, config: GraspBenchC
     fig.colorbar(sc, ax=ax, label="sigma (mm)")
     if len(g):
         keep = filter_grasps(g, cloud, config.filter).keep
+        factor = 1 - np.exp(-effective_support(g, cloud, config.ranking) / config.ranking.support_ref_points)
+        cmap = plt.get_cmap("RdYlGn")
         R = g[:, 4:13].reshape(-1, 3, 3)
         c = g[:, 13:16] + g[:, 3:4] * R[:, :, 0]
         for k in range(len(g)):
-            col = "tab:green" if keep[k] else "tab:red"
+            col, ls = (cmap(float(factor[k])), "-") if keep[k] else ("k", "--")
             a, b = c[k] - g[k, 1] / 2 * R[k, :, 1], c[k] + g[k, 1] / 2 * R[k, :, 1]
-            ax.plot([a[0], b[0]], [a[1], b[1]], color=col, lw=1.2)
+            ax.plot([a[0], b[0]], [a[1], b[1]], color=col, lw=1.2, ls=ls)
             tail = c[k] - 0.02 * R[k, :, 0]
-            ax.plot([c[k, 0], tail[0]], [c[k, 1], tail[1]], color=col, lw=0.6)
-        ax.set_title(f"top {len(g)} grasps: {int(keep.sum())} kept (green), {int((~keep).sum())} rejected (red)")
+            ax.plot([c[k, 0], tail[0]], [c[k, 1], tail[1]], color=col, lw=0.6, ls=ls)
+        ax.set_title(f"top {len(g)} grasps by score: support factor (red 0 - green 1); "
+                     f"{int((~keep).sum())} filtered (dashed)", fontsize=8)
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")

@@ -1,0 +1,78 @@
+"""Measured effect of uncertainty-aware grasp selection on grasp AP (the README's Grasps figures).
+
+Synthetic scenes with exact meshes, 5 views, the AB cloud (triangulated scale + refinement) of
+``mg-factor demo``; grasps from the antipodal generator, scored by GraspNet-1Billion's procedure
+(``SceneGraspEvaluator``). Two families x two seeds (smooth, flat_descriptors; seeds 0-1): the full table
+over eight families and seeds 0-2 comes from ``bench/measure_grasps.py`` (docs/grasps.md).
+"""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+FAMILIES = ("smooth", "flat_descriptors")
+SEEDS = (0, 1)
+
+
+def _demo_config(family: str, seed: int):
+    from mg_factor.demo import DemoConfig
+
+    if family in ("smooth", "pixel_noise"):
+        return DemoConfig(seed=seed, n_views=5, preset=family)
+    return DemoConfig(seed=seed, n_views=5, family=family)
+
+
+@pytest.fixture(scope="module")
+def measured():
+    from mg_factor.datasets.synthetic import make_tabletop_scene
+    from mg_factor.demo import DemoConfig, run_demo
+    from mg_factor.evaluation.grasp_ap import GraspBenchConfig, clouds_grasp_ap, gt_depth_cloud, gt_depth_maps
+    from mg_factor.evaluation.grasp_quality import SceneGraspEvaluator
+
+    config = GraspBenchConfig()
+    out = {}
+    for fam in FAMILIES:
+        rows = []
+        for seed in SEEDS:
+            syn = make_tabletop_scene(seed, replace(DemoConfig().scene, n_views=5))
+            ev = SceneGraspEvaluator(syn.object_meshes, config.evaluation)
+            res = run_demo(_demo_config(fam, seed))
+            r = clouds_grasp_ap({"AB": res.cloud}, syn.scene, None, ("plain", "filtered", "ranked"), config, ev,
+                                {"AB": res.depth_refined})["AB"]
+            gt = clouds_grasp_ap({"gt": gt_depth_cloud(syn.scene)}, syn.scene, None, ("plain",), config, ev,
+                                 {"gt": gt_depth_maps(syn.scene)})["gt"]["plain"]
+            rows.append({how: (r[how]["ap"], r[how]["precision_at_10"]) for how in ("plain", "filtered", "ranked")}
+                        | {"gt": (gt["ap"], gt["precision_at_10"])})
+        out[fam] = {k: np.mean([row[k] for row in rows], axis=0) for k in rows[0]}
+    print({f: {k: np.round(v, 1).tolist() for k, v in m.items()} for f, m in out.items()})
+    return out
+
+
+@pytest.mark.slow
+def test_support_ranking_raises_precision_and_never_lowers_ap(measured):
+    """Ranking by sigma-weighted support (the default ``SigmaRankConfig``), measured: AP +1.6 (smooth) and
+    +6.8 (flat_descriptors), precision@10 +5.0 and +9.2."""
+    d = {f: measured[f]["ranked"] - measured[f]["plain"] for f in FAMILIES}
+    assert d["smooth"][0] > 1.0 and d["flat_descriptors"][0] > 6.0
+    assert d["smooth"][1] > 4.5 and d["flat_descriptors"][1] > 8.5
+    assert min(x[0] for x in d.values()) >= -1.0
+
+
+@pytest.mark.slow
+def test_default_filter_does_not_lower_ap(measured):
+    """The default filter (20 points in the closing region, contact sigma <= 0.1 m) changes AP by less than
+    1 point (measured +0.8 smooth, 0.0 flat_descriptors); the former 5 mm contact bound lowered it
+    (docs/grasps.md)."""
+    for f in FAMILIES:
+        assert abs(measured[f]["filtered"][0] - measured[f]["plain"][0]) < 1.0
+
+
+@pytest.mark.slow
+def test_ab_cloud_ap_against_ground_truth_cloud(measured):
+    """AB / ground-truth-cloud AP, measured 0.84 (smooth) and 0.75 (flat_descriptors): short of issue 12's
+    0.9 on these scenes."""
+    ratio = {f: measured[f]["plain"][0] / measured[f]["gt"][0] for f in FAMILIES}
+    assert ratio["smooth"] == pytest.approx(0.84, abs=0.03)
+    assert ratio["flat_descriptors"] == pytest.approx(0.75, abs=0.03)
