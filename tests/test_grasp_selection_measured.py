@@ -54,6 +54,11 @@ def measured():
 def test_support_ranking_raises_precision_and_never_lowers_ap(measured):
     """Ranking by sigma-weighted support (the default ``SigmaRankConfig``), measured: AP +1.6 (smooth) and
     +6.8 (flat_descriptors), precision@10 +5.0 and +9.2."""
+    # the README's figures (AP, precision@10)
+    np.testing.assert_allclose(measured["smooth"]["plain"], [82.4, 95.0], atol=1.0)
+    np.testing.assert_allclose(measured["smooth"]["ranked"], [84.0, 100.0], atol=1.0)
+    np.testing.assert_allclose(measured["flat_descriptors"]["plain"], [74.4, 90.0], atol=1.0)
+    np.testing.assert_allclose(measured["flat_descriptors"]["ranked"], [81.2, 99.2], atol=1.0)
     d = {f: measured[f]["ranked"] - measured[f]["plain"] for f in FAMILIES}
     assert d["smooth"][0] > 1.0 and d["flat_descriptors"][0] > 6.0
     assert d["smooth"][1] > 4.5 and d["flat_descriptors"][1] > 8.5
