@@ -23,7 +23,8 @@ from mg_factor.grasps import GraspFilterConfig
 from mg_factor.types import DepthMaps, Scene
 
 SELECTIONS = ("plain", "filtered", "ranked")
-"""How grasps are selected before evaluation: as generated, sigma-filtered, sigma-ranked."""
+"""How grasps are selected before evaluation: as generated, filtered (``filter_grasps`` defaults), ranked by
+sigma-weighted support (``rank_by_sigma``)."""
 TABLE_PLANE = np.array([0.0, 0.0, 1.0, 0.0])
 
 
@@ -171,8 +172,8 @@ def grasp_table_md(ablation: dict, gt: Optional[dict]) -> list:
         m = ablation.get(c, {})
         L.append(f"| {c} | {f(m.get('grasp_ap'))} | {f(m.get('grasp_p10'))} |" + more(m))
     ab = ablation.get("AB", {})
-    for how in ("filtered", "ranked"):
+    for how, label in (("filtered", "default filter"), ("ranked", "ranked by sigma-weighted support")):
         if f"grasp_ap_{how}" in ab:
-            L.append(f"| AB, {how} by sigma | {f(ab[f'grasp_ap_{how}'])} | {f(ab[f'grasp_p10_{how}'])} |"
+            L.append(f"| AB, {label} | {f(ab[f'grasp_ap_{how}'])} | {f(ab[f'grasp_p10_{how}'])} |"
                      + (" | |" if cgn else ""))
     return L + [""]
