@@ -26,6 +26,19 @@ def read_entities(path) -> dict:
     return out
 
 
+def view_names(path) -> list:
+    """Names of the views of the file's blueprint (one blueprint store)."""
+    reader = RrdReader(path)
+    (bp,) = reader.blueprints()
+    names = []
+    for chunk in reader.stream(store=bp):
+        rb = chunk.to_record_batch()
+        for col in rb.schema.names:
+            if col.endswith("ViewBlueprint:display_name"):
+                names += [str(x) for x in rb.column(col)[0].as_py()]
+    return names
+
+
 @pytest.fixture(scope="module")
 def tiny_run():
     return run_demo(DemoConfig(seed=1, n_views=3, scene=SyntheticSceneConfig(width=128, height=72)))
@@ -68,6 +81,10 @@ def test_recording_holds_every_stage_and_count(tiny_run, tmp_path):
     assert ent["/world/grasps/kept"]["LineStrips3D:strips"] == 12 * keep.sum()
     assert ent["/world/grasps/rejected"]["LineStrips3D:strips"] == 12 * (~keep).sum()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # atomic: no temporary left
+    # The default blueprint travels in the file: the 3D scene, cloud vs reference, per camera RGB + depth.
+    assert sorted(view_names(path)) == sorted(["cloud by sigma, cameras, grasps", "cloud vs reference", "summary",
+                                               *(f"{n}: rgb + matches" for n in names),
+                                               *(f"{n}: refined depth" for n in names)])
 
 
 def test_folder_recording_and_run_files(tiny_run, tmp_path):

@@ -18,6 +18,11 @@ Entity layout (``<view>`` = the view's name, made path-safe)::
     world/grasps/kept, world/grasps/rejected   LineStrips3D: gripper outlines (rejected: failed the sigma filter)
     summary                                 TextDocument: counts, legend
 
+The file carries a default blueprint (:func:`default_blueprint`): the 3D scene (cloud by sigma, cameras with
+their images, grasps; the per-stage depth images are left out of it because each would be drawn as a
+back-projected point cloud), the fused cloud against the reference, one tab per camera with its RGB and
+matches, one with its refined depth, and the summary. Every entity stays selectable in the viewer.
+
 The file is written to a temporary name and renamed when complete.
 """
 from __future__ import annotations
@@ -101,13 +106,51 @@ class _Recorder:
                     strips += [q[[2, 3]], q[[6, 7]], q[[4, 5]]]
             self.log(f"world/grasps/{label}", rr.LineStrips3D(strips, colors=[color]))
 
-    def save(self, path) -> None:
+    def save(self, path, blueprint=None) -> None:
         with atomic_path(path) as tmp:
-            self.rec.save(str(tmp))
+            self.rec.save(str(tmp), default_blueprint=blueprint)
             self.rec.flush()
             self._body()
             self.rec.flush()
             self.rec.disconnect()
+
+
+def _eye(T_world_cams: Sequence[np.ndarray], points: Optional[np.ndarray], up: Sequence[float]):
+    """3D-view eye: at the mean camera centre, looking at the cloud's median (the scene as the cameras see it)."""
+    import rerun.blueprint as rrb
+
+    if not len(T_world_cams) or points is None or not len(points):
+        return None
+    centres = np.array([np.asarray(T)[:3, 3] for T in T_world_cams], np.float64)
+    target = np.median(np.asarray(points, np.float64), axis=0)
+    away = centres.mean(0) - target
+    # the mean of cameras on an arc sits closer than any of them: keep the direction, take their distance
+    pos = target + away / max(np.linalg.norm(away), 1e-9) * 1.3 * np.linalg.norm(centres - target, axis=1).mean()
+    return rrb.archetypes.EyeControls3D(position=pos, look_target=target, eye_up=list(up))
+
+
+def default_blueprint(view_names: Sequence[str], eye=None):
+    """The viewer layout written into the recording (see the module docstring); ``eye``: the 3D view's
+    ``EyeControls3D`` (None: the viewer's default)."""
+    import rerun.blueprint as rrb
+
+    bases = [f"/world/cameras/{_path_part(n)}" for n in view_names]
+    scene3d = rrb.Spatial3DView(origin="/world", name="cloud by sigma, cameras, grasps", eye_controls=eye,
+                                contents=["+ /world/**", "- /world/reference_cloud",
+                                          *(f"- {b}/{part}" for b in bases  # (no mid-path wildcards in Rerun)
+                                            for part in ("depth/**", "segmentation", "matches/**"))])
+    versus = rrb.Spatial3DView(origin="/world", name="cloud vs reference", eye_controls=eye,
+                               contents=["+ /world/cloud", "+ /world/reference_cloud"])
+    rgb = [rrb.Spatial2DView(origin=b, name=f"{n}: rgb + matches", contents=["+ $origin/rgb", "+ $origin/matches/**"])
+           for b, n in zip(bases, view_names)]
+    depth = [rrb.Spatial2DView(origin=b, name=f"{n}: refined depth", contents=["+ $origin/depth/refined"])
+             for b, n in zip(bases, view_names)]
+    return rrb.Blueprint(rrb.Horizontal(rrb.Tabs(scene3d, versus),
+                                        rrb.Vertical(rrb.Tabs(*rgb), rrb.Tabs(*depth),
+                                                     rrb.TextDocumentView(origin="/summary", name="summary"),
+                                                     row_shares=[2, 2, 1]),
+                                        column_shares=[3, 2]),
+                         collapse_panels=True)
 
 
 def write_recording(result, path, grasps: Optional[np.ndarray] = None, grasp_keep: Optional[np.ndarray] = None,
@@ -121,7 +164,10 @@ def write_recording(result, path, grasps: Optional[np.ndarray] = None, grasp_kee
         _record_grasps(r, grasps, grasp_keep, result.cloud)
 
     r._body = body
-    r.save(path)
+    views = (result.scene_refined or result.scene).views
+    up = (0, 0, 1) if _table_frame(result) else (0, -1, 0)
+    eye = _eye([v.T_world_cam for v in views], None if result.cloud is None else result.cloud.points, up)
+    r.save(path, default_blueprint([v.name for v in views], eye))
     return Path(path)
 
 
@@ -153,7 +199,8 @@ def write_folder_recording(folder, path) -> Path:
                                          f"{0 if grasps is None else len(grasps)} grasps", media_type="text/markdown"))
 
     r._body = body
-    r.save(path)
+    eye = _eye([rec["T_world_cam"] for rec in recs], cloud.points, (0, 0, 1))
+    r.save(path, default_blueprint([rec.get("name", "view") for rec in recs], eye))
     return Path(path)
 
 
@@ -168,11 +215,14 @@ def _record_grasps(r: _Recorder, grasps, keep, cloud) -> None:
     r.grasps(grasps, np.asarray(keep, bool))
 
 
+def _table_frame(result) -> bool:
+    return result.scene.source.startswith("synthetic") or "table" in str(result.report.get("capture", {}))
+
+
 def _record_result(r: _Recorder, result, seed: int) -> None:
     rr = r.rr
     scene = result.scene
-    table_frame = scene.source.startswith("synthetic") or "table" in str(result.report.get("capture", {}))
-    r.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP if table_frame else rr.ViewCoordinates.RDF)
+    r.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP if _table_frame(result) else rr.ViewCoordinates.RDF)
     stages = {"aggregated": result.depth_hat, **result.depth_stages()}
     views = (result.scene_refined or scene).views
     bases = []
@@ -225,7 +275,7 @@ def _record_scale_points(r: _Recorder, result) -> int:
         uv = np.asarray(uv_i, np.float64)
         pc = np.stack([(uv[:, 0] - v.K[0, 2]) / v.K[0, 0] * z, (uv[:, 1] - v.K[1, 2]) / v.K[1, 1] * z, z], 1)
         pw = pc @ v.T_world_cam[:3, :3].T + v.T_world_cam[:3, 3]
-        r.log(f"world/scale_points/{i}_{j}", r.rr.Points3D(pw, colors=[(255, 0, 255)], radii=0.003))
+        r.log(f"world/scale_points/{i}_{j}", r.rr.Points3D(pw, colors=[(255, 0, 255)], radii=0.001))
         n += len(pw)
     return n
 
