@@ -332,6 +332,23 @@ def solve(system: CoupledSystem, component: np.ndarray, lam_d, lam_c, dim: int =
     return dd, dc
 
 
+def _row_quadratic_forms(X: sp.csr_matrix, Sig: np.ndarray, chunk_entries: int = 1 << 22) -> np.ndarray:
+    """x_i^T Sig x_i for every row x_i of the sparse X: per row only over its non-zeros (a few dozen nodes,
+    against the full node count of a dense ``X @ Sig``), rows of equal length batched, in bounded chunks."""
+    X = X.tocsr()
+    out = np.zeros(X.shape[0])
+    nnz = np.diff(X.indptr)
+    for m in np.unique(nnz[nnz > 0]):
+        rows = np.flatnonzero(nnz == m)
+        step = max(1, chunk_entries // (m * m))
+        for r0 in range(0, len(rows), step):
+            r = rows[r0:r0 + step]
+            at = X.indptr[r][:, None] + np.arange(m)[None, :]
+            idx, val = X.indices[at], X.data[at]
+            out[r] = np.einsum("rk,rkl,rl->r", val, Sig[idx[:, :, None], idx[:, None, :]], val)
+    return out
+
+
 def marginals(system: CoupledSystem, component: np.ndarray, diag_Ainv: np.ndarray, dim: int = NODE_KEY_DIM,
               min_diag: float = 1e-12):
     """Marginal variances of the depths (n_pix,) and the node covariance Sigma_cc (n_nodes, n_nodes) of the
@@ -357,11 +374,7 @@ def marginals(system: CoupledSystem, component: np.ndarray, diag_Ainv: np.ndarra
             Sig[b * dim:(b + 1) * dim, a * dim:(a + 1) * dim] = blk_.T
     Sig = Sig[:m, :m]
     var_d = np.asarray(diag_Ainv, np.float64).copy()
-    # x_i^T Sigma x_i for the rows of A^-1 B: sparse rows of the small blocks in chunks, dense per large block
-    for s0 in range(0, X.shape[0], 8192):
-        Xi = X[s0:s0 + 8192]
-        if Xi.nnz:
-            var_d[s0:s0 + 8192] += np.asarray((Xi @ Sig) * Xi.toarray()).sum(axis=1)
+    var_d += _row_quadratic_forms(X, Sig)
     for sl, cols, Xc in blk.big_columns(system.B):
         var_d[sl] += np.einsum("ik,ik->i", Xc @ Sig[np.ix_(cols, cols)], Xc)
     return var_d, Sig
