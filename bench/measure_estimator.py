@@ -9,7 +9,8 @@ must-holds are stated in, all against exact ground truth:
   the ``fused`` set, and the refined/scaled ratio on the matched set (must be <= 0.8);
 * fused Chamfer (mm) and F-score @ 5 mm, unrefined -> refined;
 * 2-sigma coverage and Spearman(sigma, error) on the fused points; match accuracy (within 2 px);
-* the fitted prior sigma model (sigma at the median confidence) and the backend wall time
+* the share of matches the 3D kernel classifies as outliers (3D distance beyond ``delta_3d_m`` at the
+  estimate), the fitted prior sigma model (sigma at the median confidence) and the backend wall time
   (scale recovery + refinement + uncertainty + fusion).
 
 ``--set section.field=value`` overrides a field of the pipeline config (``refine``, ``uncertainty``,
@@ -65,6 +66,7 @@ def row_from_report(r: dict) -> dict:
         "spearman": _get(r, "uncertainty", "spearman"),
         "within_2px": _get(r, "matching", "within_2px"),
         "prior": _get(r, "refinement", "prior_model"),
+        "outlier_share_3d": _get(r, "refinement", "outlier_share_3d"),
         "backend_s": float(sum(r.get("timings_s", {}).get(k, 0.0) for k in BACKEND_STAGES)),
         "calibration_sensor": _get(r, "uncertainty", "sensor_calibration"),
     }
@@ -117,8 +119,8 @@ def _f(x, fmt="{:.2f}"):
 
 def print_rows(rows):
     print("| run | seed | matched scaled/I/II mm | II/scaled | fused scaled/II mm | chamfer unref->ref | "
-          "F@5 unref->ref | cov2s | spearman | within2px | prior sigma@medC | backend s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "F@5 unref->ref | cov2s | spearman | within2px | 3D outliers | prior sigma@medC | backend s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for x in rows:
         mt, fu = x["matched"], x["fused"]
         pr = x.get("prior") or {}
@@ -128,7 +130,8 @@ def print_rows(rows):
               f"{_f(x['matched_ratio'])} | {_f(fu['scaled'])}/{_f(fu['refined'])} | "
               f"{_f(x['chamfer_mm'][0])}->{_f(x['chamfer_mm'][1])} | {_f(x['fscore_5mm'][0], '{:.3f}')}->"
               f"{_f(x['fscore_5mm'][1], '{:.3f}')} | {_f(x['coverage_2sigma'])} | {_f(x['spearman'])} | "
-              f"{_f(x['within_2px'])} | {_f(sig, '{:.4f}')} | {_f(x['backend_s'])} |", flush=True)
+              f"{_f(x['within_2px'])} | {_f(x.get('outlier_share_3d'), '{:.3f}')} | {_f(sig, '{:.4f}')} | "
+              f"{_f(x['backend_s'])} |", flush=True)
 
 
 def main(argv=None):

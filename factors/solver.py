@@ -36,7 +36,7 @@ import numpy as np
 from mg_factor.factors import linear, node_schur
 from mg_factor.factors.consistency import Linearized, stage1_linearize, stage2_linearize
 from mg_factor.factors.linear import KeyLayout, ResidualTerm
-from mg_factor.factors.robust import huber_loss, huber_weight
+from mg_factor.factors.robust import KERNELS, huber_loss, huber_weight
 
 BEHIND_CAMERA_PX = 1e4
 """A Stage II half whose point falls behind the target camera is charged as this reprojection error (px)."""
@@ -75,8 +75,12 @@ class RefinementGraph:
 
     def __init__(self, scene, obs, variables, delta_3d_m: float, delta_2d_px: float,
                  pose_sigma: Optional[tuple] = None, log_scale_prior_sigma: Optional[float] = None,
-                 key_dim: int = 16):
+                 key_dim: int = 16, kernel_3d: str = "huber"):
         self.scene, self.obs, self.vars = scene, obs, variables
+        if kernel_3d not in KERNELS:
+            raise ValueError(f"RefinementGraph: kernel_3d {kernel_3d!r} is not one of {sorted(KERNELS)}")
+        self.kernel_3d = kernel_3d
+        """Robust kernel of the Stage I 3D-consistency factors (``factors.robust.KERNELS``; default Huber)."""
         self.delta_3d, self.delta_2d = float(delta_3d_m), float(delta_2d_px)
         self.K = [v.K for v in scene.views]
         self.poses0 = [v.T_world_cam.copy() for v in scene.views]
@@ -143,9 +147,10 @@ class RefinementGraph:
         e = np.linalg.norm(r, axis=1)
         q = o.q[idx]
         bad = (za_all <= 0) | (zb_all <= 0)
-        cost = q * huber_loss(e, self.delta_3d)
-        cost[bad] = q[bad] * huber_loss(np.full(bad.sum(), 1e3), self.delta_3d)
-        w = q * huber_weight(e, self.delta_3d)
+        loss, weight = KERNELS[self.kernel_3d]
+        cost = q * loss(e, self.delta_3d)
+        cost[bad] = q[bad] * loss(np.full(bad.sum(), 1e3), self.delta_3d)
+        w = q * weight(e, self.delta_3d)
         w[bad] = 0.0
         term = ResidualTerm(Linearized(r, Jt, Jp), w, np.stack([V.var_a[idx], V.var_b[idx]], 1),
                             np.stack([o.view_a[idx], o.view_b[idx]], 1) if Jp is not None else None)
@@ -208,7 +213,7 @@ class RefinementGraph:
     def with_depth_prior(self, prior) -> "RefinementGraph":
         """The same graph with the per-pixel log-depth prior ``prior`` (``factors.prior.LogDepthPrior``)."""
         g = RefinementGraph(self.scene, self.obs, self.vars, self.delta_3d, self.delta_2d, self.pose_sigma,
-                            self.prior_sigma, self.layout.dim)
+                            self.prior_sigma, self.layout.dim, self.kernel_3d)
         g.depth_prior = prior
         return g
 
@@ -218,7 +223,7 @@ class RefinementGraph:
         if self.free_poses:
             raise ValueError("with_coupling: the correction field is for fixed poses")
         g = RefinementGraph(self.scene, self.obs, self.vars, self.delta_3d, self.delta_2d, None,
-                            self.prior_sigma, self.layout.dim)
+                            self.prior_sigma, self.layout.dim, self.kernel_3d)
         g.depth_prior, g.coupling = prior, grid
         g.layout = KeyLayout(self.vars.n_vars + grid.n_nodes, self.layout.dim, 0, colamd=True)
         return g
@@ -299,7 +304,7 @@ class RefinementGraph:
     def with_fixed_poses(self) -> "RefinementGraph":
         """The same correspondences and variables with the poses held (no pose keys, no priors)."""
         g = RefinementGraph(self.scene, self.obs, self.vars, self.delta_3d, self.delta_2d, None,
-                            self.prior_sigma, self.layout.dim)
+                            self.prior_sigma, self.layout.dim, self.kernel_3d)
         g.depth_prior = self.depth_prior
         return g
 

@@ -129,7 +129,8 @@ def _scale_stage(scene, predictions, agg, valid, config: PipelineConfig, progres
 
 _REFINEMENT_REPORT_KEYS = ("mode", "iterations", "final_cost", "n_variables", "n_components", "n_factors",
                            "n_correspondences", "before", "after_stage1", "after_stage2", "n_reverted_inconsistent",
-                           "n_propagated", "view_groups", "views_without_matches", "dropped", "prior_model")
+                           "n_propagated", "view_groups", "views_without_matches", "dropped", "prior_model",
+                           "kernel_3d", "outlier_share_3d")
 
 
 def _refine_stage(result: PipelineResult, config: PipelineConfig, progress: Progress) -> None:

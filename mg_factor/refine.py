@@ -82,6 +82,10 @@ class RefineConfig:
     normalised pointmap units; our depths are metric, and 1 cm is about 2-3x the typical inlier
     misalignment after scale recovery on tabletop scenes, so inliers stay quadratic while gross matches
     (several cm) are down-weighted."""
+    kernel_3d: str = "huber"
+    """Robust kernel of the Stage I 3D-consistency factors, with threshold ``delta_3d_m``: 'huber' (default,
+    the paper's), 'cauchy' or 'geman_mcclure' (redescending; ``factors.robust.KERNELS``). Measured beside
+    each other with ``python bench/measure_estimator.py --set 'refine.kernel_3d="cauchy"'`` (README)."""
     delta_2d_px: float = 3.0
     """Stage II Huber threshold on each reprojection error, pixels (default 3.0, paper)."""
     n_3d: int = 100
@@ -184,6 +188,9 @@ class RefineConfig:
         if self.propagate_px < 0 or not self.propagate_sigma_px > 0 or not self.propagate_edge_rel > 0:
             raise InputError("RefineConfig: 'propagate_px' must be >= 0, 'propagate_sigma_px' and "
                              "'propagate_edge_rel' > 0")
+        if self.kernel_3d not in ("huber", "cauchy", "geman_mcclure"):
+            raise InputError(f"RefineConfig: field 'kernel_3d' is {self.kernel_3d!r}, expected 'huber', 'cauchy' "
+                             "or 'geman_mcclure'")
         if self.coupling not in ("grid", "none"):
             raise InputError(f"RefineConfig: field 'coupling' is {self.coupling!r}, expected 'grid' or 'none'")
         for name in ("grid_spacing_px", "grid_smooth_sigma", "grid_node_sigma"):
@@ -471,7 +478,8 @@ def build_graph(scene: Scene, depth: DepthMaps, matches: Sequence[Correspondence
                                 config.slic_downsample) for v in scene.views]
         variables = SuperpixelVariables(scene, depth.depth, obs, labels)
     graph = fsolver.RefinementGraph(scene, obs, variables, config.delta_3d_m, config.delta_2d_px,
-                                    config.pose_sigma, config.log_scale_prior_sigma, config.key_dim)
+                                    config.pose_sigma, config.log_scale_prior_sigma, config.key_dim,
+                                    config.kernel_3d)
     stats["n_variables"] = int(variables.n_vars)
     stats["n_components"] = int(variables.n_components)
     stats["n_pose_variables"] = len(scene) if config.pose_sigma is not None else 0
@@ -499,7 +507,8 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
     # Stage I always holds the poses fixed: with free poses a 3D-distance objective is minimised by
     # shrinking the rig (a scale bias); poses are refined in Stage II, whose reprojection error is a BA.
     graph1 = graph if not graph.free_poses else fsolver.RefinementGraph(
-        scene, graph.obs, V, config.delta_3d_m, config.delta_2d_px, None, config.log_scale_prior_sigma, config.key_dim)
+        scene, graph.obs, V, config.delta_3d_m, config.delta_2d_px, None, config.log_scale_prior_sigma, config.key_dim,
+        config.kernel_3d)
     theta1, poses1, rep1 = fsolver.levenberg_marquardt(graph1, 1, theta, poses, settings1, V.component, config.solver)
     grid, field_est = None, None
     if config.mode == "pixel" and config.log_depth_prior:
@@ -579,6 +588,10 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
         n_reverted = int(bad.sum())
         reverted = bad
     stats["after_stage2"] = _reproj_stats(graph, theta2, poses2)
+    # matches the 3D kernel treats as outliers at the estimate: 3D distance beyond its threshold
+    _, _, e3 = graph.stage1(theta2, poses2, jac=False)
+    stats["outlier_share_3d"] = float(np.mean(e3 > config.delta_3d_m)) if len(e3) else 0.0
+    stats["kernel_3d"] = config.kernel_3d
     stats["n_reverted_inconsistent"] = n_reverted
     timings.update(stage1=rep1.seconds, stage2=rep2.seconds, linear_solve=rep1.seconds_linear_solve + rep2.seconds_linear_solve)
     timings["total"] = time.perf_counter() - t0

@@ -159,3 +159,20 @@ def test_pack_keeps_components_whole():
         keys = np.unique(slot[comp == c] // 8)
         size = np.sum(comp == c)
         assert len(keys) == (1 if size <= 8 else -(-size // 8))
+
+
+@pytest.mark.parametrize("name, make", [("cauchy", gtsam.noiseModel.mEstimator.Cauchy.Create),
+                                        ("geman_mcclure", gtsam.noiseModel.mEstimator.GemanMcClure.Create)])
+def test_redescending_kernels_match_gtsam(name, make):
+    from mg_factor.factors.robust import KERNELS
+
+    loss, weight = KERNELS[name]
+    k = 0.7
+    m = make(k)
+    x = np.array([0.0, 0.1, 0.69, 0.71, 2.0, 30.0])
+    assert np.allclose(loss(x, k), [m.loss(v) for v in x])
+    assert np.allclose(weight(x, k), [m.weight(v) for v in x])
+    # IRLS weight = rho'(x) / x, checked against a central difference of the loss
+    h = 1e-6
+    xs = x[1:]
+    assert np.allclose((loss(xs + h, k) - loss(xs - h, k)) / (2 * h) / xs, weight(xs, k), rtol=1e-5)

@@ -268,3 +268,27 @@ def test_correction_field_absorbs_a_view_scale_error(case):
     ea = depth_metrics(scene, a.depth_refined, m, masks)["abs_rel"]
     eb = depth_metrics(scene, b.depth_refined, m, masks)["abs_rel"]
     assert eb <= 1.1 * ea
+
+
+def test_redescending_kernels_on_gross_outliers():
+    """20 % gross outliers: every 3D kernel lowers the matched-pixel error and reports the share of matches it
+    treats as outliers (beyond delta_3d at the estimate), which recovers the injected 20 % (measured
+    0.201-0.203); the redescending kernels, whose outlier influence vanishes, end well below Huber's
+    constant-influence error (abs_rel measured: input 0.0096, Huber 0.0045, Cauchy 0.0022, Geman-McClure
+    0.0016)."""
+    scene = fx.make_plane_scene(3, H=96, W=128, seed=0)
+    Z = fx.perturb_depth(scene, smooth_rel=0.02, pixel_rel=0.003, seed=1)
+    dz = DepthMaps(tuple(Z), tuple(np.ones_like(z) for z in Z))
+    m = fx.exact_correspondences(scene, stride=2, noise_px=0.2, outlier_share=0.2, seed=3, both_orders=True)
+    masks = match_masks(m, len(scene), scene.hw)
+    before = depth_metrics(scene, dz, m, masks)["abs_rel"]
+    err = {}
+    for kernel in ("huber", "cauchy", "geman_mcclure"):
+        r = refine_depths(scene, dz, m, RefineConfig(kernel_3d=kernel))
+        assert r.stats["kernel_3d"] == kernel
+        assert 0.17 < r.stats["outlier_share_3d"] < 0.23
+        err[kernel] = depth_metrics(scene, r.depth_refined, m, masks)["abs_rel"]
+    assert err["huber"] < 0.7 * before
+    assert err["cauchy"] < 0.7 * err["huber"] and err["geman_mcclure"] < 0.7 * err["huber"]
+    with pytest.raises(Exception, match="kernel_3d"):
+        RefineConfig(kernel_3d="tukey")
