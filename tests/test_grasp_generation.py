@@ -269,3 +269,21 @@ def test_sigma_ranking_moves_uncertain_contacts_down():
                 SigmaRankConfig(contact_sigma_ref_m=-1.0)):
         with pytest.raises(Exception, match="SigmaRankConfig"):
             rank_by_sigma(g, cloud, bad)
+
+
+def test_cli_grasps_rank_by_support_equals_the_library_ranking(tmp_path):
+    """``mg-factor grasps --rank-by-support`` writes exactly ``rank_by_sigma`` of the plain grasps (scores
+    multiplied by the support factor, re-sorted) and says so in grasps.json."""
+    from mg_factor.cli import main
+    from mg_factor.grasping.selection import rank_by_sigma
+
+    cloud = _write_folder(tmp_path, cube_points())
+    assert main(["grasps", str(tmp_path)]) == 0
+    plain = np.load(tmp_path / "grasps.npy")
+    assert main(["grasps", str(tmp_path), "--rank-by-support"]) == 0
+    ranked = np.load(tmp_path / "grasps.npy")
+    np.testing.assert_allclose(ranked, rank_by_sigma(plain, cloud))
+    assert len(ranked) == len(plain) > 0 and np.all(np.diff(ranked[:, 0]) <= 0)
+    assert np.all(ranked[:, 0] < plain[:, 0].max() + 1e-12)                   # the factor is below 1
+    info = json.loads((tmp_path / "grasps.json").read_text())
+    assert info["stats"]["ranking"] == "support" and "n_eff" in info["conventions"]

@@ -53,8 +53,11 @@ learned Contact-GraspNet (optional extra 'cgn', ``mg_factor.grasping.contact_gra
 
 
 def grasps_for_folder(out_dir, config: AntipodalConfig = AntipodalConfig(),
-                      detector: str = "antipodal") -> tuple[GraspSet, Optional[np.ndarray]]:
-    """Grasps on an output folder's cloud; returns (GraspSet, support plane or None)."""
+                      detector: str = "antipodal", rank_by_support: bool = False) -> tuple[GraspSet, Optional[np.ndarray]]:
+    """Grasps on an output folder's cloud; returns (GraspSet, support plane or None). ``rank_by_support``:
+    scores multiplied by the sigma-weighted support factor and re-sorted
+    (``mg_factor.grasping.selection.rank_by_sigma``; measured to raise AP on every simulator family,
+    docs/grasps.md)."""
     if detector not in DETECTORS:
         raise InputError(f"grasps: unknown detector '{detector}', choose from {', '.join(DETECTORS)}")
     if detector == "contact-graspnet":
@@ -81,6 +84,10 @@ def grasps_for_folder(out_dir, config: AntipodalConfig = AntipodalConfig(),
     if plane is None:
         gs = GraspSet(gs.grasps, gs.messages + ("no support plane found in the depth maps: the table is not an "
                                                 "obstacle",), gs.stats)
+    if rank_by_support:
+        from mg_factor.grasping.selection import rank_by_sigma
+
+        gs = GraspSet(rank_by_sigma(gs.grasps, cloud), gs.messages, {**gs.stats, "ranking": "support"})
     return gs, plane
 
 
@@ -91,6 +98,9 @@ def write_grasps(out_dir, gs: GraspSet, plane: Optional[np.ndarray]) -> dict:
     conventions = CONVENTIONS
     if gs.stats.get("detector") == "contact-graspnet":
         conventions = CONVENTIONS.split("; score")[0] + "; score = Contact-GraspNet's confidence (sigma not included)"
+    if gs.stats.get("ranking") == "support":
+        conventions = (conventions.replace(" (sigma not included)", "") + ", multiplied by 1 - exp(-n_eff / 160), "
+                       "n_eff = sigma-weighted cloud points between the fingers (mg_factor.grasping.selection)")
     info = {"n_grasps": int(len(gs.grasps)), "messages": list(gs.messages), "stats": gs.stats,
             "support_plane": None if plane is None else [float(x) for x in plane], "conventions": conventions,
             "files": {"grasps": "grasps.npy"}}
