@@ -137,3 +137,26 @@ def test_node_schur_accumulate_matches_dense_normal_equations():
     gd = -Jd.T @ (w * r[:, 0])
     assert np.allclose(sysm.A.toarray(), Hd[:n_pix, :n_pix]) and np.allclose(sysm.B.toarray(), Hd[:n_pix, n_pix:])
     assert np.allclose(sysm.C, Hd[n_pix:, n_pix:]) and np.allclose(np.r_[sysm.g_d, sysm.g_c], gd)
+
+
+def test_patterns_reused_across_iterations_give_the_fresh_systems_and_steps():
+    """The LM loop keeps one SystemPattern / BlockPattern per refinement (node_schur.PatternCache): with new
+    weights and Jacobians on the same variables (and -1 = no variable), the reused pattern must give the
+    same normal equations as a fresh one, and a cached LM step the same as an uncached one."""
+    n_pix, n_nodes = 7, 4
+    var = np.array([[0, 7, -1], [1, 8, 9], [2, 9, 10], [3, -1, 10], [6, 8, 7], [4, 7, 8], [5, 9, 10]])
+    cache = node_schur.PatternCache()
+    for it in range(3):
+        r = RNG.normal(size=(7, 1))
+        J = RNG.normal(size=(7, 1, 3))
+        terms = [ResidualTerm(Linearized(r, J), RNG.uniform(0.5, 2, 7), var)]
+        pat = cache.system_pattern(terms, n_pix, n_nodes)
+        reused, fresh = node_schur.accumulate(terms, n_pix, n_nodes, pat), node_schur.accumulate(terms, n_pix, n_nodes)
+        assert np.array_equal(reused.A.toarray(), fresh.A.toarray()) and np.array_equal(reused.C, fresh.C)
+        assert np.array_equal(reused.B.toarray(), fresh.B.toarray()) and np.array_equal(reused.g_d, fresh.g_d)
+        comp = np.arange(n_pix)
+        lam = np.full(n_pix, 0.1 * (it + 1))
+        a = node_schur.solve(reused, comp, lam, 0.1, dim=3, cache=cache)
+        b = node_schur.solve(fresh, comp, lam, 0.1, dim=3)
+        assert np.allclose(np.r_[a], np.r_[b], rtol=1e-12, atol=1e-14)
+    assert cache.system is pat and cache.block is not None
