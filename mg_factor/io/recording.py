@@ -116,7 +116,8 @@ class _Recorder:
 
 
 def _eye(T_world_cams: Sequence[np.ndarray], points: Optional[np.ndarray], up: Sequence[float]):
-    """3D-view eye: at the mean camera centre, looking at the cloud's median (the scene as the cameras see it)."""
+    """3D-view eye looking at the cloud's median from the cameras' mean direction, 1.3x their mean distance
+    away (the scene roughly as the cameras see it, all of it in view); None without cameras or points."""
     import rerun.blueprint as rrb
 
     if not len(T_world_cams) or points is None or not len(points):
