@@ -561,20 +561,9 @@ def _size(text: str) -> tuple:
     return int(m[1]), int(m[2])
 
 
-def _positive_float(text: str) -> float:
-    import argparse
-
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"'{text}' is not a number") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"'{text}' must be a finite number > 0")
-    return v
-
-
 def add_batch_parser(sub) -> None:
     """Register ``mg-factor batch``."""
+    from mg_factor.cli_checks import float_in
     from mg_factor.frontends.simulator import FAMILIES
 
     d = BatchConfig()
@@ -603,7 +592,7 @@ def add_batch_parser(sub) -> None:
                    help="synthetic correspondences (default: %(default)s)")
     b.add_argument("--frontend-matcher", default=d.frontend_matcher, choices=["flow", "disparity"],
                    help="capture stereo correspondences (default: %(default)s)")
-    b.add_argument("--pose-sigma", nargs=2, type=_positive_float, metavar=("ROT_DEG", "TRANS_MM"), default=None,
+    b.add_argument("--pose-sigma", nargs=2, type=float_in(0, None, lo_open=True), metavar=("ROT_DEG", "TRANS_MM"), default=None,
                    help="refine the poses jointly with these prior sigmas; default: poses fixed")
     b.add_argument("--plots", action="store_true", help="write the figures per scene (default off)")
     b.add_argument("--compress", action="store_true", help="deflate the .npz outputs (default off)")

@@ -99,8 +99,11 @@ def write_grasps(out_dir, gs: GraspSet, plane: Optional[np.ndarray]) -> dict:
     if gs.stats.get("detector") == "contact-graspnet":
         conventions = CONVENTIONS.split("; score")[0] + "; score = Contact-GraspNet's confidence (sigma not included)"
     if gs.stats.get("ranking") == "support":
-        conventions = (conventions.replace(" (sigma not included)", "") + ", multiplied by 1 - exp(-n_eff / 160), "
-                       "n_eff = sigma-weighted cloud points between the fingers (mg_factor.grasping.selection)")
+        from mg_factor.grasping.selection import SigmaRankConfig
+
+        conventions = (conventions.replace(" (sigma not included)", "")
+                       + f", multiplied by 1 - exp(-n_eff / {SigmaRankConfig().support_ref_points:g}), n_eff = "
+                       "sigma-weighted cloud points between the fingers (mg_factor.grasping.selection)")
     info = {"n_grasps": int(len(gs.grasps)), "messages": list(gs.messages), "stats": gs.stats,
             "support_plane": None if plane is None else [float(x) for x in plane], "conventions": conventions,
             "files": {"grasps": "grasps.npy"}}
