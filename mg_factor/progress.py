@@ -29,10 +29,12 @@ class Progress:
             timings[name] = dt
         self.log(f"{name} done in {dt:.2f}s")
 
-    def iterate(self, items, label: str):
-        """Wrap an iterable, logging 'label k/n' as it goes."""
-        items = list(items)
-        n = len(items)
+    def iterate(self, items, label: str, n: int | None = None):
+        """Wrap an iterable, logging 'label k/n' as it goes (``n`` given: items is consumed lazily, e.g. the
+        results of a thread pool as they arrive)."""
+        if n is None:
+            items = list(items)
+            n = len(items)
         for k, it in enumerate(items):
             if not self.quiet and (n <= 20 or k % max(1, n // 10) == 0):
                 self.log(f"{label} {k + 1}/{n}")

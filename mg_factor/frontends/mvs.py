@@ -43,7 +43,9 @@ Pixel conventions: OpenCV (pixel centres at integers), as in :mod:`mg_factor.typ
 from __future__ import annotations
 
 import logging
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 
@@ -129,8 +131,14 @@ class MVSConfig:
     device: str = "cpu"
     """torch device: 'cpu' (default) or 'cuda' / 'cuda:N'."""
     num_threads: int = 1
-    """torch CPU threads while running (restored afterwards; 0 = leave torch's setting). Default 1: on the
-    shared 2-core machine 2 threads ran the cost volume 4x slower than 1 whenever other processes competed."""
+    """torch CPU threads per view while running (restored afterwards; 0 = leave torch's setting). Default 1:
+    views run concurrently instead (``view_workers``), which scales better than torch's intra-op threads on
+    these small tensors (2 cores, 5 views at 640x480: 17.0 s serial, 9.9 s with 2 view threads; 2 intra-op
+    threads gained 1.2x)."""
+    view_workers: int = 0
+    """Views whose depth is computed concurrently, in threads (torch and OpenCV release the GIL; 0 = one per
+    CPU core available to this process, default; 1 = serial). OpenCV's own threads are off meanwhile: its
+    box filter ran slower threaded on these tensor shapes."""
 
     def __post_init__(self):
         bad = lambda f, why: InputError(f"MVSConfig: field '{f}' {why}")  # noqa: E731
@@ -145,6 +153,8 @@ class MVSConfig:
             raise bad("coarse_long_side_px / max_planes", "must be >= 32 / >= 8")
         if any(a not in ("x", "y") for a in self.tilt_axes):
             raise bad("tilt_axes", f"must name 'x' and/or 'y', got {self.tilt_axes}")
+        if self.view_workers < 0 or self.num_threads < 0:
+            raise bad("view_workers / num_threads", "must be >= 0")
         if self.match_stride_px < 1 or self.max_matches_per_pair < 0:
             raise bad("match_stride_px / max_matches_per_pair", "must be >= 1 / >= 0")
 
@@ -173,13 +183,22 @@ class MVSResult:
 # --------------------------------------------------------------------------- torch helpers
 @contextmanager
 def _threads(n: int, dev: torch.device):
-    old = torch.get_num_threads()
+    old, old_cv = torch.get_num_threads(), cv2.getNumThreads()
     if n > 0 and dev.type == "cpu":
         torch.set_num_threads(n)
+    cv2.setNumThreads(1)
     try:
         yield
     finally:
         torch.set_num_threads(old)
+        cv2.setNumThreads(old_cv)
+
+
+def _n_workers(config: MVSConfig, dev: torch.device, n_views: int) -> int:
+    if dev.type != "cpu":
+        return 1  # one device queue: threads would only interleave its kernels
+    w = config.view_workers or (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+    return max(1, min(w, n_views))
 
 
 def _device(name: str) -> torch.device:
@@ -193,8 +212,8 @@ def _device(name: str) -> torch.device:
     return dev
 
 
-def _box(x: torch.Tensor, r: int) -> torch.Tensor:
-    """Box mean over (2r+1)^2 of each B x h x w slice (edge-replicated).
+def _box(x: torch.Tensor, r: int, inplace: bool = False) -> torch.Tensor:
+    """Box mean over (2r+1)^2 of each B x h x w slice (edge-replicated); ``inplace`` overwrites x.
 
     On the CPU OpenCV's SIMD box filter on the tensor's shared memory, all slices in one call as one tall image
     (7x faster than torch's pooling, which dominated the run time; only the r rows at the top and bottom image
@@ -203,6 +222,9 @@ def _box(x: torch.Tensor, r: int) -> torch.Tensor:
     if x.device.type == "cpu":
         B, h, w = x.shape
         a = x.contiguous().numpy().reshape(B * h, w)
+        if inplace and x.is_contiguous():
+            cv2.blur(a, (k, k), dst=a, borderType=cv2.BORDER_REPLICATE)
+            return x
         return torch.from_numpy(cv2.blur(a, (k, k), borderType=cv2.BORDER_REPLICATE).reshape(B, h, w))
     y = F.pad(x[:, None], (r + 1, r, r + 1, r), mode="replicate")[:, 0]
     c = y.cumsum(2)
@@ -243,14 +265,41 @@ def _pyramid(scene: Scene, config: MVSConfig, dev: torch.device) -> list[_Level]
 class _Warp:
     """Homogeneous source pixel of reference pixel p at inverse depth rho: A p + rho b (src = K_s (R K_r^-1 p + t rho)).
 
-    ``An``/``bn``: the same with the first two rows mapped to grid_sample's normalised coordinates."""
+    ``Ax``/``Ay``/``Az`` and ``bn``: the same with the first two rows mapped to grid_sample's normalised
+    coordinates, as contiguous planes and Python floats (scalar-tensor broadcasting made the grid the front
+    end's most expensive step)."""
 
     Ap: torch.Tensor  # 3 x h x w
     b: torch.Tensor   # 3
-    An: torch.Tensor  # 3 x h x w
-    bn: torch.Tensor  # 3
+    Ax: torch.Tensor  # h x w
+    Ay: torch.Tensor  # h x w
+    Az: torch.Tensor  # h x w
+    bn: tuple         # 3 floats
     src: int
     src_hw: tuple
+    A: np.ndarray = None  # 3 x 3, pixels (for plane homographies)
+    b_np: np.ndarray = None  # 3
+
+
+@dataclass
+class _Planes:
+    """Plane hypotheses of the sweep: inverse depth ``rho_c[d] * fac(p)``, planes with one normal n, where
+    ``fac(p) = n . K_r^-1 p / n_z``; ``n_row = n^T K_r^-1 / n_z`` gives each plane's homography
+    ``A + rho_c b n_row`` (the source pixel of reference pixel p is ``A p + rho(p) b``)."""
+
+    rho_c: torch.Tensor  # D
+    fac: torch.Tensor    # h x w
+    n_row: np.ndarray    # 3
+
+    @property
+    def shape(self):
+        return (len(self.rho_c), *self.fac.shape)
+
+    def __getitem__(self, sl: slice) -> "_Planes":
+        return _Planes(self.rho_c[sl], self.fac, self.n_row)
+
+    def dense(self) -> torch.Tensor:
+        return self.rho_c[:, None, None] * self.fac[None]
 
 
 def _warps(scene: Scene, lev: _Level, ref: int, nbrs, dev) -> list[_Warp]:
@@ -264,8 +313,9 @@ def _warps(scene: Scene, lev: _Level, ref: int, nbrs, dev) -> list[_Warp]:
         A = lev.K[j] @ T[:3, :3] @ Kr_inv
         b = lev.K[j] @ T[:3, 3]
         t = lambda M: torch.from_numpy(np.ascontiguousarray(M, dtype=np.float32)).to(dev)  # noqa: E731
-        out.append(_Warp(torch.einsum("ij,jhw->ihw", t(A), lev.rays), t(b),
-                         torch.einsum("ij,jhw->ihw", t(N @ A), lev.rays), t(N @ b), j, lev.hw))
+        An = torch.einsum("ij,jhw->ihw", t(N @ A), lev.rays)
+        out.append(_Warp(torch.einsum("ij,jhw->ihw", t(A), lev.rays), t(b), An[0].contiguous(), An[1].contiguous(),
+                         An[2].contiguous(), tuple(float(x) for x in N @ b), j, lev.hw, A, b))
     return out
 
 
@@ -289,17 +339,44 @@ def _project(wp: _Warp, rho: torch.Tensor):
 
 def _warped(lev: _Level, wp: _Warp, rho: torch.Tensor):
     """Source image warped onto the reference grid under hypotheses rho (B x h x w), and validity."""
-    z = torch.addcmul(wp.An[2], rho, wp.bn[2])
-    ok = z > 1e-9
-    zs = z.clamp_(min=1e-9)
-    gx = torch.addcmul(wp.An[0], rho, wp.bn[0]).div_(zs)
-    gy = torch.addcmul(wp.An[1], rho, wp.bn[1]).div_(zs)
-    # No inside test: grid_sample's zero padding gives a flat patch outside the image, whose NCC is 0 (cost 1).
-    ok &= rho > 0
     B, h, w = rho.shape
-    grid = torch.stack([gx, gy], -1).reshape(1, B * h, w, 2)
-    S = F.grid_sample(lev.grey[wp.src][None, None], grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    bx, by, bz = wp.bn
+    z = torch.mul(rho, bz).add_(wp.Az)
+    ok = (z > 1e-9) & (rho > 0)
+    zi = z.clamp_(min=1e-9).reciprocal_()
+    # Written straight into grid_sample's interleaved layout (a stack of x and y costs a copy).
+    grid = torch.empty((B, h, w, 2), device=rho.device)
+    gx, gy = grid[..., 0], grid[..., 1]
+    torch.mul(rho, bx, out=gx)
+    gx.add_(wp.Ax).mul_(zi)
+    torch.mul(rho, by, out=gy)
+    gy.add_(wp.Ay).mul_(zi)
+    # No inside test: grid_sample's zero padding gives a flat patch outside the image, whose NCC is 0 (cost 1).
+    S = F.grid_sample(lev.grey[wp.src][None, None], grid.reshape(1, B * h, w, 2), mode="bilinear",
+                      padding_mode="zeros", align_corners=False)
     return S.reshape(B, h, w), ok
+
+
+def _warped_planes(lev: _Level, wp: _Warp, planes: _Planes):
+    """Source image warped onto the reference grid by each plane's homography (OpenCV's SIMD warp: on the CPU
+    3-4x faster than building a per-pixel grid for grid_sample), and validity (None = all valid)."""
+    h, w = lev.hw
+    src = lev.grey[wp.src].numpy()
+    out = np.empty((len(planes.rho_c), h, w), np.float32)
+    corners = np.array([[0, w - 1, 0, w - 1], [0, 0, h - 1, h - 1], [1, 1, 1, 1]], float)
+    ok = None
+    behind = bool((planes.fac <= 0).any())
+    for d, rc in enumerate(planes.rho_c.tolist()):
+        H = wp.A + rc * np.outer(wp.b_np, planes.n_row)
+        cv2.warpPerspective(src, H, (w, h), dst=out[d], flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                            borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        # z of the source point is affine in p: positive at the 4 corners means positive everywhere.
+        if behind or ((H[2] @ corners) <= 1e-9).any():
+            if ok is None:
+                ok = torch.ones(out.shape, dtype=torch.bool)
+            z = H[2, 0] * lev.rays[0] + H[2, 1] * lev.rays[1] + H[2, 2]
+            ok[d] = (z > 1e-9) & (planes.fac * rc > 0)
+    return torch.from_numpy(out), ok
 
 
 class _RefStats:
@@ -313,42 +390,60 @@ class _RefStats:
 
 
 def _ncc(lev: _Level, stats: _RefStats, wp: _Warp, rho: torch.Tensor) -> torch.Tensor:
-    """Zero-mean NCC of the reference window against the warped source window (B x h x w); -1 where invalid."""
-    S, ok = _warped(lev, wp, rho)
+    """Zero-mean NCC of the reference window against the warped source window (B x h x w); -1 where invalid.
+
+    In place where possible: each B x h x w temporary is a fresh allocation otherwise."""
+    if isinstance(rho, _Planes):
+        S, ok = _warped_planes(lev, wp, rho) if rho.fac.device.type == "cpu" else _warped(lev, wp, rho.dense())
+    else:
+        S, ok = _warped(lev, wp, rho)
     r = stats.r
+    cov = _box(S * stats.I, r, inplace=True)
     mu_S = _box(S, r)
-    cov = _box(S * stats.I, r).sub_(mu_S * stats.mu)
-    var_S = _box(S * S, r).sub_(mu_S * mu_S).clamp_(min=0.0)
-    ncc = cov.mul_(torch.rsqrt(var_S.mul_(stats.var).add_(1e-8))).clamp_(-1.0, 1.0)
-    return ncc.masked_fill_(~ok, -1.0)
+    var_S = _box(S.mul_(S), r, inplace=True)
+    cov.addcmul_(mu_S, stats.mu, value=-1.0)
+    var_S.addcmul_(mu_S, mu_S, value=-1.0).clamp_(min=0.0).mul_(stats.var).add_(1e-8).rsqrt_()
+    ncc = cov.mul_(var_S).clamp_(-1.0, 1.0)
+    return ncc if ok is None else ncc.masked_fill_(~ok, -1.0)
 
 
 def _costs(lev: _Level, stats: _RefStats, warps: list[_Warp], rho: torch.Tensor, best_k: int,
            chunk: int) -> torch.Tensor:
-    """Aggregated cost (B x h x w): mean of the best_k smallest ``1 - NCC`` over the neighbours; invalid = 2."""
+    """Aggregated cost (B x h x w): mean of the best_k smallest ``1 - NCC`` over the neighbours; invalid = 2.
+
+    The best k are kept by running elementwise max/min (k == n: a sum; k == n - 1: the sum less the worst),
+    never by stacking the neighbours and calling topk, which took a quarter of the front end's time."""
     out = []
-    k = min(best_k, len(warps))
+    n = len(warps)
+    k = min(best_k, n)
     for s in range(0, rho.shape[0], chunk):
         rc = rho[s:s + chunk]
-        if k == len(warps):  # every neighbour counts: a running sum
-            acc = None
+        if k >= n - 1:
+            acc = worst = None
             for wp in warps:
                 x = _ncc(lev, stats, wp, rc)
-                acc = x if acc is None else acc.add_(x)
-            out.append(1.0 - acc / k)
-        elif k <= 2:  # running best two
-            a = b = None
-            for wp in warps:
-                x = _ncc(lev, stats, wp, rc)
-                if a is None:
-                    a, b = x, torch.full_like(x, -1.0)
+                if acc is None:
+                    acc, worst = x.clone(), x
                 else:
-                    b = torch.maximum(b, torch.minimum(a, x))
-                    a = torch.maximum(a, x)
-            out.append(1.0 - (a if k == 1 else (a + b) / 2))
-        else:
-            c = torch.stack([_ncc(lev, stats, wp, rc) for wp in warps])
-            out.append(1.0 - torch.topk(c, k, dim=0).values.mean(0))
+                    acc.add_(x)
+                    worst = torch.minimum(worst, x)
+            if k == n - 1:
+                acc.sub_(worst)
+            out.append(acc.div_(-k).add_(1.0))
+        else:  # running sorted top k (slot 0 = best), by insertion
+            top = []
+            for wp in warps:
+                x = _ncc(lev, stats, wp, rc)
+                for q in range(len(top)):
+                    hi = torch.maximum(top[q], x)
+                    x = torch.minimum(top[q], x)
+                    top[q] = hi
+                if len(top) < k:
+                    top.append(x)
+            acc = top[0].clone()
+            for t in top[1:]:
+                acc.add_(t)
+            out.append(acc.div_(-k).add_(1.0))
     return torch.cat(out)
 
 
@@ -358,7 +453,7 @@ def _pixel_rate(lev: _Level, warps: list[_Warp], rho: float) -> float:
     best = 1e-6
     for wp in warps:
         Ap = wp.Ap[:, h // 4:3 * h // 4:max(1, h // 8), w // 4:3 * w // 4:max(1, w // 8)]
-        sub = _Warp(Ap, wp.b, Ap, wp.b, wp.src, wp.src_hw)
+        sub = _Warp(Ap, wp.b, Ap[0], Ap[1], Ap[2], (0.0, 0.0, 0.0), wp.src, wp.src_hw)
         r = torch.full((1, *Ap.shape[1:]), rho, device=Ap.device)
         u0, v0, f0 = _project(sub, r)
         u1, v1, f1 = _project(sub, r * 1.01)
@@ -404,10 +499,10 @@ def _sweep(lev: _Level, stats: _RefStats, warps, ref: int, config: MVSConfig, de
     for nrm in _normals(config):
         nt = torch.from_numpy(nrm.astype(np.float32)).to(dev)
         fac = torch.einsum("i,ihw->hw", nt, r) / float(nrm[2])  # rho(p) = rho_c * n.r(p) / n_z
-        rho = rho_c[:, None, None] * fac[None]
-        c = _costs(lev, stats, warps, rho, config.best_k, config.chunk_hypotheses)
-        k = torch.argmin(c, 0)
-        c0 = torch.gather(c, 0, k[None])[0]
+        planes = _Planes(rho_c, fac, nrm @ np.linalg.inv(lev.K[ref]) / float(nrm[2]))
+        rho = planes.dense()
+        c = _costs(lev, stats, warps, planes, config.best_k, config.chunk_hypotheses)
+        c0, k = torch.min(c, 0)  # one pass for value and index (argmin + gather took twice as long)
         cm = torch.gather(c, 0, (k - 1).clamp(min=0)[None])[0]
         cp = torch.gather(c, 0, (k + 1).clamp(max=D - 1)[None])[0]
         interior = (k > 0) & (k < D - 1)
@@ -436,8 +531,7 @@ def _refine_level(lev: _Level, stats: _RefStats, warps, rho_up: torch.Tensor, ra
     offs = torch.arange(-R, R + 1, device=rho_up.device, dtype=torch.float32)
     hyp = rho_up[None] + offs[:, None, None] * step
     c = _costs(lev, stats, warps, hyp, config.best_k, config.chunk_hypotheses)
-    k = torch.argmin(c, 0)
-    c0 = torch.gather(c, 0, k[None])[0]
+    c0, k = torch.min(c, 0)
     cm = torch.gather(c, 0, (k - 1).clamp(min=0)[None])[0]
     cp = torch.gather(c, 0, (k + 1).clamp(max=2 * R)[None])[0]
     interior = (k > 0) & (k < 2 * R)
@@ -450,8 +544,7 @@ def _refine_level(lev: _Level, stats: _RefStats, warps, rho_up: torch.Tensor, ra
         h, w = rho_up.shape
         prop = torch.stack([P[0:h, d:d + w], P[2 * d:, d:d + w], P[d:d + h, 0:w], P[d:d + h, 2 * d:]])
         cprop = _costs(lev, stats, warps, prop, config.best_k, config.chunk_hypotheses)
-        kp = torch.argmin(cprop, 0)
-        cpb = torch.gather(cprop, 0, kp[None])[0]
+        cpb, kp = torch.min(cprop, 0)
         take = cpb < best_c - 0.02  # clearly better: a depth edge the coarse level blurred
         best_rho = torch.where(take, torch.gather(prop, 0, kp[None])[0], best_rho)
         best_c = torch.where(take, cpb, best_c)
@@ -549,13 +642,17 @@ def run_mvs_frontend(scene: Scene, config: MVSConfig = MVSConfig(), progress=Non
     with _threads(config.num_threads, dev), torch.no_grad():
         t = time.perf_counter()
         levels = _pyramid(scene, config, dev)
-        rho, ncc, ratio, tex = [], [], [], []
-        items = progress.iterate(range(n), "mvs view") if progress is not None else range(n)
-        for i in items:
-            r_i, n_i, q_i, t_i = _depth_one_view(scene, levels, i, sel.neighbours[i], config, dev)
-            lo, hi = 1.0 / config.depth_range_m[1], 1.0 / config.depth_range_m[0]
-            r_i = torch.where((r_i >= lo) & (r_i <= hi), r_i, torch.zeros_like(r_i))
-            rho.append(r_i), ncc.append(n_i), ratio.append(q_i), tex.append(t_i)
+        lo, hi = 1.0 / config.depth_range_m[1], 1.0 / config.depth_range_m[0]
+
+        def one_view(i):
+            with torch.no_grad():  # grad mode is per thread
+                r_i, n_i, q_i, t_i = _depth_one_view(scene, levels, i, sel.neighbours[i], config, dev)
+            return torch.where((r_i >= lo) & (r_i <= hi), r_i, torch.zeros_like(r_i)), n_i, q_i, t_i
+
+        with ThreadPoolExecutor(_n_workers(config, dev, n)) as pool:
+            done = pool.map(one_view, range(n))
+            out = list(progress.iterate(done, "mvs view", n) if progress is not None else done)
+        rho, ncc, ratio, tex = (list(x) for x in zip(*out))
         seconds["depth"] = time.perf_counter() - t
         t = time.perf_counter()
         lev = levels[-1]
