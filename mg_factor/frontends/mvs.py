@@ -46,7 +46,7 @@ import logging
 import os
 import time
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 
 import cv2
@@ -131,11 +131,10 @@ class MVSConfig:
     device: str = "cpu"
     """torch device: 'cpu' (default) or 'cuda' / 'cuda:N'."""
     num_threads: int = 1
-    """torch CPU threads per view while running (restored afterwards; 0 = leave torch's setting). Default 1:
-    views run concurrently instead (``view_workers``), which scales better than torch's intra-op threads on
-    these small tensors (2 cores, 5 views at 640x480: 17.0 s serial, 9.9 s with 2 view threads; 2 intra-op
-    threads gained 1.2x)."""
-    view_workers: int = 0
+    """torch CPU intra-op threads while running (restored afterwards; 0 = leave torch's setting). Default 1:
+    views run concurrently instead (``workers``), which scales better than torch's intra-op threads on these
+    small tensors (2 cores, 5 views at 640x480: 2 intra-op threads gained 1.2x, 2 view threads 1.6-1.8x)."""
+    workers: int = 0
     """Views whose depth is computed concurrently, in threads (torch and OpenCV release the GIL; 0 = one per
     CPU core available to this process, default; 1 = serial). OpenCV's own threads are off meanwhile: its
     box filter ran slower threaded on these tensor shapes."""
@@ -153,8 +152,8 @@ class MVSConfig:
             raise bad("coarse_long_side_px / max_planes", "must be >= 32 / >= 8")
         if any(a not in ("x", "y") for a in self.tilt_axes):
             raise bad("tilt_axes", f"must name 'x' and/or 'y', got {self.tilt_axes}")
-        if self.view_workers < 0 or self.num_threads < 0:
-            raise bad("view_workers / num_threads", "must be >= 0")
+        if self.workers < 0 or self.num_threads < 0:
+            raise bad("workers / num_threads", "must be >= 0")
         if self.match_stride_px < 1 or self.max_matches_per_pair < 0:
             raise bad("match_stride_px / max_matches_per_pair", "must be >= 1 / >= 0")
 
@@ -194,11 +193,11 @@ def _threads(n: int, dev: torch.device):
         cv2.setNumThreads(old_cv)
 
 
-def _n_workers(config: MVSConfig, dev: torch.device, n_views: int) -> int:
+def _n_workers(config: MVSConfig, dev: torch.device) -> int:
     if dev.type != "cpu":
         return 1  # one device queue: threads would only interleave its kernels
-    w = config.view_workers or (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
-    return max(1, min(w, n_views))
+    w = config.workers or (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+    return max(1, w)
 
 
 def _device(name: str) -> torch.device:
@@ -339,6 +338,8 @@ def _project(wp: _Warp, rho: torch.Tensor):
 
 def _warped(lev: _Level, wp: _Warp, rho: torch.Tensor):
     """Source image warped onto the reference grid under hypotheses rho (B x h x w), and validity."""
+    if rho.device.type == "cpu":
+        return _warped_remap(lev, wp, rho)
     B, h, w = rho.shape
     bx, by, bz = wp.bn
     z = torch.mul(rho, bz).add_(wp.Az)
@@ -355,6 +356,23 @@ def _warped(lev: _Level, wp: _Warp, rho: torch.Tensor):
     S = F.grid_sample(lev.grey[wp.src][None, None], grid.reshape(1, B * h, w, 2), mode="bilinear",
                       padding_mode="zeros", align_corners=False)
     return S.reshape(B, h, w), ok
+
+
+def _warped_remap(lev: _Level, wp: _Warp, rho: torch.Tensor):
+    """CPU version of :func:`_warped`: pixel maps in contiguous planes and OpenCV's SIMD remap (2.3x faster
+    than the interleaved grid and grid_sample at 640x480; bilinear weights in 1/32 pixel, as every OpenCV warp)."""
+    bx, by, bz = (float(x) for x in wp.b_np)
+    z = torch.mul(rho, bz).add_(wp.Ap[2])
+    ok = (z > 1e-9) & (rho > 0)
+    zi = z.clamp_(min=1e-9).reciprocal_()
+    mx = torch.mul(rho, bx).add_(wp.Ap[0]).mul_(zi).numpy()
+    my = torch.mul(rho, by).add_(wp.Ap[1]).mul_(zi).numpy()
+    src = lev.grey[wp.src].numpy()
+    out = np.empty(rho.shape, np.float32)
+    for d in range(rho.shape[0]):
+        # No inside test: the zero border gives a flat patch outside the image, whose NCC is 0 (cost 1).
+        cv2.remap(src, mx[d], my[d], cv2.INTER_LINEAR, dst=out[d], borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return torch.from_numpy(out), ok
 
 
 def _warped_planes(lev: _Level, wp: _Warp, planes: _Planes):
@@ -407,12 +425,12 @@ def _ncc(lev: _Level, stats: _RefStats, wp: _Warp, rho: torch.Tensor) -> torch.T
     return ncc if ok is None else ncc.masked_fill_(~ok, -1.0)
 
 
-def _costs(lev: _Level, stats: _RefStats, warps: list[_Warp], rho: torch.Tensor, best_k: int,
-           chunk: int) -> torch.Tensor:
+def _costs(lev: _Level, stats: _RefStats, warps: list[_Warp], rho, best_k: int, chunk: int) -> torch.Tensor:
     """Aggregated cost (B x h x w): mean of the best_k smallest ``1 - NCC`` over the neighbours; invalid = 2.
 
-    The best k are kept by running elementwise max/min (k == n: a sum; k == n - 1: the sum less the worst),
-    never by stacking the neighbours and calling topk, which took a quarter of the front end's time."""
+    ``rho``: per-pixel hypotheses (B x h x w) or sweep planes (:class:`_Planes`), evaluated ``chunk`` at a
+    time. The best k are kept by running elementwise max/min (k == n: a sum; k == n - 1: the sum less the
+    worst), never by stacking the neighbours and calling topk, which took a quarter of the front end's time."""
     out = []
     n = len(warps)
     k = min(best_k, n)
@@ -429,7 +447,6 @@ def _costs(lev: _Level, stats: _RefStats, warps: list[_Warp], rho: torch.Tensor,
                     worst = torch.minimum(worst, x)
             if k == n - 1:
                 acc.sub_(worst)
-            out.append(acc.div_(-k).add_(1.0))
         else:  # running sorted top k (slot 0 = best), by insertion
             top = []
             for wp in warps:
@@ -443,7 +460,7 @@ def _costs(lev: _Level, stats: _RefStats, warps: list[_Warp], rho: torch.Tensor,
             acc = top[0].clone()
             for t in top[1:]:
                 acc.add_(t)
-            out.append(acc.div_(-k).add_(1.0))
+        out.append(acc.div_(-k).add_(1.0))
     return torch.cat(out)
 
 
@@ -482,8 +499,10 @@ def _parabola(cm: torch.Tensor, c0: torch.Tensor, cp: torch.Tensor) -> torch.Ten
     return off.clamp(-0.5, 0.5)
 
 
-def _sweep(lev: _Level, stats: _RefStats, warps, ref: int, config: MVSConfig, dev):
-    """Coarse plane sweep -> (inverse depth h x w, best cost, uniqueness ratio, inverse-depth step)."""
+def _sweep(lev: _Level, stats: _RefStats, warps, ref: int, config: MVSConfig, dev, pool=None):
+    """Coarse plane sweep -> (inverse depth h x w, best cost, uniqueness ratio, inverse-depth step).
+
+    The normals' cost volumes are independent: ``pool`` (if given) computes them concurrently."""
     lo, hi = 1.0 / config.depth_range_m[1], 1.0 / config.depth_range_m[0]
     rate = _pixel_rate(lev, warps, float(np.sqrt(lo * hi)))
     D = int(np.clip(np.ceil((hi - lo) * rate / config.plane_step_px) + 1, 8, config.max_planes))
@@ -496,18 +515,22 @@ def _sweep(lev: _Level, stats: _RefStats, warps, ref: int, config: MVSConfig, de
     best_rho = torch.zeros((h, w), device=dev)
     best_rho_step = torch.full((h, w), step, device=dev)
     all_c, all_rho = [], []
-    for nrm in _normals(config):
-        nt = torch.from_numpy(nrm.astype(np.float32)).to(dev)
-        fac = torch.einsum("i,ihw->hw", nt, r) / float(nrm[2])  # rho(p) = rho_c * n.r(p) / n_z
-        planes = _Planes(rho_c, fac, nrm @ np.linalg.inv(lev.K[ref]) / float(nrm[2]))
-        rho = planes.dense()
-        c = _costs(lev, stats, warps, planes, config.best_k, config.chunk_hypotheses)
-        c0, k = torch.min(c, 0)  # one pass for value and index (argmin + gather took twice as long)
-        cm = torch.gather(c, 0, (k - 1).clamp(min=0)[None])[0]
-        cp = torch.gather(c, 0, (k + 1).clamp(max=D - 1)[None])[0]
-        interior = (k > 0) & (k < D - 1)
-        off = torch.where(interior, _parabola(cm, c0, cp), torch.zeros_like(c0))
-        rho_k = (rho_c[k] + off * step) * fac
+
+    def one_normal(nrm):
+        with torch.no_grad():  # grad mode is per thread
+            nt = torch.from_numpy(nrm.astype(np.float32)).to(dev)
+            fac = torch.einsum("i,ihw->hw", nt, r) / float(nrm[2])  # rho(p) = rho_c * n.r(p) / n_z
+            planes = _Planes(rho_c, fac, nrm @ np.linalg.inv(lev.K[ref]) / float(nrm[2]))
+            c = _costs(lev, stats, warps, planes, config.best_k, config.chunk_hypotheses)
+            c0, k = torch.min(c, 0)  # one pass for value and index (argmin + gather took twice as long)
+            cm = torch.gather(c, 0, (k - 1).clamp(min=0)[None])[0]
+            cp = torch.gather(c, 0, (k + 1).clamp(max=D - 1)[None])[0]
+            interior = (k > 0) & (k < D - 1)
+            off = torch.where(interior, _parabola(cm, c0, cp), torch.zeros_like(c0))
+            return c, planes.dense(), c0, (rho_c[k] + off * step) * fac, fac
+
+    normals = _normals(config)
+    for c, rho, c0, rho_k, fac in (pool.map(one_normal, normals) if pool is not None else map(one_normal, normals)):
         better = c0 < best_c
         best_c = torch.where(better, c0, best_c)
         best_rho = torch.where(better, rho_k, best_rho)
@@ -556,13 +579,13 @@ def _upsample(x: torch.Tensor, hw, mode="bilinear") -> torch.Tensor:
     return F.interpolate(x[None, None], size=hw, mode=mode, **kw)[0, 0]
 
 
-def _depth_one_view(scene: Scene, levels: list[_Level], ref: int, nbrs, config: MVSConfig, dev):
+def _depth_one_view(scene: Scene, levels: list[_Level], ref: int, nbrs, config: MVSConfig, dev, pool=None):
     """Inverse depth, aggregated NCC, uniqueness ratio and texture std of one reference view (input resolution)."""
     r = config.window_px // 2
     lev = levels[0]
     warps = _warps(scene, lev, ref, nbrs, dev)
     stats = _RefStats(lev.grey[ref], r)
-    rho, cost, ratio, rate, step_px = _sweep(lev, stats, warps, ref, config, dev)
+    rho, cost, ratio, rate, step_px = _sweep(lev, stats, warps, ref, config, dev, pool)
     for lev_f in levels[1:]:
         scale = lev_f.hw[1] / lev.hw[1]
         rate *= scale
@@ -644,53 +667,63 @@ def run_mvs_frontend(scene: Scene, config: MVSConfig = MVSConfig(), progress=Non
         levels = _pyramid(scene, config, dev)
         lo, hi = 1.0 / config.depth_range_m[1], 1.0 / config.depth_range_m[0]
 
+        workers = _n_workers(config, dev)
+        sweeps = ThreadPoolExecutor(workers) if workers > 1 else None
+
         def one_view(i):
             with torch.no_grad():  # grad mode is per thread
-                r_i, n_i, q_i, t_i = _depth_one_view(scene, levels, i, sel.neighbours[i], config, dev)
+                r_i, n_i, q_i, t_i = _depth_one_view(scene, levels, i, sel.neighbours[i], config, dev, sweeps)
             return torch.where((r_i >= lo) & (r_i <= hi), r_i, torch.zeros_like(r_i)), n_i, q_i, t_i
 
-        with ThreadPoolExecutor(_n_workers(config, dev, n)) as pool:
+        # Views in concurrent threads, and their sweeps' normals in a second pool, so that the last views keep
+        # every core busy. 2 cores, tabletop_box at 640x480, 5 views: 13.3 s serial, 8.0 s with views in
+        # threads, 8.8 s with the second pool too; chunks of each cost volume in threads instead: 9.6 s.
+        with ThreadPoolExecutor(workers) as pool, (sweeps or nullcontext()):
             done = pool.map(one_view, range(n))
             out = list(progress.iterate(done, "mvs view", n) if progress is not None else done)
-        rho, ncc, ratio, tex = (list(x) for x in zip(*out))
-        seconds["depth"] = time.perf_counter() - t
-        t = time.perf_counter()
-        lev = levels[-1]
-        # Photometric gates first, so that the consistency check compares only credible depths.
-        photo = [(rho[i] > 0) & (ncc[i] >= config.min_ncc) & (ratio[i] <= config.max_uniqueness_ratio)
-                 & (tex[i] >= config.min_texture) for i in range(n)]
-        rho_g = [torch.where(photo[i], rho[i], torch.zeros_like(rho[i])) for i in range(n)]
-        agree, proj, back = {}, {}, {}
-        for i in range(n):
-            for j in sel.neighbours[i]:
-                ok, u, v, zb = _consistency(scene, lev, i, j, rho_g[i], rho_g[j], config, dev)
+            rho, ncc, ratio, tex = (list(x) for x in zip(*out))
+            seconds["depth"] = time.perf_counter() - t
+            t = time.perf_counter()
+            lev = levels[-1]
+            # Photometric gates first, so that the consistency check compares only credible depths.
+            photo = [(rho[i] > 0) & (ncc[i] >= config.min_ncc) & (ratio[i] <= config.max_uniqueness_ratio)
+                     & (tex[i] >= config.min_texture) for i in range(n)]
+            rho_g = [torch.where(photo[i], rho[i], torch.zeros_like(rho[i])) for i in range(n)]
+            pairs = [(i, j) for i in range(n) for j in sel.neighbours[i]]
+
+            def check(ij):
+                with torch.no_grad():
+                    return _consistency(scene, lev, ij[0], ij[1], rho_g[ij[0]], rho_g[ij[1]], config, dev)
+
+            agree, proj, back = {}, {}, {}
+            for (i, j), (ok, u, v, zb) in zip(pairs, pool.map(check, pairs)):
                 agree[(i, j)] = ok & photo[i]
                 proj[(i, j)] = (u, v)
                 back[(i, j)] = zb
-        depth, conf, n_cons = [], [], []
-        for i in range(n):
-            cnt = sum(agree[(i, j)].int() for j in sel.neighbours[i])
-            valid = photo[i] & (cnt >= config.min_consistent_views)
-            ncc_term = ((ncc[i] - config.min_ncc) / (1 - config.min_ncc)).clamp(0, 1)
-            uniq = ((config.max_uniqueness_ratio - ratio[i]) / (config.max_uniqueness_ratio - 0.5)).clamp(0, 1)
-            agreement = (cnt.float() / min(2, len(sel.neighbours[i]))).clamp(max=1.0)
-            # Geometric mean: a verified pixel weak in one term only keeps a usable confidence (> tau_C).
-            q = (ncc_term * uniq * agreement).pow(1.0 / 3.0)
-            C = torch.where(valid, 1.0 + (config.conf_max - 1.0) * q, torch.zeros_like(q))
-            z = 1.0 / rho[i].clamp(min=1e-9)
-            if config.average_agreeing:
-                num = z.clone()
-                for j in sel.neighbours[i]:
-                    num += torch.where(agree[(i, j)], back[(i, j)], torch.zeros_like(z))
-                z = num / (1.0 + cnt.float())
-            z = torch.where(valid, z, torch.zeros_like(q))
-            depth.append(z.cpu().numpy().astype(np.float32))
-            conf.append(C.cpu().numpy().astype(np.float32))
-            n_cons.append(cnt.cpu().numpy().astype(np.int32))
-            agree.update({(i, j): agree[(i, j)] & valid for j in sel.neighbours[i]})
-        seconds["consistency"] = time.perf_counter() - t
-        t = time.perf_counter()
-        preds, corrs, pair_diag = _records(scene, sel, depth, conf, agree, proj, config)
+            depth, conf, n_cons = [], [], []
+            for i in range(n):
+                cnt = sum(agree[(i, j)].int() for j in sel.neighbours[i])
+                valid = photo[i] & (cnt >= config.min_consistent_views)
+                ncc_term = ((ncc[i] - config.min_ncc) / (1 - config.min_ncc)).clamp(0, 1)
+                uniq = ((config.max_uniqueness_ratio - ratio[i]) / (config.max_uniqueness_ratio - 0.5)).clamp(0, 1)
+                agreement = (cnt.float() / min(2, len(sel.neighbours[i]))).clamp(max=1.0)
+                # Geometric mean: a verified pixel weak in one term only keeps a usable confidence (> tau_C).
+                q = (ncc_term * uniq * agreement).pow(1.0 / 3.0)
+                C = torch.where(valid, 1.0 + (config.conf_max - 1.0) * q, torch.zeros_like(q))
+                z = 1.0 / rho[i].clamp(min=1e-9)
+                if config.average_agreeing:
+                    num = z.clone()
+                    for j in sel.neighbours[i]:
+                        num += torch.where(agree[(i, j)], back[(i, j)], torch.zeros_like(z))
+                    z = num / (1.0 + cnt.float())
+                z = torch.where(valid, z, torch.zeros_like(q))
+                depth.append(z.cpu().numpy().astype(np.float32))
+                conf.append(C.cpu().numpy().astype(np.float32))
+                n_cons.append(cnt.cpu().numpy().astype(np.int32))
+                agree.update({(i, j): agree[(i, j)] & valid for j in sel.neighbours[i]})
+            seconds["consistency"] = time.perf_counter() - t
+            t = time.perf_counter()
+            preds, corrs, pair_diag = _records(scene, sel, depth, conf, agree, proj, config, pool)
         seconds["records"] = time.perf_counter() - t
     seconds["total"] = time.perf_counter() - t_all
     views_diag = []
@@ -708,25 +741,29 @@ def run_mvs_frontend(scene: Scene, config: MVSConfig = MVSConfig(), progress=Non
     return MVSResult(depth, conf, n_cons, preds, corrs, sel, diag, seconds)
 
 
-def _records(scene: Scene, sel: NeighbourSelection, depth, conf, agree, proj, config: MVSConfig):
+def _records(scene: Scene, sel: NeighbourSelection, depth, conf, agree, proj, config: MVSConfig, pool=None):
+    """PairPrediction, Correspondences and diagnostics per ordered pair (pairs in ``pool``'s threads if given)."""
     n = len(scene)
     H, W = scene.hw
     grid = pixel_grid(H, W)
-    filled = []
-    for i in range(n):
+    run = pool.map if pool is not None else map
+
+    def own(i):
         ok = depth[i] > 0
         fb = float(np.median(depth[i][ok])) if ok.any() else float(np.sqrt(np.prod(config.depth_range_m)))
-        filled.append(_fill_holes(depth[i], ok, fb).astype(np.float64))
-    X_own = [backproject(grid, filled[i], scene.views[i].K) for i in range(n)]
+        return backproject(grid, _fill_holes(depth[i], ok, fb).astype(np.float64), scene.views[i].K)
+
+    X_own = list(run(own, range(n)))
     ordered = sorted({(i, j) for i in range(n) for j in sel.neighbours[i][:config.match_neighbours]}
                      | {(j, i) for i in range(n) for j in sel.neighbours[i][:config.match_neighbours]})
-    preds, corrs, diag = [], [], []
     s = config.match_stride_px
-    for i, j in ordered:
+
+    def pair(ij):
+        i, j = ij
         vi, vj = scene.views[i], scene.views[j]
         X_ij = transform(vi.T_cam_world @ vj.T_world_cam, X_own[j])
         C_ij = np.where(X_ij[..., 2] > 0, conf[j], 0.0)
-        preds.append(PairPrediction(i, j, X_own[i], X_ij, conf[i], C_ij, conf[i], C_ij))
+        pred = PairPrediction(i, j, X_own[i], X_ij, conf[i], C_ij, conf[i], C_ij)
         if (i, j) in agree:
             ok = agree[(i, j)].cpu().numpy()
             u, v = (t.cpu().numpy() for t in proj[(i, j)])
@@ -741,11 +778,12 @@ def _records(scene: Scene, sel: NeighbourSelection, depth, conf, agree, proj, co
         uv_j = np.stack([u[vv, uu], v[vv, uu]], -1).astype(np.float64)
         cj = conf[j][np.clip(np.rint(uv_j[:, 1]).astype(int), 0, H - 1), np.clip(np.rint(uv_j[:, 0]).astype(int), 0, W - 1)]
         cf = np.sqrt(conf[i][vv, uu] * cj)
-        corrs.append(Correspondences(i, j, uv_i, uv_j, cf))
-        diag.append({"views": [vi.name, vj.name], "triangulation_angle_deg": float(sel.angle_deg[i, j]),
-                     "overlap": float(sel.overlap[i, j]), "n_matches": int(len(cf)),
-                     "agreeing_fraction": float(ok.mean())})
-    return preds, corrs, diag
+        d = {"views": [vi.name, vj.name], "triangulation_angle_deg": float(sel.angle_deg[i, j]),
+             "overlap": float(sel.overlap[i, j]), "n_matches": int(len(cf)), "agreeing_fraction": float(ok.mean())}
+        return pred, Correspondences(i, j, uv_i, uv_j, cf), d
+
+    out = list(run(pair, ordered))
+    return [o[0] for o in out], [o[1] for o in out], [o[2] for o in out]
 
 
 def _agree_numpy(scene: Scene, i: int, j: int, depth, config: MVSConfig):
