@@ -134,6 +134,47 @@ def test_cuda_path_matches_cpu(wide_scene, wide_result):
         assert np.median(np.abs(dg[ok] - v.depth[ok])) < 0.0015
 
 
+def test_cpu_warps_sample_what_grid_sample_samples(wide_scene):
+    """The CPU fast paths (plane homographies by cv2.warpPerspective, per-pixel maps by cv2.remap) read the same
+    image values as torch's grid_sample path (used on CUDA), up to OpenCV's 1/32-pixel bilinear weights."""
+    import mg_factor.frontends.mvs as M
+
+    cfg, dev = MVSConfig(), torch.device("cpu")
+    lev = M._pyramid(wide_scene, cfg, dev)[-1]
+    wp = M._warps(wide_scene, lev, 0, [1], dev)[0]
+    K_inv = np.linalg.inv(lev.K[0])
+    rays = torch.einsum("ij,jhw->ihw", torch.from_numpy(K_inv.astype(np.float32)), lev.rays)
+    for nrm in M._normals(cfg):
+        fac = torch.einsum("i,ihw->hw", torch.from_numpy(nrm.astype(np.float32)), rays) / float(nrm[2])
+        planes = M._Planes(torch.linspace(1 / 0.8, 1 / 0.4, 6), fac, nrm @ K_inv / float(nrm[2]))
+        S_ref, ok_ref = M._warped_grid(lev, wp, planes.dense())
+        assert ok_ref.float().mean() > 0.99
+        for S, ok in (M._warped_planes(lev, wp, planes), M._warped_remap(lev, wp, planes.dense())):
+            assert ok is None or torch.equal(ok, ok_ref)
+            diff = (S - S_ref).abs()[ok_ref]
+            assert float(diff.max()) < 0.02 and float(diff.mean()) < 1e-3, (nrm, float(diff.max()), float(diff.mean()))
+
+
+def test_depth_read_is_bilinear_on_a_surface_and_nearest_across_an_edge():
+    import mg_factor.frontends.mvs as M
+
+    yy, xx = torch.meshgrid(torch.arange(8.0), torch.arange(10.0), indexing="ij")
+    plane = 2.0 + 0.001 * xx + 0.0005 * yy  # inverse depth, smooth: the 4 neighbours agree to 0.1 %
+    u, v = torch.tensor([[2.3, 6.75]]), torch.tensor([[4.6, 1.2]])
+    val, uu, vv = M._read_depth(plane, u, v, 0.01)
+    assert torch.allclose(val, 2.0 + 0.001 * u + 0.0005 * v, atol=1e-6) and torch.equal(uu, u) and torch.equal(vv, v)
+    step = torch.where(xx < 5, torch.full_like(xx, 2.0), torch.full_like(xx, 1.0))  # a depth edge at x = 4.5
+    val, uu, vv = M._read_depth(step, torch.tensor([[4.4, 4.6]]), torch.tensor([[3.2, 3.2]]), 0.01)
+    assert val.tolist() == [[2.0, 1.0]] and uu.tolist() == [[4.0, 5.0]] and vv.tolist() == [[3.0, 3.0]]
+
+
+def test_threads_give_the_serial_result(wide_scene, wide_result):
+    serial = run_mvs_frontend(wide_scene, MVSConfig(workers=1))
+    for a, b in zip(serial.depth, wide_result.depth):
+        assert np.array_equal(a, b)
+    assert [len(c) for c in serial.correspondences] == [len(c) for c in wide_result.correspondences]
+
+
 DATA = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "data"
 
 

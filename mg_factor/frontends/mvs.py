@@ -338,8 +338,11 @@ def _project(wp: _Warp, rho: torch.Tensor):
 
 def _warped(lev: _Level, wp: _Warp, rho: torch.Tensor):
     """Source image warped onto the reference grid under hypotheses rho (B x h x w), and validity."""
-    if rho.device.type == "cpu":
-        return _warped_remap(lev, wp, rho)
+    return _warped_remap(lev, wp, rho) if rho.device.type == "cpu" else _warped_grid(lev, wp, rho)
+
+
+def _warped_grid(lev: _Level, wp: _Warp, rho: torch.Tensor):
+    """:func:`_warped` by torch's grid_sample (any device; used on CUDA)."""
     B, h, w = rho.shape
     bx, by, bz = wp.bn
     z = torch.mul(rho, bz).add_(wp.Az)
@@ -610,12 +613,12 @@ def _consistency(scene: Scene, lev: _Level, i: int, j: int, rho_i: torch.Tensor,
     u, v, front = u[0], v[0], front[0]
     hs, ws = lev.hw
     inside = front & (rho_i > 0) & (u >= 0) & (u <= ws - 1) & (v >= 0) & (v <= hs - 1)
-    rho_j_at = _sample(rho_j, u[None], v[None], mode="nearest")[0]
-    # Back from j: pixel (u, v) of j at inverse depth rho_j_at, in camera i.
+    rho_j_at, uj, vj = _read_depth(rho_j, u, v, config.consistency_rel_depth)
+    # Back from j: pixel (uj, vj) of j at inverse depth rho_j_at, in camera i.
     back = _warps(scene, lev, j, [i], dev)[0]
-    uu, vv = torch.round(u).clamp(0, ws - 1).long(), torch.round(v).clamp(0, hs - 1).long()
-    Ap = back.Ap[:, vv, uu]  # homogeneous at the nearest pixel centre of j (where rho_j was read)
-    num = Ap + rho_j_at[None] * back.b[:, None, None]
+    A = torch.from_numpy(back.A.astype(np.float32)).to(dev)
+    num = (torch.einsum("ij,jhw->ihw", A, torch.stack([uj, vj, torch.ones_like(uj)]))
+           + rho_j_at[None] * back.b[:, None, None])
     z = num[2]
     zs = torch.where(z.abs() < 1e-9, torch.full_like(z, 1e-9), z)
     ui, vi = num[0] / zs, num[1] / zs
@@ -627,6 +630,27 @@ def _consistency(scene: Scene, lev: _Level, i: int, j: int, rho_i: torch.Tensor,
     rel = (z_back - z_i).abs() / z_i
     ok = inside & (rho_j_at > 0) & (z > 0) & (err <= config.consistency_px) & (rel <= config.consistency_rel_depth)
     return ok, u, v, z_back
+
+
+def _read_depth(rho: torch.Tensor, u: torch.Tensor, v: torch.Tensor, rel_tol: float):
+    """rho at sub-pixel (u, v): bilinear where the 4 surrounding pixels all have a depth within ``rel_tol`` of
+    each other (one surface), else the nearest pixel's (no blend across a depth edge). Returns the value and
+    the position it belongs to: (u, v) for bilinear reads, the nearest pixel centre otherwise. A nearest read
+    everywhere put the value of a point up to half a pixel away on the exact position: on a slanted table
+    that is a millimetre of depth."""
+    h, w = rho.shape
+    u0 = torch.floor(u).clamp(0, w - 2)
+    v0 = torch.floor(v).clamp(0, h - 2)
+    a, b = (u - u0).clamp(0, 1), (v - v0).clamp(0, 1)
+    x0, y0 = u0.long(), v0.long()
+    r00, r01, r10, r11 = rho[y0, x0], rho[y0, x0 + 1], rho[y0 + 1, x0], rho[y0 + 1, x0 + 1]
+    lo = torch.minimum(torch.minimum(r00, r01), torch.minimum(r10, r11))
+    hi = torch.maximum(torch.maximum(r00, r01), torch.maximum(r10, r11))
+    smooth = (lo > 0) & (hi - lo <= rel_tol * lo)
+    bil = (1 - b) * ((1 - a) * r00 + a * r01) + b * ((1 - a) * r10 + a * r11)
+    un, vn = torch.round(u).clamp(0, w - 1), torch.round(v).clamp(0, h - 1)
+    near = rho[vn.long(), un.long()]
+    return torch.where(smooth, bil, near), torch.where(smooth, u, un), torch.where(smooth, v, vn)
 
 
 # --------------------------------------------------------------------------- records
