@@ -282,11 +282,12 @@ def _cmd_compare_colmap(args) -> int:
     else:
         from mg_factor.datasets.base import LoaderConfig, open_capture
         from mg_factor.datasets.sampling import choose_view_ids
-        loader = open_capture(args.scene, "auto", loader=LoaderConfig(long_side_px=args.long_side))
+        loader = open_capture(args.scene, "auto", args.camera, LoaderConfig(long_side_px=args.long_side))
         ids = None if args.view_ids is None else [int(x) for x in args.view_ids.split(",") if x.strip()]
         _check_view_count(loader, ids, args.views)
         scene = loader.load(choose_view_ids(loader, ids, args.views, 0))
-    out = compare_colmap(scene, Path(args.out), CompareConfig(export_workspace=not args.no_export), progress)
+    out = compare_colmap(scene, Path(args.out), CompareConfig(frontend=args.frontend, export_workspace=not args.no_export),
+                         progress)
     print(json.dumps({k: out.get(k) for k in ("ours", "colmap_sparse", "colmap_dense", "agreement")}, indent=2,
                      default=str))
     return 0
@@ -466,6 +467,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--view-ids", type=view_ids_type, default=None, help="capture folders: comma-separated view/frame ids")
     c.add_argument("--views", type=int_in(2), default=5, help="capture folders: coverage-sampled views (default: %(default)s)")
     c.add_argument("--long-side", type=long_side_type, default=512, help="capture folders: working long side px (default: %(default)s)")
+    c.add_argument("--camera", choices=("realsense", "kinect", "both"), default="realsense",
+                   help="capture folders, GraspNet: camera(s) to load (default: %(default)s)")
+    c.add_argument("--frontend", choices=("stereo", "mvs"), default="stereo",
+                   help="our front end: 'stereo' = rectified SGBM per pair (default), 'mvs' = multi-view plane sweep")
     c.add_argument("--no-export", action="store_true", help="do not write our depth as a COLMAP dense workspace")
     c.add_argument("--quiet", action="store_true", help="no progress lines")
     c.set_defaults(func=_cmd_compare_colmap)

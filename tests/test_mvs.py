@@ -193,3 +193,19 @@ def test_tabletop_box_mvs_depth_is_metric_and_every_view_supported():
     assert all(v["depth_fraction"] > 0.15 and v["n_triangulated"] >= 100 for v in fr["views"]), fr["views"]
     assert res.report["metrics"]["refined"]["matched"]["median_abs_mm"] < 6.0
     assert res.report["metrics"]["fused"]["precision_5mm"] > 0.7
+
+
+@pytest.mark.slow
+@pytest.mark.realdata
+@pytest.mark.skipif(not (DATA / "graspnet").is_dir(), reason="../shared/data/graspnet is absent")
+def test_graspnet_both_cameras_mvs_depth_is_metric():
+    """GraspNet scene_0000, views 16 and 135 of both cameras (512 px): the README's figures, as measured."""
+    from mg_factor.apps.reconstruct import ReconstructConfig, run_reconstruct
+
+    res = run_reconstruct(str(DATA / "graspnet"), ReconstructConfig(frontend="mvs", camera="both"))
+    s = np.array(res.report["scale"]["per_view"])
+    assert len(s) == 4 and np.all(np.abs(s - 1) < 1e-3), s
+    m = res.report["metrics"]
+    assert m["refined"]["matched"]["median_abs_mm"] < 6.0
+    assert m["fused"]["precision_5mm"] > 0.85 and m["fused"]["completeness_5mm"] > 0.4, m["fused"]
+

@@ -82,6 +82,19 @@ def test_compare_colmap_on_an_exported_workspace(tmp_path):
     assert (tmp_path / "out" / "colmap_workspace" / "fused.ply").exists()
 
 
+def test_compare_colmap_with_the_mvs_front_end_scores_against_exact_depth(tmp_path):
+    syn = make_tabletop_scene(3, SyntheticSceneConfig(n_views=3, width=256, height=144, azimuth_spread_deg=40.0,
+                                                      elevation_range_deg=(45.0, 55.0)))
+    out = cmp.compare_colmap(syn.scene, tmp_path / "out", cmp.CompareConfig(frontend="mvs", export_workspace=False),
+                             progress=Progress(quiet=True))
+    assert out["ours"]["frontend"] == "mvs" and out["reference"] == "views' depth (exact)"
+    ours, sparse = out["ours"], out["colmap_sparse"]
+    assert ours["median_accuracy_mm"] < 2.0, ours
+    assert ours["completeness_5mm"] > 5 * sparse["completeness_5mm"], (ours, sparse)
+    with pytest.raises(InputError, match="unknown front end"):
+        cmp.compare_colmap(syn.scene, tmp_path / "bad", cmp.CompareConfig(frontend="sgm"), progress=Progress(quiet=True))
+
+
 def test_not_a_workspace_is_input_error(tmp_path):
     with pytest.raises(InputError, match="not a COLMAP workspace"):
         cmp.load_colmap_workspace(tmp_path)

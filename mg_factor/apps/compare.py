@@ -26,6 +26,9 @@ from mg_factor.types import Scene
 class CompareConfig:
     """``mg-factor compare-colmap``: ours and COLMAP on one user scene."""
 
+    frontend: str = "stereo"
+    """Our front end: 'stereo' (rectified SGBM per pair, default) or 'mvs' (multi-view plane sweep), both
+    weight-free (``mg_factor.frontends``)."""
     export_workspace: bool = True
     """Also write our refined depth maps as a COLMAP dense workspace (``OUT/colmap_workspace``) fused by
     COLMAP's own ``stereo_fusion`` (default True)."""
@@ -33,6 +36,10 @@ class CompareConfig:
     """Pipeline settings."""
     sparse: cb.SparseBaselineConfig = field(default_factory=cb.SparseBaselineConfig)
     """COLMAP sparse baseline settings."""
+
+    def __post_init__(self):
+        if self.frontend not in ("stereo", "mvs"):
+            raise InputError(f"CompareConfig: unknown front end '{self.frontend}', choose 'stereo' or 'mvs'")
 
 
 def load_colmap_workspace(path) -> Scene:
@@ -56,7 +63,7 @@ def is_colmap_workspace(path) -> bool:
 
 def compare_colmap(scene: Scene, out_dir, config: CompareConfig = CompareConfig(),
                    progress: Optional[Progress] = None) -> dict:
-    """Ours (stereo front end + pipeline + refinement + fusion) vs COLMAP sparse (and dense with CUDA) on
+    """Ours (``config.frontend`` + pipeline + refinement + fusion) vs COLMAP sparse (and dense with CUDA) on
     ``scene``. Scores against the views' reference depth when they have one; always reports the agreement
     between the clouds (distance of COLMAP's points to ours). Writes compare.json and compare.md."""
     from mg_factor.evaluation.cloud_metrics import nn_distances
@@ -68,7 +75,12 @@ def compare_colmap(scene: Scene, out_dir, config: CompareConfig = CompareConfig(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     t = time.perf_counter()
-    preds, matches = stereo_frontend(scene, progress)
+    if config.frontend == "mvs":
+        from mg_factor.frontends.mvs import run_mvs_frontend
+        front = run_mvs_frontend(scene, progress=progress)
+        preds, matches = front.predictions, front.correspondences
+    else:
+        preds, matches = stereo_frontend(scene, progress)
     t_front = time.perf_counter() - t
     res = run_pipeline(scene, preds, matches, config.pipeline, progress)
     refined, pts = res.depth_refined, res.cloud.points
@@ -80,7 +92,7 @@ def compare_colmap(scene: Scene, out_dir, config: CompareConfig = CompareConfig(
     seg = segmentation_masks(scene, fcfg)
     sparse_seg = cb.segment_cloud(sparse, scene, seg)
     out: dict = {"scene": scene.name, "source": scene.source, "views": [v.name for v in scene.views],
-                 "ours": {"n_points": int(len(pts)), "timings_s": ours_rt},
+                 "ours": {"frontend": config.frontend, "n_points": int(len(pts)), "timings_s": ours_rt},
                  "colmap_sparse": {"n_points": len(sparse_seg), "n_points_all": len(sparse), "timings_s": sparse.timings,
                                    **sparse.stats}}
     if len(pts) and len(sparse_seg):
