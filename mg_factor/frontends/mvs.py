@@ -39,6 +39,11 @@ Outputs, in the form the pipeline already consumes (so it cannot tell which fron
 
 Pixel conventions: OpenCV (pixel centres at integers), as in :mod:`mg_factor.types`; torch ``grid_sample`` and
 ``interpolate`` use ``align_corners=False``, whose convention matches :func:`rescale_intrinsics` of each level.
+
+Speed on the CPU: the sweep's warps are one homography per plane (``cv2.warpPerspective``), the finer levels'
+per-pixel warps ``cv2.remap``; views run in threads and each sweep's normals in a second pool (torch and OpenCV
+release the GIL). On CUDA the same steps run as torch ``grid_sample`` (``_warped_grid``). ``bench/bench_frontend.py``
+times it beside SGBM.
 """
 from __future__ import annotations
 
