@@ -182,8 +182,8 @@ DATA = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "d
 @pytest.mark.realdata
 @pytest.mark.skipif(not (DATA / "tabletop_box").is_dir(), reason="../shared/data/tabletop_box is absent")
 def test_tabletop_box_mvs_depth_is_metric_and_every_view_supported():
-    """Measured (5 views, 512x384): s_i = 1 +- 3e-4, 22-33 % of each view's pixels with a verified depth,
-    refined median error 5.0 mm on the matched pixels, fused precision @ 5 mm 0.77, completeness 0.21."""
+    """Measured (5 views, 512x384): s_i = 1 +- 4e-4, 20-31 % of each view's pixels with a verified depth,
+    refined median error 4.85 mm on the matched pixels, fused precision @ 5 mm 0.78, completeness 0.20."""
     from mg_factor.apps.reconstruct import ReconstructConfig, run_reconstruct
 
     res = run_reconstruct(str(DATA / "tabletop_box"), ReconstructConfig(frontend="mvs", n_views=5))
@@ -215,7 +215,7 @@ def test_graspnet_both_cameras_mvs_depth_is_metric():
 @pytest.mark.realdata
 @pytest.mark.parametrize("capture, camera, n_views, ratio, max_acc_mm", [
     ("graspnet", "both", 2, 6.0, 2.5),      # measured: completeness 0.437 vs 0.053 (8.2x), accuracy 1.91 vs 1.69 mm
-    ("tabletop_box", "realsense", 5, 3.0, 3.0),  # measured: 0.210 vs 0.053 (4.0x), 2.43 vs 2.24 mm
+    ("tabletop_box", "realsense", 5, 3.0, 3.0),  # measured: 0.198 vs 0.053 (3.7x), 2.37 vs 2.24 mm
 ])
 def test_mvs_against_colmap_sparse_on_the_same_frames(tmp_path, capture, camera, n_views, ratio, max_acc_mm):
     """The README's comparison with COLMAP sparse (fused completeness @ 5 mm, median point accuracy)."""

@@ -80,6 +80,10 @@ class MVSConfig:
     """Per hypothesis, the cost is the mean of the best_k smallest neighbour costs (default 3; fewer when a
     view has fewer neighbours). Measured on tabletop_box, 5 views at 512x384: median error of the verified
     depth against sensor depth 5.7 mm at 3 vs 6.5 mm at 2, with 27 % vs 25 % of the pixels."""
+    sweep_neighbours: int = 3
+    """The coarse plane sweep aggregates the costs of the view's first this many neighbours (best first); the
+    finer levels use all of them (default 3). Measured on tabletop_box, 5 views at 640x480, against 4: front
+    end 7.9 vs 9.4 s, median error of the verified depth 5.18 vs 5.34 mm, 22.6 vs 24.2 % of the pixels."""
     coarse_long_side_px: int = 160
     """Long side of the coarsest level, where the full plane sweep runs, pixels (default 160); the levels
     double from there up to the input resolution."""
@@ -151,8 +155,8 @@ class MVSConfig:
             raise bad("depth_range_m", f"must be 0 < near < far, got {self.depth_range_m}")
         if self.window_px < 3 or self.window_px % 2 == 0:
             raise bad("window_px", f"must be odd and >= 3, got {self.window_px}")
-        if self.best_k < 1 or self.match_neighbours < 1 or self.min_consistent_views < 1:
-            raise bad("best_k / match_neighbours / min_consistent_views", "must be >= 1")
+        if self.best_k < 1 or self.match_neighbours < 1 or self.min_consistent_views < 1 or self.sweep_neighbours < 1:
+            raise bad("best_k / match_neighbours / min_consistent_views / sweep_neighbours", "must be >= 1")
         if self.coarse_long_side_px < 32 or self.max_planes < 8:
             raise bad("coarse_long_side_px / max_planes", "must be >= 32 / >= 8")
         if any(a not in ("x", "y") for a in self.tilt_axes):
@@ -593,7 +597,7 @@ def _depth_one_view(scene: Scene, levels: list[_Level], ref: int, nbrs, config: 
     lev = levels[0]
     warps = _warps(scene, lev, ref, nbrs, dev)
     stats = _RefStats(lev.grey[ref], r)
-    rho, cost, ratio, rate, step_px = _sweep(lev, stats, warps, ref, config, dev, pool)
+    rho, cost, ratio, rate, step_px = _sweep(lev, stats, warps[:config.sweep_neighbours], ref, config, dev, pool)
     for lev_f in levels[1:]:
         scale = lev_f.hw[1] / lev.hw[1]
         rate *= scale
