@@ -69,6 +69,13 @@ def check_pair(scene: Scene, a: int, b: int, stereo, scale, frontend: str = "ste
     if not problem and ray < scale.min_triangulation_angle_deg:
         problem = (f"rays meet at only {ray:.1f} deg at the common point {z_nom:.2f} m away (scale recovery needs "
                    f">= {scale.min_triangulation_angle_deg:g} deg): baseline too short for this depth")
+    if not problem and frontend == "mvs":
+        from mg_factor.datasets.sampling import NeighbourConfig
+
+        widest = NeighbourConfig().max_triangulation_angle_deg
+        if ray > widest:
+            problem = (f"rays meet at {ray:.0f} deg at the common point (> {widest:g}, the multi-view stereo front "
+                       f"end's widest neighbour): the surfaces look too different to match")
     return PairCheck(a, b, view_angle, ray, problem)
 
 
@@ -92,9 +99,19 @@ def check_pose_feasibility(scene: Scene, stereo, scale, frontend: str = "stereo"
         if "max_view_angle_deg" in best.problem:
             wide.append(best.view_angle_deg)
     tips = list(extra_tips)
+    if frontend == "stereo" and _has_partners(scene, lonely, stereo, scale, "mvs"):
+        tips.append("--frontend mvs (multi-view plane sweep: no rectification, so it matches these views)")
     if wide:
         tips.append(f"--max-view-angle {math.ceil(max(wide)) + 1} (stereo degrades beyond about 45 deg)")
     tips.append("--view-ids with views between these" if n > 2 else "--view-ids of two views closer together")
     tips.append("more --views or another --seed")
     raise DegenerateError(f"pose check before the front end: view(s) {', '.join(parts)} have no partner view that "
                           f"can give them a metric scale; try {'; or '.join(tips)}")
+
+
+def _has_partners(scene: Scene, views, stereo, scale, frontend: str) -> bool:
+    """Whether each of ``views`` has a usable partner under ``frontend``'s gates."""
+    n = len(scene)
+    return all(any(not check_pair(scene, min(k, j), max(k, j), stereo, scale, frontend).problem
+                   for j in range(n) if j != k) for k in views)
+

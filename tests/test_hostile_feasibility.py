@@ -66,6 +66,25 @@ def test_views_too_far_apart_name_the_view_angle_gate_and_the_option():
     check_pose_feasibility(scene, StereoConfig(max_view_angle_deg=75), ScaleConfig())
 
 
+def test_views_too_wide_for_stereo_name_the_mvs_front_end_which_accepts_them():
+    ang = np.radians([0, 80])  # axes 60 deg apart (over stereo's 50), rays meeting at 53 (under the MVS 60)
+    scene = _scene([(0.5 * np.sin(a), -0.5 * np.cos(a), 0.4) for a in ang])
+    with pytest.raises(DegenerateError) as e:
+        check_pose_feasibility(scene, StereoConfig(), ScaleConfig())
+    assert "--frontend mvs" in str(e.value) and "--max-view-angle" in str(e.value)
+    check_pose_feasibility(scene, StereoConfig(), ScaleConfig(), frontend="mvs")
+
+
+def test_views_too_wide_for_both_front_ends_do_not_suggest_mvs():
+    ang = np.radians([0, 100])  # rays meeting at 62 deg: over the MVS front end's 60 too
+    scene = _scene([(0.5 * np.sin(a), -0.5 * np.cos(a), 0.4) for a in ang])
+    with pytest.raises(DegenerateError) as e:
+        check_pose_feasibility(scene, StereoConfig(), ScaleConfig())
+    assert "--frontend mvs" not in str(e.value)
+    with pytest.raises(DegenerateError, match="widest neighbour"):
+        check_pose_feasibility(scene, StereoConfig(), ScaleConfig(), frontend="mvs")
+
+
 def test_short_baseline_fails_the_scale_gate_before_any_matching():
     scene = _scene([(0.0, -0.6, 0.4), (0.004, -0.6, 0.4)])  # 4 mm apart at ~0.7 m: near pure rotation
     assert ray_angle_deg(scene, 0, 1, 0.7) < 1.0
