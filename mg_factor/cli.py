@@ -176,7 +176,8 @@ def _cmd_reconstruct(args) -> int:
     cfg = ReconstructConfig(format=args.format, camera=args.camera, view_ids=ids, n_views=args.views, seed=args.seed,
                             long_side_px=args.long_side, frontend=args.frontend, predictions=args.predictions,
                             stereo=scfg, mvs=MVSConfig(device=args.device, match_stride_px=args.match_stride,
-                                                       max_matches_per_pair=args.max_matches_per_pair),
+                                                       max_matches_per_pair=args.max_matches_per_pair,
+                                                       matches=args.mvs_matches),
                             pipeline=_pipeline_config(args))
     with files:  # locks --out and writes into a staging folder swapped in at the end
         result = run_reconstruct(args.scene, cfg, progress)
@@ -417,6 +418,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="MASt3R prediction file or folder for --frontend mast3r (docs/mast3r_format.md)")
     r.add_argument("--max-view-angle", type=float_in(0, 180, lo_open=True), default=50.0,
                    help="stereo: drop pairs whose viewing directions differ by more, degrees (default: %(default)s)")
+    r.add_argument("--mvs-matches", default="depth", choices=["depth", "flow"],
+                   help="mvs correspondences: 'depth' = reprojections of its verified depth (default, fastest); "
+                        "'flow' = DIS optical flow on the rectifiable pairs, independent of that depth, so the "
+                        "refinement gets new evidence (more accurate on the sample captures, ~2 s per pair)")
     r.add_argument("--matcher", default="flow", choices=["flow", "disparity"],
                    help="stereo correspondences: 'flow' = DIS optical flow on the rectified pair, independent of "
                         "the SGBM depth (default); 'disparity' = read off the SGBM depth itself")

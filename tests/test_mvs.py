@@ -232,3 +232,51 @@ def test_mvs_against_colmap_sparse_on_the_same_frames(tmp_path, capture, camera,
     ours, sparse = out["ours"], out["colmap_sparse"]
     assert ours["completeness_5mm"] > ratio * sparse["completeness_5mm"], (ours, sparse)
     assert ours["median_accuracy_mm"] < max_acc_mm, ours
+
+
+def test_flow_matches_are_independent_of_the_mvs_depth_and_land_on_the_truth(wide_scene, wide_result):
+    from mg_factor.types import backproject, project, transform
+
+    res = run_mvs_frontend(wide_scene, MVSConfig(matches="flow"))
+    assert [np.array_equal(a, b) for a, b in zip(res.depth, wide_result.depth)] == [True] * 3  # same depth
+    flow = [p for p in res.diagnostics["pairs"] if p["matcher"] == "flow"]
+    assert len(flow) >= 2 and sum(p["n_matches"] for p in res.diagnostics["pairs"]) == \
+        sum(len(c) for c in res.correspondences)
+    for m in res.correspondences:
+        vi, vj = wide_scene.views[m.i], wide_scene.views[m.j]
+        z = vi.depth[m.uv_i[:, 1].astype(int), m.uv_i[:, 0].astype(int)]
+        uv, _ = project(transform(vj.T_cam_world @ vi.T_world_cam, backproject(m.uv_i, z.astype(float), vi.K)), vj.K)
+        assert len(m) > 300 and np.median(np.linalg.norm(uv - m.uv_j, axis=1)) < 0.5, (m.i, m.j)
+    # The flow's j-side positions are not the MVS depth's reprojections: new evidence for the refinement.
+    d = {(c.i, c.j): c for c in wide_result.correspondences}
+    f = [c for c in res.correspondences if (c.i, c.j) in d and not np.array_equal(c.uv_j, d[(c.i, c.j)].uv_j)]
+    assert f
+    out = run_pipeline(wide_scene, res.predictions, res.correspondences, replace(PipelineConfig(), fuse_unrefined=False))
+    s = np.array(out.report["scale"]["per_view"])
+    assert np.all(np.abs(s - 1) < 0.01), s
+    assert out.report["metrics"]["refined"]["matched"]["median_abs_mm"] < 1.5
+
+
+def test_unknown_matches_mode_is_refused():
+    with pytest.raises(InputError, match="matches"):
+        MVSConfig(matches="sift")
+
+
+@pytest.mark.slow
+@pytest.mark.realdata
+@pytest.mark.parametrize("capture, camera, max_matched_mm, max_fused_mm", [
+    ("graspnet", "both", 4.5, 3.5),          # measured: 4.00 / 3.04 mm (depth-derived matches: 5.33 / 4.74)
+    ("tabletop_box", "realsense", 5.0, 4.7),  # measured: 4.67 / 4.49 mm (depth-derived matches: 4.85 / 5.28)
+])
+def test_mvs_with_flow_matches_on_real_captures(capture, camera, max_matched_mm, max_fused_mm):
+    """--mvs-matches flow: the README's figures (refined median against sensor depth, matched / fused)."""
+    from mg_factor.apps.reconstruct import ReconstructConfig, run_reconstruct
+
+    if not (DATA / capture).is_dir():
+        pytest.skip(f"../shared/data/{capture} is absent")
+    res = run_reconstruct(str(DATA / capture), ReconstructConfig(frontend="mvs", camera=camera, n_views=5,
+                                                                 mvs=MVSConfig(matches="flow")))
+    m = res.report["metrics"]
+    assert m["refined"]["matched"]["median_abs_mm"] < max_matched_mm
+    assert m["refined"]["fused"]["median_abs_mm"] < max_fused_mm
+    assert m["refined"]["matched"]["median_abs_mm"] < m["scaled"]["matched"]["median_abs_mm"] - 0.5

@@ -130,6 +130,14 @@ class MVSConfig:
     every view's best two; more multiply the refinement's work for little gain)."""
     match_stride_px: int = 2
     """Stride of the correspondence grid in the reference image, pixels (default 2)."""
+    matches: str = "depth"
+    """Where the correspondences come from. 'depth' (default): reprojections of the verified depth, so the
+    refinement only reconciles the views' depths. 'flow': DIS optical flow on every pair of views that
+    rectified stereo accepts (:func:`mg_factor.frontends.stereo.flow_correspondences`, no SGBM), independent
+    of the MVS depth, so the refinement gets new evidence; a view without such a pair keeps its depth-derived
+    matches. Measured at 512 px, refined median against sensor depth, matched / fused pixels: tabletop_box
+    5 views 4.85 / 5.28 mm with 'depth', 4.67 / 4.49 mm with 'flow'; GraspNet (both cameras) 5.33 / 4.74 vs
+    4.00 / 3.04 mm. The flow costs about 2 s per pair on one core."""
     max_matches_per_pair: int = 20000
     """Correspondence budget per ordered pair: a seeded random subset when more agree (default 20000; 0 = no cap)."""
     thin_support_fraction: float = 0.05
@@ -165,6 +173,8 @@ class MVSConfig:
             raise bad("workers / num_threads", "must be >= 0")
         if self.match_stride_px < 1 or self.max_matches_per_pair < 0:
             raise bad("match_stride_px / max_matches_per_pair", "must be >= 1 / >= 0")
+        if self.matches not in ("depth", "flow"):
+            raise bad("matches", f"must be 'depth' or 'flow', got {self.matches!r}")
 
 
 @dataclass
@@ -757,7 +767,11 @@ def run_mvs_frontend(scene: Scene, config: MVSConfig = MVSConfig(), progress=Non
             seconds["consistency"] = time.perf_counter() - t
             t = time.perf_counter()
             preds, corrs, pair_diag = _records(scene, sel, depth, conf, agree, proj, config, pool)
-        seconds["records"] = time.perf_counter() - t
+            seconds["records"] = time.perf_counter() - t
+            if config.matches == "flow":
+                t = time.perf_counter()
+                corrs = _flow_matches(scene, corrs, pair_diag, config, pool)
+                seconds["flow_matches"] = time.perf_counter() - t
     seconds["total"] = time.perf_counter() - t_all
     views_diag = []
     for i, v in enumerate(scene.views):
@@ -817,6 +831,38 @@ def _records(scene: Scene, sel: NeighbourSelection, depth, conf, agree, proj, co
 
     out = list(run(pair, ordered))
     return [o[0] for o in out], [o[1] for o in out], [o[2] for o in out]
+
+
+def _flow_matches(scene: Scene, depth_corrs, pair_diag, config: MVSConfig, pool=None):
+    """``matches='flow'``: DIS-flow correspondences on every pair rectified stereo accepts; the depth-derived
+    ones of a view only where it has no such pair. Updates ``pair_diag`` (matcher and count per pair)."""
+    import itertools
+
+    from mg_factor.frontends.stereo import StereoConfig, flow_correspondences
+
+    scfg = StereoConfig(depth_range_m=config.depth_range_m, match_stride_px=config.match_stride_px,
+                        max_matches_per_pair=config.max_matches_per_pair)
+    pairs = list(itertools.combinations(range(len(scene)), 2))
+    run = pool.map if pool is not None else map
+    out, covered, reasons = [], set(), {}
+    for (a, b), r in zip(pairs, run(lambda ab: flow_correspondences(scene, ab[0], ab[1], scfg), pairs)):
+        if isinstance(r, str):
+            reasons[(a, b)] = r
+            continue
+        out.extend(r)
+        covered |= {a, b}
+    kept = [c for c in depth_corrs if c.i not in covered or c.j not in covered]
+    for d, c in zip(pair_diag, depth_corrs):
+        if c.i in covered and c.j in covered:  # replaced: its count moves aside, so the pairs sum to the total
+            d["matcher"], d["n_matches_from_depth"], d["n_matches"] = "replaced by flow", d["n_matches"], 0
+        else:
+            d["matcher"] = "depth"
+    for c in out:
+        pair_diag.append({"views": [scene.views[c.i].name, scene.views[c.j].name], "matcher": "flow",
+                          "n_matches": int(len(c))})
+    for (a, b), r in reasons.items():
+        log.info("mvs: no flow matches for (%s, %s): %s", scene.views[a].name, scene.views[b].name, r)
+    return out + kept
 
 
 def _agree_numpy(scene: Scene, i: int, j: int, depth, config: MVSConfig):

@@ -550,6 +550,19 @@ def _flow_matches(scene: Scene, i: int, j: int, g: PairGeometry, flow: dict, val
     return Correspondences(i, j, *_budget(uv_i, uv_j, conf, i, j, config.max_matches_per_pair))
 
 
+def flow_correspondences(scene: Scene, a: int, b: int, config: StereoConfig = StereoConfig()):
+    """Both ordered DIS-flow correspondences of the unordered pair (a, b) on the rectified pair, without SGBM
+    (``matcher='flow'``'s matches alone), or the reason (str) the pair cannot be rectified. Used by the
+    multi-view stereo front end for matches independent of its depth."""
+    g = rectify_pair(scene, a, b, config)
+    if isinstance(g, str):
+        return g
+    rectified, valid = rectify_images(scene, g)
+    flow = rectified_flow(rectified, g, config)
+    tex = {k: _texture_term(scene.views[k], config) for k in (a, b)}
+    return tuple(_flow_matches(scene, i, j, g, flow, valid, tex, config) for i, j in ((a, b), (b, a)))
+
+
 def _texture_term(view: View, config: StereoConfig) -> np.ndarray:
     return np.clip(texture_strength(view.rgb, config.texture_window_px) / config.texture_ref, 0.0, 1.0)
 
