@@ -770,7 +770,7 @@ def run_mvs_frontend(scene: Scene, config: MVSConfig = MVSConfig(), progress=Non
             seconds["records"] = time.perf_counter() - t
             if config.matches == "flow":
                 t = time.perf_counter()
-                corrs = _flow_matches(scene, corrs, pair_diag, config, pool)
+                corrs = _replace_with_flow_matches(scene, corrs, pair_diag, config, pool)
                 seconds["flow_matches"] = time.perf_counter() - t
     seconds["total"] = time.perf_counter() - t_all
     views_diag = []
@@ -833,7 +833,7 @@ def _records(scene: Scene, sel: NeighbourSelection, depth, conf, agree, proj, co
     return [o[0] for o in out], [o[1] for o in out], [o[2] for o in out]
 
 
-def _flow_matches(scene: Scene, depth_corrs, pair_diag, config: MVSConfig, pool=None):
+def _replace_with_flow_matches(scene: Scene, depth_corrs, pair_diag, config: MVSConfig, pool=None):
     """``matches='flow'``: DIS-flow correspondences on every pair rectified stereo accepts; the depth-derived
     ones of a view only where it has no such pair. Updates ``pair_diag`` (matcher and count per pair)."""
     import itertools
