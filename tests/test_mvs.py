@@ -191,7 +191,8 @@ def test_tabletop_box_mvs_depth_is_metric_and_every_view_supported():
     assert np.all(np.abs(s - 1) < 1e-3), s
     fr = res.report["frontend"]
     assert all(v["depth_fraction"] > 0.15 and v["n_triangulated"] >= 100 for v in fr["views"]), fr["views"]
-    assert res.report["metrics"]["refined"]["matched"]["median_abs_mm"] < 6.0
+    assert res.report["metrics"]["refined"]["matched"]["median_abs_mm"] < 5.2  # README: 4.85 mm
+    assert res.report["metrics"]["refined"]["fused"]["median_abs_mm"] < 5.6   # README: 5.3 mm
     assert res.report["metrics"]["fused"]["precision_5mm"] > 0.7
 
 
@@ -206,7 +207,8 @@ def test_graspnet_both_cameras_mvs_depth_is_metric():
     s = np.array(res.report["scale"]["per_view"])
     assert len(s) == 4 and np.all(np.abs(s - 1) < 1e-3), s
     m = res.report["metrics"]
-    assert m["refined"]["matched"]["median_abs_mm"] < 6.0
+    assert m["refined"]["matched"]["median_abs_mm"] < 5.6  # README: 5.3 mm
+    assert m["refined"]["fused"]["median_abs_mm"] < 5.0    # README: 4.7 mm
     assert m["fused"]["precision_5mm"] > 0.85 and m["fused"]["completeness_5mm"] > 0.4, m["fused"]
 
 

@@ -52,7 +52,7 @@ import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager, nullcontext
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -295,8 +295,8 @@ class _Warp:
     bn: tuple         # 3 floats
     src: int
     src_hw: tuple
-    A: np.ndarray = None  # 3 x 3, pixels (for plane homographies)
-    b_np: np.ndarray = None  # 3
+    A: np.ndarray     # 3 x 3, pixels (plane homographies, CPU maps)
+    b_np: np.ndarray  # 3
 
 
 @dataclass
@@ -335,16 +335,6 @@ def _warps(scene: Scene, lev: _Level, ref: int, nbrs, dev) -> list[_Warp]:
         out.append(_Warp(torch.einsum("ij,jhw->ihw", t(A), lev.rays), t(b), An[0].contiguous(), An[1].contiguous(),
                          An[2].contiguous(), tuple(float(x) for x in N @ b), j, lev.hw, A, b))
     return out
-
-
-def _sample(img: torch.Tensor, u: torch.Tensor, v: torch.Tensor, mode: str = "bilinear") -> torch.Tensor:
-    """img (h_s x w_s) at pixels (B x h x w) -> B x h x w (zeros outside)."""
-    hs, ws = img.shape
-    grid = torch.stack([(2 * u + 1) / ws - 1, (2 * v + 1) / hs - 1], -1)  # align_corners=False
-    B, h, w = u.shape
-    out = F.grid_sample(img[None, None], grid.reshape(1, B * h, w, 2), mode=mode, padding_mode="zeros",
-                        align_corners=False)
-    return out.reshape(B, h, w)
 
 
 def _project(wp: _Warp, rho: torch.Tensor):
@@ -492,7 +482,7 @@ def _pixel_rate(lev: _Level, warps: list[_Warp], rho: float) -> float:
     best = 1e-6
     for wp in warps:
         Ap = wp.Ap[:, h // 4:3 * h // 4:max(1, h // 8), w // 4:3 * w // 4:max(1, w // 8)]
-        sub = _Warp(Ap, wp.b, Ap[0], Ap[1], Ap[2], (0.0, 0.0, 0.0), wp.src, wp.src_hw)
+        sub = replace(wp, Ap=Ap)  # _project reads only Ap and b
         r = torch.full((1, *Ap.shape[1:]), rho, device=Ap.device)
         u0, v0, f0 = _project(sub, r)
         u1, v1, f1 = _project(sub, r * 1.01)
