@@ -49,41 +49,73 @@ class CoupledSystem:
 
 
 def _pairs(var: np.ndarray):
-    """Hessian entries of one term's rows, in row-major (row, a, b) order: (row index of H, column index of H,
-    mask over the (n, nt, nt) products) for the variables ``var`` (n, nt), -1 = none."""
-    R = np.broadcast_to(var[:, :, None], var.shape + (var.shape[1],))
-    Cc = np.broadcast_to(var[:, None, :], R.shape)
+    """Hessian entries of one term's rows, in (a, b, row) order, the order of :func:`_gram`'s output:
+    (row index of H, column index of H, mask over the (nt, nt, n) products) for the variables ``var``
+    (n, nt), -1 = none."""
+    vt = var.T
+    R = np.broadcast_to(vt[:, None, :], (vt.shape[0],) + vt.shape)
+    Cc = np.broadcast_to(vt[None, :, :], R.shape)
     ok = (R >= 0) & (Cc >= 0)
     return R[ok], Cc[ok], ok
+
+
+def _gram(J: np.ndarray) -> np.ndarray:
+    """Per-row Gram matrices J_n^T J_n of ``J`` (n, m, nt), laid out (nt, nt, n). One contiguous product
+    per entry pair and residual row (the symmetric half computed once): a batched einsum over these tiny
+    dimensions took 3-5x longer (measured 52 vs 11 ms for 70k 3x2 Jacobians)."""
+    n, m, nt = J.shape
+    Jm = np.ascontiguousarray(np.transpose(J, (2, 1, 0)))     # (nt, m, n)
+    H = np.empty((nt, nt, n))
+    for a in range(nt):
+        for b in range(a, nt):
+            h = Jm[a, 0] * Jm[b, 0]
+            for k in range(1, m):
+                h += Jm[a, k] * Jm[b, k]
+            H[a, b] = h
+            if b != a:
+                H[b, a] = h
+    return H
 
 
 class SystemPattern:
     """Sparsity structure of :func:`accumulate`'s Hessian for one set of term variables (reused by every LM
     iteration: the structure depends only on which variables the terms touch). Summing duplicate entries
-    becomes a ``bincount`` into the CSR positions, instead of a COO -> CSR conversion per iteration."""
+    becomes a ``bincount`` into fixed positions, instead of a COO -> CSR conversion per iteration.
+
+    Positions: the pixel rows' entries (``A`` and ``B``) in CSR order, then the dense node block ``C``
+    row-major. The node rows' pixel columns (``B^T``) are never summed."""
 
     def __init__(self, terms: Sequence, n_pix: int, n_nodes: int):
         n = n_pix + n_nodes
         self.n_pix, self.n_nodes = n_pix, n_nodes
         self.vars = [t.var.copy() for t in terms if len(t.weight)]
         self.masks = []
-        keys = []
+        keys, node_keys, is_node = [], [], []
         for v in self.vars:
             r, c, ok = _pairs(v)
-            self.masks.append(ok)
-            keys.append(r.astype(np.int64) * n + c)
-        key = np.concatenate(keys) if keys else np.zeros(0, np.int64)
-        uniq, self.pos = np.unique(key, return_inverse=True)   # sorted: row-major = CSR order
-        self.nnz = len(uniq)
+            bt = (r >= n_pix) & (c < n_pix)
+            if bt.any():
+                ok[ok] = ~bt
+                r, c = r[~bt], c[~bt]
+            self.masks.append(None if ok.all() else ok)     # None: every product is an entry (no gather)
+            nn = r >= n_pix
+            is_node.append(nn)
+            keys.append(r[~nn].astype(np.int64) * n + c[~nn])
+            node_keys.append((r[nn] - n_pix).astype(np.int64) * n_nodes + (c[nn] - n_pix))
+        cat = lambda xs, dt: np.concatenate(xs) if xs else np.zeros(0, dt)
+        key, is_node = cat(keys, np.int64), cat(is_node, bool)
+        uniq, inv = np.unique(key, return_inverse=True)      # sorted: row-major = CSR order
+        self.nnz_pix = len(uniq)
+        self.nnz = self.nnz_pix + n_nodes * n_nodes
+        self.pos = np.empty(len(is_node), np.int64)
+        self.pos[~is_node] = inv
+        self.pos[is_node] = self.nnz_pix + cat(node_keys, np.int64)
         r, c = uniq // n, uniq % n
-        pix_r, pix_c = r < n_pix, c < n_pix
-        self.sel_A = np.flatnonzero(pix_r & pix_c)
-        self.sel_B = np.flatnonzero(pix_r & ~pix_c)
-        self.sel_C = np.flatnonzero(~pix_r & ~pix_c)
+        self.sel_A = np.flatnonzero(c < n_pix)
+        self.sel_B = np.flatnonzero(c >= n_pix)
         ptr = lambda rr: np.r_[0, np.cumsum(np.bincount(rr, minlength=n_pix))]
         self.A_struct = (c[self.sel_A], ptr(r[self.sel_A]))
         self.B_struct = (c[self.sel_B] - n_pix, ptr(r[self.sel_B]))
-        self.C_rc = (r[self.sel_C] - n_pix, c[self.sel_C] - n_pix)
 
     def matches(self, terms: Sequence) -> bool:
         v = [t.var for t in terms if len(t.weight)]
@@ -109,12 +141,12 @@ def accumulate(terms: Sequence, n_pix: int, n_nodes: int, pattern: "SystemPatter
         g = np.einsum("nma,nm->na", Jt, rw)
         has = t.var >= 0
         grad += np.bincount(t.var[has], g[has], minlength=n)
-        vals.append(np.einsum("nma,nmb->nab", Jt, Jt)[ok])
+        H = _gram(Jt)
+        vals.append(H.ravel() if ok is None else H[ok])
     h = np.bincount(pattern.pos, np.concatenate(vals) if vals else np.zeros(0), minlength=pattern.nnz)
     A = sp.csr_matrix((h[pattern.sel_A], *pattern.A_struct), shape=(n_pix, n_pix))
     B = sp.csr_matrix((h[pattern.sel_B], *pattern.B_struct), shape=(n_pix, n_nodes))
-    C = np.zeros((n_nodes, n_nodes))
-    C[pattern.C_rc] = h[pattern.sel_C]
+    C = h[pattern.nnz_pix:].reshape(n_nodes, n_nodes)
     return CoupledSystem(A, B, C, -grad[:n_pix], -grad[n_pix:], f)
 
 
@@ -172,6 +204,44 @@ class BlockPattern:
                 and np.array_equal(A.indptr, self.indptr) and np.array_equal(A.indices, self.indices))
 
 
+SMALL_BLOCK = 8
+"""Blocks up to this size are inverted entry by entry, vectorised over the batch; larger ones by LAPACK,
+whose batched calls cost about a microsecond per matrix (measured: 12 ms for 10k 2x2 inverses against
+0.8 ms here; crossover at 8 x 8)."""
+
+
+def spd_inverse_batch(M: np.ndarray):
+    """Inverses of a batch of symmetric positive definite matrices ``M`` (b, s, s) by Cholesky:
+    (M^-1 (b, s, s), index of the first block that is not positive definite, or None)."""
+    b, s, _ = M.shape
+    if s > SMALL_BLOCK:
+        try:
+            Li = np.linalg.inv(np.linalg.cholesky(M))
+        except np.linalg.LinAlgError:
+            return None, next(i for i in range(b) if np.any(np.linalg.eigvalsh(M[i]) <= 0))
+        return np.swapaxes(Li, 1, 2) @ Li, None
+    Mt = np.transpose(M, (1, 2, 0))                      # (s, s, b): each entry a contiguous batch vector
+    L = np.zeros((s, s, b))
+    for j in range(s):
+        d = Mt[j, j] - sum(L[j, k] * L[j, k] for k in range(j))
+        if not np.all(d > 0):
+            return None, int(np.flatnonzero(~(d > 0))[0])
+        L[j, j] = np.sqrt(d)
+        for i in range(j + 1, s):
+            L[i, j] = (Mt[i, j] - sum(L[i, k] * L[j, k] for k in range(j))) / L[j, j]
+    Li = np.zeros((s, s, b))                             # L^-1, lower triangular, by forward substitution
+    for i in range(s):
+        Li[i, i] = 1.0 / L[i, i]
+        for j in range(i):
+            Li[i, j] = -sum(L[i, k] * Li[k, j] for k in range(j, i)) / L[i, i]
+    out = np.empty((s, s, b))                            # M^-1 = L^-T L^-1
+    for i in range(s):
+        for j in range(i + 1):
+            out[i, j] = sum(Li[k, i] * Li[k, j] for k in range(i, s))
+            out[j, i] = out[i, j]
+    return np.transpose(out, (2, 0, 1)), None
+
+
 class PixelBlock:
     """Solves with the block-diagonal pixel block ``A`` (blocks: contiguous runs of ``component``).
 
@@ -196,13 +266,10 @@ class PixelBlock:
             M = np.zeros(len(bs) * sz * sz)
             M[dest] = A.data[sel]
             M = M.reshape(len(bs), sz, sz)
-            try:
-                L = np.linalg.cholesky(M)
-            except np.linalg.LinAlgError:
-                bad = next(b for i, b in enumerate(bs) if np.any(np.linalg.eigvalsh(M[i]) <= 0))
-                self._singular(int(pattern.starts[bad]), describe)
-            Li = np.linalg.inv(L)
-            vals.append((np.swapaxes(Li, 1, 2) @ Li).ravel())
+            Minv, bad = spd_inverse_batch(M)
+            if bad is not None:
+                self._singular(int(pattern.starts[bs[bad]]), describe)
+            vals.append(Minv.ravel())
         data = np.concatenate(vals)[pattern.inv_perm] if vals else np.zeros(0)
         self.small_inv = sp.csr_matrix((data, pattern.inv_indices, pattern.inv_indptr), shape=(n, n))
         self.lu = []

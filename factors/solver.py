@@ -558,8 +558,10 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
         ngcost[~active] = gcost[~active]
         accept = active & (ngcost <= gcost)
         rel_dec = (gcost - ngcost) / np.maximum(gcost, 1e-300)
-        scale = np.abs(dx) if V.log_scale else np.abs(dx) / np.maximum(np.abs(theta), 1.0)
-        step = _group_max(scale, groups, G)
+        # step sizes over the active groups' variables only (late iterations hold a few groups)
+        av = np.flatnonzero(act_var) if not act_var.all() else slice(None)
+        scale = np.abs(dx[av]) if V.log_scale else np.abs(dx[av]) / np.maximum(np.abs(theta[av]), 1.0)
+        step = _group_max(scale, groups[av], G)
         if graph.free_poses and len(dp):
             step[0] = max(step[0], float(np.abs(dp).max()))
         acc_v = accept[groups]

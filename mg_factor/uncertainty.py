@@ -490,11 +490,24 @@ def _field_variance_maps(grid, Sig_cc: np.ndarray) -> list:
     H, W = sh.H, sh.W
     v, u = np.mgrid[0:H, 0:W]
     idx, w = bilinear(sh, u.ravel(), v.ravel())
+    # the pixels of one grid cell share its nodes: gather each cell's 4 x 4 block once, then per pixel
+    # from that small table (a per-pixel gather from the full node covariance took 4x longer)
+    k = idx.shape[1]
+    code = np.zeros(len(idx), np.int64)
+    for i in range(k):
+        code = code * sh.n + idx[:, i]
+    _, first, cell = np.unique(code, return_index=True, return_inverse=True)
+    cell_nodes = idx[first]                                        # (n_cells, 4)
+    wt = np.ascontiguousarray(w.T)
     out = []
     for view in range(grid.n_views):
-        nodes = view * sh.n + idx                                  # (HW, 4) into Sig_cc
-        S = Sig_cc[nodes[:, :, None], nodes[:, None, :]]            # (HW, 4, 4)
-        out.append(np.maximum(np.einsum("pi,pij,pj->p", w, S, w), 0.0).reshape(H, W))
+        nodes = view * sh.n + cell_nodes
+        S = Sig_cc[nodes[:, :, None], nodes[:, None, :]]            # (n_cells, 4, 4)
+        q = np.zeros(H * W)
+        for i in range(k):                                         # w^T S w over the symmetric half
+            for j in range(i, k):
+                q += (1.0 if i == j else 2.0) * wt[i] * wt[j] * S[:, i, j][cell]
+        out.append(np.maximum(q, 0.0).reshape(H, W))
     return out
 
 

@@ -139,6 +139,45 @@ def test_node_schur_accumulate_matches_dense_normal_equations():
     assert np.allclose(sysm.C, Hd[n_pix:, n_pix:]) and np.allclose(np.r_[sysm.g_d, sysm.g_c], gd)
 
 
+def test_node_schur_accumulate_sums_multi_row_terms_and_missing_variables():
+    """Terms of 3-row residuals over two variables (Stage I's shape) with missing entries (-1), 1-row terms
+    over a pixel and three nodes (the prior's shape) and node-only terms sum to the dense normal equations."""
+    n_pix, n_nodes = 6, 4
+    specs = [(3, np.array([[0, 1], [1, 2], [2, -1], [4, 5], [5, 0], [-1, 3]])),
+             (1, np.array([[0, 6, 7, 8], [3, 7, 8, 9], [5, 9, 6, 7], [1, -1, 8, 9]])),
+             (1, np.array([[6, 7], [8, 9], [9, 6]]))]
+    terms, Jd_rows, w_rows, r_rows = [], [], [], []
+    for m, var in specs:
+        k, nt = var.shape
+        r, J, w = RNG.normal(size=(k, m)), RNG.normal(size=(k, m, nt)), RNG.uniform(0.5, 2, k)
+        terms.append(ResidualTerm(Linearized(r, J), w, var))
+        for i in range(k):
+            for row in range(m):
+                jd = np.zeros(n_pix + n_nodes)
+                for c in range(nt):
+                    if var[i, c] >= 0:
+                        jd[var[i, c]] += J[i, row, c]
+                Jd_rows.append(jd); w_rows.append(w[i]); r_rows.append(r[i, row])
+    Jd, wd, rd = np.array(Jd_rows), np.array(w_rows), np.array(r_rows)
+    Hd, gd = Jd.T @ (wd[:, None] * Jd), -Jd.T @ (wd * rd)
+    sysm = node_schur.accumulate(terms, n_pix, n_nodes)
+    assert np.allclose(sysm.A.toarray(), Hd[:n_pix, :n_pix]) and np.allclose(sysm.B.toarray(), Hd[:n_pix, n_pix:])
+    assert np.allclose(sysm.C, Hd[n_pix:, n_pix:]) and np.allclose(np.r_[sysm.g_d, sysm.g_c], gd)
+    assert np.isclose(sysm.f, np.sum(wd * rd ** 2))
+
+
+def test_spd_inverse_batch_matches_lapack_and_names_the_first_indefinite_block():
+    """Both paths of the batched SPD inverse (entrywise up to SMALL_BLOCK, LAPACK above) equal
+    np.linalg.inv; a block that is not positive definite is reported by its index."""
+    for s in (1, 2, 3, 5, node_schur.SMALL_BLOCK, node_schur.SMALL_BLOCK + 3):
+        X = RNG.normal(size=(50, s, s + 1))
+        M = X @ np.swapaxes(X, 1, 2) + 0.05 * np.eye(s)
+        Mi, bad = node_schur.spd_inverse_batch(M)
+        assert bad is None and np.allclose(Mi, np.linalg.inv(M), rtol=1e-9, atol=1e-11)
+        M[[17, 31]] = -M[[17, 31]]
+        assert node_schur.spd_inverse_batch(M)[1] == 17
+
+
 def test_patterns_reused_across_iterations_give_the_fresh_systems_and_steps():
     """The LM loop keeps one SystemPattern / BlockPattern per refinement (node_schur.PatternCache): with new
     weights and Jacobians on the same variables (and -1 = no variable), the reused pattern must give the
