@@ -1,25 +1,32 @@
-"""Benchmark of the two-stage refinement and of the marginal variances (issues 3 and 4).
+"""Benchmark of the backend: scale recovery, refinement, marginal variances and fusion (issues 3, 4, 11).
 
     python bench/bench_refine.py --out DIR [--seed 0] [--reps 5] [--views 2,3,5,7,9] [--quick]
 
-Writes DIR/bench.json and DIR/refine_time_vs_views.png. Everything runs on the default synthetic scene
-(``mg-factor demo`` defaults: 5 views, smooth preset) unless noted:
-* refine_s_median: Stage I + II wall time, default config (per-pixel), median over --reps runs;
-  per-mode medians in ``modes``;
-* ratio_vs_naive_gtsam: the same Stage I objective as gtsam.CustomFactors optimised by
-  LevenbergMarquardtOptimizer (capped at 2 iterations), on a random subset of correspondences (the naive
-  path is too slow for the full graph), divided by our path on the same subset, per iteration;
-* ratio_vs_scipy: the full default refinement with SciPy SuperLU as the linear solver (same objective,
-  same iterations) over ours;
-* views: refine time for 2, 3, 5, 7, 9 views; correspondences: time for 25 / 50 / 100 % of the matches;
-* variances_s and ratio_vs_perkey_marginals: all depth-variable variances (one GTSAM elimination +
-  selected inversion) vs gtsam.Marginals.marginalCovariance per scalar key, timed on 30 keys and
+Writes DIR/bench.json, DIR/backend_time_vs_views.png and DIR/backend_time_vs_correspondences.png. Every
+scene is the default synthetic one (``mg-factor demo`` defaults: smooth preset, 512x288) with the given
+number of views; its front end (simulated predictions and the dense matcher) runs once per view count, and
+the backend stages are timed on those same inputs:
+* backend: ``run_pipeline`` per view count, median over --reps runs (fewer for counts without a goal) of
+  each stage of ``report.json`` ``timings_s`` and of their sum (scale recovery + refinement + uncertainty
+  + fusion), with issue 11's goals (5 views <= 0.6 s, 9 views <= 2.0 s) and whether they are met;
+* refine_s_median / modes: refinement wall time of the 5-view scene (per-pixel default, superpixel);
+* ratio_vs_scipy: the same refinement with SciPy as the linear solver (``RefineConfig.solver='scipy'``:
+  SuperLU for the uncoupled systems, SciPy's dense Cholesky for the coupled graph's node system; the same
+  objective, steps and iterations) over ours, whole refinement and linear solves, runs interleaved;
+* ratio_vs_naive_gtsam: the data-only Stage I objective as gtsam.CustomFactors optimised by
+  LevenbergMarquardtOptimizer (capped at 2 iterations) on a random subset of correspondences (the naive
+  path is too slow for the full graph), over our path on the same subset, per iteration;
+* correspondences: refinement + variances for 25 / 50 / 100 % of the matches, and the growth exponent
+  (slope of log time against log correspondences; at most 1 is at most linear);
+* variances_s and ratio_vs_perkey_marginals: all depth-variable variances vs
+  gtsam.Marginals.marginalCovariance per scalar key of the uncoupled graph, timed on 30 keys and
   extrapolated to all variables.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -27,9 +34,50 @@ from pathlib import Path
 import numpy as np
 
 
-def _scene(seed, n_views, preset="smooth"):
-    from mg_factor.demo import DemoConfig, run_demo
-    res = run_demo(DemoConfig(seed=seed, n_views=n_views, preset=preset))
+BACKEND_STAGES = ("scale_recovery", "refinement", "uncertainty", "fusion")
+BACKEND_GOALS_S = {5: 0.6, 9: 2.0}
+"""Issue 11's wall-time goals for the whole backend, per view count (2 cores)."""
+
+
+def _frontend(seed, n_views, preset="smooth"):
+    """(scene, predictions, matches) of the default demo scene with ``n_views`` views."""
+    from dataclasses import replace
+
+    from mg_factor.datasets.synthetic import make_tabletop_scene
+    from mg_factor.demo import DemoConfig, demo_simulator, synthetic_frontend
+    cfg = DemoConfig(seed=seed, n_views=n_views, preset=preset)
+    scene = make_tabletop_scene(seed, replace(cfg.scene, n_views=n_views)).scene
+    _, sim = demo_simulator(cfg)
+    preds, matches = synthetic_frontend(scene, sim, seed, cfg.matcher, cfg.pipeline.aggregate.tau_q)
+    return scene, preds, matches
+
+
+def backend_timing(inputs, reps: int) -> dict:
+    """Median wall time per backend stage and of their sum over ``reps`` pipeline runs on ``inputs``."""
+    from mg_factor.pipeline import PipelineConfig, run_pipeline
+    scene, preds, matches = inputs
+    runs = []
+    for _ in range(reps):
+        res = run_pipeline(scene, preds, matches, PipelineConfig())
+        t = res.report["timings_s"]
+        runs.append({k: float(t.get(k, 0.0)) for k in BACKEND_STAGES})
+    out = {k: float(np.median([r[k] for r in runs])) for k in BACKEND_STAGES}
+    out["backend_s_median"] = float(np.median([sum(r.values()) for r in runs]))
+    out["backend_s_runs"] = [sum(r.values()) for r in runs]
+    out["n_correspondences"] = int(sum(len(m) for m in matches))
+    out["n_variables"] = int(res.report["refinement"]["n_variables"])
+    goal = BACKEND_GOALS_S.get(len(scene))
+    if goal is not None:
+        out["goal_s"], out["goal_met"] = goal, out["backend_s_median"] <= goal
+    return out
+
+
+def _depth_inputs(inputs):
+    """(scene, scaled depth, tau_Q-filtered matches) of one pipeline run, for the refinement-only timings."""
+    from mg_factor.pipeline import PipelineConfig, run_pipeline
+    scene, preds, matches = inputs
+    cfg = PipelineConfig(run_refinement=False)
+    res = run_pipeline(scene, preds, matches, cfg)
     return res.scene, res.depth_scaled, res.matches
 
 
@@ -96,6 +144,10 @@ def _perkey_baseline(result, n_keys=30):
             "extrapolated_all_s": build + per_key * g.vars.n_vars}
 
 
+def _growth_exponent(n, t) -> float:
+    return float(np.polyfit(np.log(n), np.log(t), 1)[0])
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True)
@@ -109,12 +161,23 @@ def main(argv=None):
     from mg_factor.uncertainty import depth_sigmas
     out = Path(a.out); out.mkdir(parents=True, exist_ok=True)
     reps = 2 if a.quick else a.reps
-    views = [2, 3, 5] if a.quick else [int(v) for v in a.views.split(",")]
-    scene, depth, matches = _scene(a.seed, 5)
-    report = {"scene": {"seed": a.seed, "n_views": 5, "n_correspondences": int(sum(len(m) for m in matches))}}
+    views = [2, 3, 5] if a.quick else sorted({int(v) for v in a.views.split(",")} | {5})
+    report = {"load_avg_1min": os.getloadavg()[0], "cpu_count": os.cpu_count()}
+    backend, inputs5 = {}, None
+    for n in views:
+        t = time.perf_counter()
+        inp = _frontend(a.seed, n)
+        print(f"{n} views: front end {time.perf_counter() - t:.1f} s (not timed below)", file=sys.stderr)
+        backend[str(n)] = backend_timing(inp, reps if n in BACKEND_GOALS_S else max(1, reps // 2))
+        print(f"{n} views: backend {backend[str(n)]['backend_s_median']:.2f} s", file=sys.stderr)
+        if n == 5:
+            inputs5 = inp
+    report["backend"] = backend
+    scene, depth, matches = _depth_inputs(inputs5)
+    report["scene"] = {"seed": a.seed, "n_views": 5, "n_correspondences": int(sum(len(m) for m in matches))}
     modes = {}
     for mode in ("pixel", "superpixel"):
-        t, res = _time(lambda: refine_depths(scene, depth, matches, RefineConfig(mode=mode)), reps)
+        t, res = _time(lambda: refine_depths(scene, depth, matches, RefineConfig(mode=mode)), max(1, reps // 2))
         modes[mode] = {"refine_s_median": t, "iterations": res.stats["iterations"],
                        "timings_s": res.stats["timings_s"], "n_variables": res.stats["n_variables"]}
         if mode == "pixel":
@@ -122,9 +185,17 @@ def main(argv=None):
         print(f"{mode}: {t:.3f} s", file=sys.stderr)
     report["modes"] = modes
     report["refine_s_median"] = modes["pixel"]["refine_s_median"]
-    t_scipy, _ = _time(lambda: refine_depths(scene, depth, matches, RefineConfig(solver="scipy")), max(1, reps // 2))
-    report["scipy_s_median"] = t_scipy
-    report["ratio_vs_scipy"] = t_scipy / report["refine_s_median"]
+    runs = {"gtsam": [], "scipy": []}
+    for _ in range(max(1, reps // 2)):                   # interleaved: both see the same machine load
+        for solver in runs:
+            t = time.perf_counter()
+            res = refine_depths(scene, depth, matches, RefineConfig(solver=solver))
+            runs[solver].append((time.perf_counter() - t, res.stats["timings_s"]["linear_solve"]))
+    med = {k: np.median(np.array(v), axis=0) for k, v in runs.items()}
+    report["scipy"] = {k: {"refine_s_median": float(m[0]), "linear_solve_s_median": float(m[1])} for k, m in med.items()}
+    report["scipy_s_median"] = float(med["scipy"][0])
+    report["ratio_vs_scipy"] = float(med["scipy"][0] / med["gtsam"][0])
+    report["ratio_vs_scipy_linear_solve"] = float(med["scipy"][1] / med["gtsam"][1])
     naive = _naive_vs_ours(scene, depth, matches, 1000 if a.quick else 2000)
     report["naive_gtsam"] = naive
     report["ratio_vs_naive_gtsam"] = naive["ratio_per_iteration"]
@@ -137,32 +208,49 @@ def main(argv=None):
     rng = np.random.default_rng(0)
     for share in (0.25, 0.5, 1.0):
         sub = [m.subset(rng.random(len(m)) < share) for m in matches]
-        t, _ = _time(lambda: refine_depths(scene, depth, sub, RefineConfig()), max(1, reps // 2))
-        corr[str(share)] = {"n_correspondences": int(sum(len(m) for m in sub)), "refine_s": t}
+
+        def backend_part():
+            r = refine_depths(scene, depth, sub, RefineConfig())
+            depth_sigmas(r)
+        t, _ = _time(backend_part, max(1, reps // 2))
+        corr[str(share)] = {"n_correspondences": int(sum(len(m) for m in sub)), "refine_and_variances_s": t}
     report["correspondences"] = corr
-    vt = {}
-    for n in views:
-        sc, dz, mt = (scene, depth, matches) if n == 5 else _scene(a.seed, n)
-        t, res = _time(lambda: refine_depths(sc, dz, mt, RefineConfig()), max(1, reps // 2))
-        vt[str(n)] = {"refine_s": t, "n_correspondences": int(sum(len(m) for m in mt)),
-                      "n_variables": res.stats["n_variables"]}
-        print(f"{n} views: {t:.3f} s", file=sys.stderr)
-    report["views"] = vt
+    report["correspondence_growth_exponent"] = _growth_exponent(
+        [c["n_correspondences"] for c in corr.values()], [c["refine_and_variances_s"] for c in corr.values()])
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(5, 3.5))
-    ns = [int(k) for k in vt]
-    ax.plot(ns, [vt[str(n)]["refine_s"] for n in ns], "o-", label="per-pixel (default)")
-    ax.axhline(1.34, color="gray", ls="--", label="paper, RTX 4090 (1.34 s)")
-    ax.set_xlabel("views"); ax.set_ylabel("Stage I + II wall time (s)"); ax.legend(); fig.tight_layout()
-    with atomic_write(out / "refine_time_vs_views.png") as f:
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    ns = [int(k) for k in backend]
+    bottom = np.zeros(len(ns))
+    for st in BACKEND_STAGES:
+        h = np.array([backend[str(n)][st] for n in ns])
+        ax.bar(ns, h, bottom=bottom, label=st)
+        bottom += h
+    for n, g in BACKEND_GOALS_S.items():
+        ax.plot([n - 0.4, n + 0.4], [g, g], "k-", lw=2)
+    ax.plot([], [], "k-", lw=2, label="goal (issue 11)")
+    ax.set_xlabel("views"); ax.set_ylabel("backend wall time, median (s)"); ax.legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_write(out / "backend_time_vs_views.png") as f:
         fig.savefig(f, format="png", dpi=120)
-    report["plot"] = "refine_time_vs_views.png"
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    nc = np.array([c["n_correspondences"] for c in corr.values()])
+    tc = np.array([c["refine_and_variances_s"] for c in corr.values()])
+    ax.loglog(nc, tc, "o-", label=f"measured (slope {report['correspondence_growth_exponent']:.2f})")
+    ax.loglog(nc, tc[-1] * nc / nc[-1], "k--", label="linear")
+    ax.set_xlabel("correspondences"); ax.set_ylabel("refinement + variances (s)"); ax.legend()
+    fig.tight_layout()
+    with atomic_write(out / "backend_time_vs_correspondences.png") as f:
+        fig.savefig(f, format="png", dpi=120)
+    report["plots"] = ["backend_time_vs_views.png", "backend_time_vs_correspondences.png"]
     with atomic_write(out / "bench.json", "w") as f:
         json.dump(report, f, indent=2, default=float)
-    print(json.dumps({k: report[k] for k in ("refine_s_median", "ratio_vs_naive_gtsam", "ratio_vs_scipy",
-                                             "variances_s", "ratio_vs_perkey_marginals")}, indent=2))
+    print(json.dumps({"backend_s_median": {k: v["backend_s_median"] for k, v in backend.items()},
+                      **{k: report[k] for k in ("refine_s_median", "ratio_vs_naive_gtsam", "ratio_vs_scipy",
+                                                "ratio_vs_scipy_linear_solve", "variances_s",
+                                                "ratio_vs_perkey_marginals", "correspondence_growth_exponent")}},
+                     indent=2))
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
 """All benchmarks in one run: ``python bench/run.py --out DIR`` (also ``mg-factor bench --out DIR``).
 
-1. ``bench_refine``: refinement modes vs naive GTSAM CustomFactors / SciPy, view and correspondence
-   scaling, marginal variances vs per-key ``gtsam.Marginals`` -> DIR/bench.json + plot;
+1. ``bench_refine``: the whole backend per view count against issue 11's goals, refinement vs naive GTSAM
+   CustomFactors / SciPy, correspondence scaling, marginal variances vs per-key ``gtsam.Marginals``
+   -> DIR/bench.json + plots;
 2. ``bench_matching``: torch dense matcher vs a float64 NumPy version of the same algorithm;
    ``bench_grasps``: antipodal grasp generation and GraspNet-style evaluation of 50 grasps (issue 12 goals);
 3. the whole demo pipeline, median per-stage wall time over ``--reps`` runs (the paper's runtime table);
@@ -54,6 +55,8 @@ def main(argv=None) -> dict:
     write_json(out / "bench.json", report)
     headline = {k: report[k] for k in ("refine_s_median", "ratio_vs_naive_gtsam", "ratio_vs_scipy", "variances_s",
                                        "ratio_vs_perkey_marginals")}
+    headline["backend_s_median"] = {k: v["backend_s_median"] for k, v in report["backend"].items()}
+    headline["correspondence_growth_exponent"] = report["correspondence_growth_exponent"]
     headline["matching_s_median"] = report["matching"]["torch_median_s"]
     headline["matching_speedup_vs_numpy"] = report["matching"]["speedup_vs_numpy"]
     headline["scale_recovery_s_median"] = report["pipeline_stage_medians_s"].get("scale_recovery")

@@ -26,6 +26,7 @@ from typing import Sequence
 
 import gtsam
 import numpy as np
+import scipy.linalg
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
@@ -373,10 +374,19 @@ NODE_KEY_DIM = 32
 (5 views), factor construction plus elimination took 110 ms at 32 nodes per key against 260 ms at 16."""
 
 
+SOLVERS = ("gtsam", "scipy")
+"""'gtsam' (the product path): depths eliminated in closed form, GTSAM eliminates the node system.
+'scipy' (benchmark reference): the same reduction, SciPy's dense Cholesky for the node system. SuperLU on
+the whole coupled system, without the reduction, did not finish one step in 9 minutes on the demo scene
+(every field node couples hundreds of depths: the factor fills in)."""
+
+
 def solve(system: CoupledSystem, component: np.ndarray, lam_d, lam_c, dim: int = NODE_KEY_DIM, describe=None,
-          min_diag: float = 1e-12, cache: "PatternCache | None" = None):
+          min_diag: float = 1e-12, cache: "PatternCache | None" = None, solver: str = "gtsam"):
     """Levenberg-Marquardt step (H_kk += lam (H_kk + min_diag) + min_diag): (dd (n_pix,), dc (n_nodes,)).
-    ``cache``: patterns kept between the calls of one LM solve (optional)."""
+    ``cache``: patterns kept between the calls of one LM solve (optional). ``solver``: see ``SOLVERS``."""
+    if solver not in SOLVERS:
+        raise ValueError(f"node_schur.solve: solver {solver!r}, expected one of {SOLVERS}")
     dA = system.A.diagonal()
     if np.any(dA <= 0):
         i = int(np.flatnonzero(dA <= 0)[0])
@@ -392,9 +402,12 @@ def solve(system: CoupledSystem, component: np.ndarray, lam_d, lam_c, dim: int =
     S, _ = _reduced(system, blk, C)
     y = blk.solve(system.g_d)                                   # A^-1 g_d
     rhs = system.g_c - system.B.T @ y
-    graph, K = _node_graph(S, rhs, dim)
-    vv = _eliminate(graph, K).optimize()
-    dc = vv.vector(list(range(K))).ravel()[:len(rhs)]
+    if solver == "scipy":
+        dc = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S), rhs)
+    else:
+        graph, K = _node_graph(S, rhs, dim)
+        vv = _eliminate(graph, K).optimize()
+        dc = vv.vector(list(range(K))).ravel()[:len(rhs)]
     dd = blk.solve(system.g_d - system.B @ dc)
     return dd, dc
 

@@ -535,7 +535,7 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
             pat = patterns.system_pattern(terms, V.n_vars, graph.coupling.n_nodes)
             system = node_schur.accumulate(terms, V.n_vars, graph.coupling.n_nodes, pat)
             dd, dc = node_schur.solve(system, V.component, lam[groups][:V.n_vars], float(lam[0]),
-                                      describe=graph.describe_var, cache=patterns)
+                                      describe=graph.describe_var, cache=patterns, solver=solver)
             dx, dp = np.r_[dd, dc], np.zeros((0, 6))
             rep.seconds_linear_solve += time.perf_counter() - ts
         elif schur:

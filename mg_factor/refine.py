@@ -178,7 +178,9 @@ class RefineConfig:
     key_dim: int = 16
     """Per-pixel mode: scalar depth variables packed per GTSAM key (default 16, measured fastest)."""
     solver: str = "gtsam"
-    """'gtsam' (default): GTSAM eliminates every Gauss-Newton system; 'scipy': SuperLU (benchmark only)."""
+    """'gtsam' (default): GTSAM eliminates every Gauss-Newton system. 'scipy' (benchmark reference): SuperLU
+    for the uncoupled systems; on the coupled graph the same closed-form depth elimination with SciPy's dense
+    Cholesky for the node system (``factors.node_schur.SOLVERS``)."""
 
     def __post_init__(self):
         if self.mode not in ("pixel", "superpixel"):

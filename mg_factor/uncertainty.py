@@ -515,18 +515,44 @@ COVERAGE_LEVEL = 0.9545
 """Two-sided 2-sigma probability of a Gaussian: the coverage the predictive sigmas are calibrated to."""
 
 
-def predictive_scale(V, theta, grid, prop, prior_sigma_var: np.ndarray, data_residual) -> tuple[float, float]:
-    """Scale factors of sigma(C_hat) for pixels without a variable, by leave-one-out cross-validation on the
-    consistent variables themselves (no ground truth). With e = log theta - log Z_tilde - c_v(p) a variable's
-    refined residual around the field, e_d the same for its data-only solution (the triangulation of its
-    matches: held-out evidence of the pixel's true deviation, not shrunk by the prior) and e_loo the
-    edge-aware mean of the *other* sources' e around it (what the propagation would give that pixel),
+@dataclass(frozen=True)
+class PropagationScale:
+    """Scale factor k of sigma(C_hat) for propagated pixels as a function of their concentration
+    ``c = sum w^2 / (sum w)^2`` (``refine.Propagation.concentration``: 1 / the effective number of sources
+    the pixel's residual is predicted from). Piecewise linear through ``(centres, k)``, constant outside."""
 
-        k_prop  = q(|e_d - e_loo| / sigma(C_hat), level) / 2,    k_field = q(|e_d| / sigma(C_hat), level) / 2,
+    centres: np.ndarray
+    k: np.ndarray
+
+    def __call__(self, concentration) -> np.ndarray:
+        return np.interp(np.asarray(concentration, np.float64), self.centres, self.k)
+
+
+PROPAGATION_BINS = 8
+"""Concentration bins of the leave-one-out calibration of propagated pixels (fewer when there are fewer
+than 200 held-out sources per bin)."""
+
+
+def predictive_scale(V, theta, grid, prop, prior_sigma_var: np.ndarray, data_residual):
+    """Scale factors of sigma(C_hat) for pixels without a variable, by leave-one-out cross-validation on the
+    consistent variables themselves (no ground truth): (k_prop (``PropagationScale``), k_field). With
+    e = log theta - log Z_tilde - c_v(p) a variable's refined residual around the field, e_d the same for its
+    data-only solution (the triangulation of its matches: held-out evidence of the pixel's true deviation,
+    not shrunk by the prior) and e_loo the edge-aware mean of the *other* sources' e around it (what the
+    propagation would give that pixel),
+
+        k_prop(c) = q(|e_d - e_loo| / sigma(C_hat) over held-out sources of concentration ~c, level) / 2,
+        k_field   = q(|e_d| / sigma(C_hat), level) / 2,
 
     so that 2 k sigma(C_hat) covers ``COVERAGE_LEVEL`` of the held-out residuals: propagated pixels (their
     residual predicted from neighbours) and field-only pixels (residual unknown). The quantile, not the MAD,
-    sets the scale, so heavy-tailed errors widen the interval instead of being under-covered. (1, 1) with
+    sets the scale, so heavy-tailed errors widen the interval instead of being under-covered.
+
+    k_prop depends on the concentration c of the weights that predict the pixel (1 / effective number of
+    sources), binned at quantiles of the held-out sources' own leave-one-out concentration and made
+    non-decreasing in c: a pixel at the fringe of the matched region is predicted from one or two sources
+    and errs more. One scale for all propagated pixels (the previous model) covered 0.98 of the
+    well-supported ones and 0.85 of those with c > 0.2 (weak_conf, seed 0, fused points). (1, 1) with
     fewer than 50 sources."""
     from mg_factor.refine import neighbour_average
     resid = np.log(np.maximum(theta[:V.n_vars], 1e-12) / V.theta0) - grid.field(theta, V.view_of_var, V.pix_of_var)
@@ -534,22 +560,30 @@ def predictive_scale(V, theta, grid, prop, prior_sigma_var: np.ndarray, data_res
     src = np.asarray(prop.sources, bool) if prop is not None else np.ones(V.n_vars, bool)
     z_f = np.abs(e_d[src]) / prior_sigma_var[src]
     if len(z_f) < 50:
-        return 1.0, 1.0
+        return PropagationScale(np.zeros(1), np.ones(1)), 1.0
     k_field = float(np.quantile(z_f, COVERAGE_LEVEL) / 2)
     if prop is None:
-        return k_field, k_field
-    d_all = []
-    for v, (wsum, means, _) in enumerate(neighbour_average(V, resid, src, prop.radius_px, prop.sigma_px,
-                                                           prop.edge_rel)):
+        return PropagationScale(np.zeros(1), np.full(1, k_field)), k_field
+    d_all, c_all = [], []
+    for v, (wsum, means, w2) in enumerate(neighbour_average(V, resid, src, prop.radius_px, prop.sigma_px,
+                                                            prop.edge_rel)):
         s = np.flatnonzero((V.view_of_var == v) & src)
         px = V.pix_of_var[s]
         wo = wsum[px] - 1.0                                     # own weight is exp(0) = 1
         ok = wo >= 0.05
         loo = (wsum[px][ok] * means[px, 0][ok] - resid[s][ok]) / wo[ok]
         d_all.append(np.abs(e_d[s][ok] - loo) / prior_sigma_var[s][ok])
+        c_all.append((w2[px][ok] - 1.0) / wo[ok] ** 2)
     d = np.concatenate(d_all) if d_all else np.zeros(0)
-    k_prop = float(np.quantile(d, COVERAGE_LEVEL) / 2) if len(d) >= 50 else k_field
-    return k_prop, k_field
+    c = np.concatenate(c_all) if c_all else np.zeros(0)
+    if len(d) < 50:
+        return PropagationScale(np.zeros(1), np.full(1, k_field)), k_field
+    n_bins = int(np.clip(len(d) // 200, 1, PROPAGATION_BINS))
+    order = np.argsort(c, kind="stable")
+    bins = np.array_split(order, n_bins)                    # equal-count bins in concentration
+    centres = np.array([np.median(c[b]) for b in bins])
+    k = np.maximum.accumulate([np.quantile(d[b], COVERAGE_LEVEL) / 2 for b in bins])
+    return PropagationScale(centres, k), k_field
 
 
 def _coupled_sigma(result, V, sd, reverted, s02, Sig_cc) -> list:
@@ -571,7 +605,8 @@ def _coupled_sigma(result, V, sd, reverted, s02, Sig_cc) -> list:
         z = np.asarray(result.depth_refined.depth[v], np.float64)
         rel2 = (k_field * np.asarray(ps, np.float64)) ** 2
         if prop is not None:
-            rel2 = np.where(np.asarray(prop.mask[v], bool), (k_prop * np.asarray(ps, np.float64)) ** 2, rel2)
+            k_pix = k_prop(np.asarray(prop.concentration[v], np.float64))
+            rel2 = np.where(np.asarray(prop.mask[v], bool), (k_pix * np.asarray(ps, np.float64)) ** 2, rel2)
         rel = np.sqrt(s02 * vc + rel2)
         sig = np.where(z > 0, z * rel, 0.0).reshape(-1)
         if prop is not None:
