@@ -195,3 +195,26 @@ def test_config_validation():
         UncertaintyConfig(outlier_test_level=0.2)
     with pytest.raises(InputError, match="reverted_window_px"):
         UncertaintyConfig(reverted_window_px=0)
+
+
+def test_propagated_pixels_are_covered_at_every_support_level():
+    """Propagated pixels predicted from few sources (high concentration of the weights, the fringe of the
+    matched region) err more; the leave-one-out scale binned by concentration covers every quartile. One
+    scale for all (the previous model) covered 0.85 of the top quartile and 0.99 of the bottom one here."""
+    from dataclasses import replace
+
+    from mg_factor.demo import DemoConfig, run_demo
+    cfg = DemoConfig(family="weak_conf", n_views=3)
+    res = run_demo(replace(cfg, scene=replace(cfg.scene, width=256, height=144)))
+    prop = res.refine_result.propagation
+    e, s, c = [], [], []
+    for k, v in enumerate(res.scene.views):
+        m = np.asarray(prop.mask[k], bool) & np.asarray(res.fusion_masks[k], bool) & (v.depth > 0)
+        pe = depth_to_world(res.depth_refined.depth[k], v.K, v.T_world_cam)[m]
+        pg = depth_to_world(v.depth, v.K, v.T_world_cam)[m]
+        e.append(np.linalg.norm(pe - pg, axis=1)); s.append(res.uncertainty.sigma_ray[k][m])
+        c.append(np.asarray(prop.concentration[k])[m])
+    e, s, c = map(np.concatenate, (e, s, c))
+    q = np.quantile(c, [0, 0.25, 0.5, 0.75, 1])
+    cov = [np.mean(e[(c >= a) & (c <= b)] <= 2 * s[(c >= a) & (c <= b)]) for a, b in zip(q[:-1], q[1:])]
+    assert min(cov) >= 0.9 and max(cov) <= 0.99, cov
