@@ -275,6 +275,8 @@ class Propagation:
             decides, 1/n for n equal weights; 0 outside ``mask``): the variance share of the weighted mean.
         sources: (n_vars,) bool, the variables whose corrections were propagated (not reverted, every
             reprojection error within delta_2d_px).
+        averages: coupled graph, per view the ``neighbour_average`` of the sources' residuals around the
+            field at the returned estimate (reused by the uncertainty's leave-one-out calibration); else None.
     """
 
     radius_px: int
@@ -283,6 +285,7 @@ class Propagation:
     mask: tuple
     concentration: tuple
     sources: np.ndarray = field(default=None, repr=False, compare=False)
+    averages: Optional[tuple] = field(default=None, repr=False, compare=False)
 
 
 def neighbour_average(V, values: np.ndarray, keep: np.ndarray, radius_px: int, sigma_px: float,
@@ -358,8 +361,9 @@ def _propagate_residual(V, maps, resid, sources, config: RefineConfig) -> "Propa
     """Coupled graph: multiply ``maps`` (in place) by exp of the edge-aware mean residual of nearby ``sources``
     at pixels without a variable (``neighbour_average``); returns where (``Propagation``)."""
     masks, conc = [], []
-    for v, (wsum, means, w2) in enumerate(neighbour_average(V, resid, sources, config.propagate_px,
-                                                            config.propagate_sigma_px, config.propagate_edge_rel)):
+    averages = neighbour_average(V, resid, sources, config.propagate_px, config.propagate_sigma_px,
+                                 config.propagate_edge_rel)
+    for v, (wsum, means, w2) in enumerate(averages):
         has_var = np.zeros(wsum.shape, bool)
         has_var[V.pix_of_var[V.view_of_var == v]] = True
         d = maps[v].reshape(-1)
@@ -370,7 +374,7 @@ def _propagate_residual(V, maps, resid, sources, config: RefineConfig) -> "Propa
         masks.append(m.reshape(V.hw))
         conc.append(cc.reshape(V.hw))
     return Propagation(int(config.propagate_px), float(config.propagate_sigma_px), float(config.propagate_edge_rel),
-                       tuple(masks), tuple(conc), np.asarray(sources, bool))
+                       tuple(masks), tuple(conc), np.asarray(sources, bool), tuple(averages))
 
 
 def _view_groups(n: int, obs) -> list[list[int]]:

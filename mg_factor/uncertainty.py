@@ -565,8 +565,10 @@ def predictive_scale(V, theta, grid, prop, prior_sigma_var: np.ndarray, data_res
     if prop is None:
         return PropagationScale(np.zeros(1), np.full(1, k_field)), k_field
     d_all, c_all = [], []
-    for v, (wsum, means, w2) in enumerate(neighbour_average(V, resid, src, prop.radius_px, prop.sigma_px,
-                                                            prop.edge_rel)):
+    averages = getattr(prop, "averages", None)
+    if averages is None:
+        averages = neighbour_average(V, resid, src, prop.radius_px, prop.sigma_px, prop.edge_rel)
+    for v, (wsum, means, w2) in enumerate(averages):
         s = np.flatnonzero((V.view_of_var == v) & src)
         px = V.pix_of_var[s]
         wo = wsum[px] - 1.0                                     # own weight is exp(0) = 1
