@@ -207,8 +207,8 @@ class BlockPattern:
 
 SMALL_BLOCK = 8
 """Blocks up to this size are inverted entry by entry, vectorised over the batch; larger ones by LAPACK,
-whose batched calls cost about a microsecond per matrix (measured: 12 ms for 10k 2x2 inverses against
-0.8 ms here; crossover at 8 x 8)."""
+whose batched calls cost about a microsecond per matrix (measured on 10k 2 x 2 blocks: Cholesky, inverse
+and product 15 ms by LAPACK, 2 ms here; crossover at 8 x 8)."""
 
 
 def spd_inverse_batch(M: np.ndarray):
