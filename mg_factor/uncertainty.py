@@ -59,7 +59,8 @@ nodes in closed form (``factors.node_schur``): ``Var(d_i) = [A^-1]_ii + x_i^T Si
 from GTSAM's elimination and selected inversion of the per-pixel block and ``Sigma_cc`` from GTSAM's Bayes net
 of the node system, then the sandwich / variance factors as below. Every pixel without a variable gets the
 predictive sigma ``Z sqrt(s0^2 Var(c_v(p)) + (k sigma(C_hat(p)))^2)``, with k calibrated by leave-one-out on
-the variables' data-only residuals (``predictive_scale``); edge pixels that no nearby variable supports get
+the variables' data-only residuals (``predictive_scale``; for a propagated pixel k grows with the
+concentration of the weights that predict it); edge pixels that no nearby variable supports get
 at least half the spread of the nearby variable depths (``_coupled_sigma``).
 
 **Propagated pixels** (uncoupled graph; ``refine.Propagation``: pixels between the matcher's grid that received the
