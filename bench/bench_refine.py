@@ -52,8 +52,9 @@ def _frontend(seed, n_views, preset="smooth"):
     return scene, preds, matches
 
 
-def backend_timing(inputs, reps: int) -> dict:
-    """Median wall time per backend stage and of their sum over ``reps`` pipeline runs on ``inputs``."""
+def backend_timing(inputs, reps: int):
+    """Median wall time per backend stage and of their sum over ``reps`` pipeline runs on ``inputs``, and
+    the last run's ``PipelineResult`` (its scaled depth and matches feed the refinement-only timings)."""
     from mg_factor.pipeline import PipelineConfig, run_pipeline
     scene, preds, matches = inputs
     runs = []
@@ -69,16 +70,7 @@ def backend_timing(inputs, reps: int) -> dict:
     goal = BACKEND_GOALS_S.get(len(scene))
     if goal is not None:
         out["goal_s"], out["goal_met"] = goal, out["backend_s_median"] <= goal
-    return out
-
-
-def _depth_inputs(inputs):
-    """(scene, scaled depth, tau_Q-filtered matches) of one pipeline run, for the refinement-only timings."""
-    from mg_factor.pipeline import PipelineConfig, run_pipeline
-    scene, preds, matches = inputs
-    cfg = PipelineConfig(run_refinement=False)
-    res = run_pipeline(scene, preds, matches, cfg)
-    return res.scene, res.depth_scaled, res.matches
+    return out, res
 
 
 def _time(fn, reps):
@@ -163,17 +155,17 @@ def main(argv=None):
     reps = 2 if a.quick else a.reps
     views = [2, 3, 5] if a.quick else sorted({int(v) for v in a.views.split(",")} | {5})
     report = {"load_avg_1min": os.getloadavg()[0], "cpu_count": os.cpu_count()}
-    backend, inputs5 = {}, None
+    backend, result5 = {}, None
     for n in views:
         t = time.perf_counter()
         inp = _frontend(a.seed, n)
         print(f"{n} views: front end {time.perf_counter() - t:.1f} s (not timed below)", file=sys.stderr)
-        backend[str(n)] = backend_timing(inp, reps if n in BACKEND_GOALS_S else max(1, reps // 2))
+        backend[str(n)], res = backend_timing(inp, reps if n in BACKEND_GOALS_S else max(1, reps // 2))
         print(f"{n} views: backend {backend[str(n)]['backend_s_median']:.2f} s", file=sys.stderr)
         if n == 5:
-            inputs5 = inp
+            result5 = res
     report["backend"] = backend
-    scene, depth, matches = _depth_inputs(inputs5)
+    scene, depth, matches = result5.scene, result5.depth_scaled, result5.matches
     report["scene"] = {"seed": a.seed, "n_views": 5, "n_correspondences": int(sum(len(m) for m in matches))}
     modes = {}
     for mode in ("pixel", "superpixel"):
