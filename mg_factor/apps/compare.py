@@ -36,6 +36,10 @@ class CompareConfig:
     """Pipeline settings."""
     sparse: cb.SparseBaselineConfig = field(default_factory=cb.SparseBaselineConfig)
     """COLMAP sparse baseline settings."""
+    refine_poses: bool = True
+    """Bundle-adjust the poses first (``ReconstructConfig.refine_poses``, default True). Both methods and the
+    reference cloud then use the same (refined) poses; the per-pixel errors against sensor depth do not depend
+    on the poses."""
 
     def __post_init__(self):
         if self.frontend not in ("stereo", "mvs"):
@@ -74,6 +78,11 @@ def compare_colmap(scene: Scene, out_dir, config: CompareConfig = CompareConfig(
     progress = progress or Progress()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    pose_report = {"applied": False, "reason": "switched off"}
+    if config.refine_poses:
+        from mg_factor.apps.reconstruct import refine_scene_poses
+        from mg_factor.frontends.pose_refine import PoseRefineConfig
+        scene, pose_report = refine_scene_poses(scene, PoseRefineConfig(), progress, {})
     t = time.perf_counter()
     if config.frontend == "mvs":
         from mg_factor.frontends.mvs import run_mvs_frontend
@@ -92,6 +101,7 @@ def compare_colmap(scene: Scene, out_dir, config: CompareConfig = CompareConfig(
     seg = segmentation_masks(scene, fcfg)
     sparse_seg = cb.segment_cloud(sparse, scene, seg)
     out: dict = {"scene": scene.name, "source": scene.source, "views": [v.name for v in scene.views],
+                 "pose_refinement": pose_report,
                  "ours": {"frontend": config.frontend, "n_points": int(len(pts)), "timings_s": ours_rt},
                  "colmap_sparse": {"n_points": len(sparse_seg), "n_points_all": len(sparse), "timings_s": sparse.timings,
                                    **sparse.stats}}

@@ -13,6 +13,7 @@ from typing import Optional
 from mg_factor.config import PipelineConfig
 from mg_factor.errors import InputError
 from mg_factor.frontends.mvs import MVSConfig
+from mg_factor.frontends.pose_refine import PoseRefineConfig
 from mg_factor.frontends.stereo import StereoConfig
 from mg_factor.pipeline import PipelineResult
 from mg_factor.progress import Progress
@@ -44,6 +45,14 @@ class ReconstructConfig:
     """Stereo front-end settings."""
     mvs: MVSConfig = field(default_factory=MVSConfig)
     """Multi-view stereo front-end settings (frontend 'mvs')."""
+    refine_poses: bool = True
+    """Bundle-adjust the capture's poses on SIFT tracks before the front end (default True;
+    ``mg_factor.frontends.pose_refine``). It keeps the supplied poses, with the reason in report.json
+    ``pose_refinement``, when the matches do not connect every view or the reprojection error does not drop.
+    Measured on tabletop_box (5 views, 640x480): epipolar error of the verified matches 0.4-2.5 px -> 0.1-0.5 px;
+    multi-view stereo median error against sensor depth 5.18 -> 3.93 mm."""
+    pose_refine: PoseRefineConfig = field(default_factory=PoseRefineConfig)
+    """Settings of the pose refinement."""
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
     """Everything after the front end."""
 
@@ -65,6 +74,9 @@ def run_reconstruct(scene_path, config: ReconstructConfig = ReconstructConfig(),
     progress.log(f"loaded {len(scene)} views of {scene.name} at {scene.hw[1]}x{scene.hw[0]}: "
                  f"{', '.join(v.name for v in scene.views)}")
     timings = {}
+    pose_report = None
+    if config.refine_poses:
+        scene, pose_report = refine_scene_poses(scene, config.pose_refine, progress, timings)
     pcfg = config.pipeline
     if config.frontend == "mast3r":
         preds, matches, frontend_report = _mast3r_frontend(config, scene, pcfg, progress, timings)
@@ -92,7 +104,24 @@ def run_reconstruct(scene_path, config: ReconstructConfig = ReconstructConfig(),
                                 "view_ids": [str(i) for i in ids], "depth_reference": "exact" if exact else "sensor depth (not exact)",
                                 "world_frame": "table (z up, table top at z = 0)" if table_world else "capture"}
     result.report["frontend"] = frontend_report
+    result.report["pose_refinement"] = pose_report if pose_report is not None else {"applied": False,
+                                                                                     "reason": "switched off"}
     return result
+
+
+def refine_scene_poses(scene: Scene, config: PoseRefineConfig, progress: Progress, timings: dict):
+    """``scene`` with bundle-adjusted poses (or as it was, with the reason) and the JSON-ready report."""
+    from mg_factor.frontends.pose_refine import refine_poses, with_refined_poses
+
+    with progress.stage("pose_refinement", timings):
+        pr = refine_poses(scene, config)
+    if pr.applied:
+        progress.log(f"poses refined on {pr.n_tracks} feature tracks: reprojection {pr.reproj_before_px:.2f} -> "
+                     f"{pr.reproj_after_px:.2f} px, largest move {max(pr.rotation_change_deg):.2f} deg / "
+                     f"{1000 * max(pr.translation_change_m):.1f} mm")
+    else:
+        progress.log(f"poses not refined: {pr.reason}")
+    return with_refined_poses(scene, pr), pr.as_dict()
 
 
 def reconstruct(scene_path, out_dir, config: ReconstructConfig = ReconstructConfig(),
