@@ -178,7 +178,7 @@ def _cmd_reconstruct(args) -> int:
                             stereo=scfg, mvs=MVSConfig(device=args.device, match_stride_px=args.match_stride,
                                                        max_matches_per_pair=args.max_matches_per_pair,
                                                        matches=args.mvs_matches),
-                            pipeline=_pipeline_config(args))
+                            pipeline=_pipeline_config(args), refine_poses=args.refine_poses)
     with files:  # locks --out and writes into a staging folder swapped in at the end
         result = run_reconstruct(args.scene, cfg, progress)
         files.write(result)
@@ -287,7 +287,8 @@ def _cmd_compare_colmap(args) -> int:
         ids = None if args.view_ids is None else [int(x) for x in args.view_ids.split(",") if x.strip()]
         _check_view_count(loader, ids, args.views)
         scene = loader.load(choose_view_ids(loader, ids, args.views, 0))
-    out = compare_colmap(scene, Path(args.out), CompareConfig(frontend=args.frontend, export_workspace=not args.no_export),
+    out = compare_colmap(scene, Path(args.out), CompareConfig(frontend=args.frontend, export_workspace=not args.no_export,
+                                                        refine_poses=args.refine_poses),
                          progress)
     print(json.dumps({k: out.get(k) for k in ("ours", "colmap_sparse", "colmap_dense", "agreement")}, indent=2,
                      default=str))
@@ -433,6 +434,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stereo: guided SIFT matches for pairs too wide for rectified stereo (off by default)")
     r.add_argument("--long-side", type=long_side_type, default=512,
                    help="working resolution, long side px, 32-4096 (default: %(default)s)")
+    r.add_argument("--refine-poses", action="store_true",
+                   help="bundle-adjust the capture's poses on SIFT tracks before the front end (kept only when "
+                        "the matches connect every view; report.json 'pose_refinement'); default: poses as given")
     r.add_argument("--force", action="store_true",
                    help="run even when the up-front estimate exceeds 30 min or 75%% of the memory")
     r.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -477,6 +481,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--frontend", choices=("stereo", "mvs"), default="stereo",
                    help="our front end: 'stereo' = rectified SGBM per pair (default), 'mvs' = multi-view plane sweep")
     c.add_argument("--no-export", action="store_true", help="do not write our depth as a COLMAP dense workspace")
+    c.add_argument("--refine-poses", action="store_true",
+                   help="bundle-adjust the poses first; both methods then use the refined poses (default: as given)")
     c.add_argument("--quiet", action="store_true", help="no progress lines")
     c.set_defaults(func=_cmd_compare_colmap)
     m = sub.add_parser("mast3r-infer", help="run MASt3R (optional, installed separately) on all ordered view pairs "

@@ -198,6 +198,27 @@ def test_tabletop_box_mvs_depth_is_metric_and_every_view_supported():
 
 @pytest.mark.slow
 @pytest.mark.realdata
+@pytest.mark.skipif(not (DATA / "tabletop_box").is_dir(), reason="../shared/data/tabletop_box is absent")
+def test_tabletop_box_mvs_with_refined_poses_verifies_more_and_closer_to_the_sensor():
+    """--refine-poses (5 views, 512 px), measured against the supplied poses in the same run: refined median on
+    the matched / fused pixels 4.85 / 5.28 -> 4.12 / 4.25 mm, fused precision @ 5 mm 0.78 -> 0.85, median point
+    accuracy 2.37 -> 1.91 mm, fused share of the segmentation 0.25 -> 0.29; completeness @ 5 mm 0.20 -> 0.21."""
+    from mg_factor.apps.reconstruct import ReconstructConfig, run_reconstruct
+
+    runs = {rp: run_reconstruct(str(DATA / "tabletop_box"), ReconstructConfig(frontend="mvs", n_views=5,
+                                                                                refine_poses=rp))
+            for rp in (False, True)}
+    assert runs[True].report["pose_refinement"]["applied"] and not runs[False].report["pose_refinement"]["applied"]
+    m = {rp: r.report["metrics"] for rp, r in runs.items()}
+    assert m[True]["refined"]["matched"]["median_abs_mm"] < min(4.4, m[False]["refined"]["matched"]["median_abs_mm"] - 0.4)
+    assert m[True]["refined"]["fused"]["median_abs_mm"] < min(4.5, m[False]["refined"]["fused"]["median_abs_mm"] - 0.5)
+    assert m[True]["fused"]["precision_5mm"] > m[False]["fused"]["precision_5mm"] + 0.04
+    verified = {rp: sum(v["depth_fraction"] for v in r.report["frontend"]["views"]) for rp, r in runs.items()}
+    assert verified[True] > 1.1 * verified[False], verified
+
+
+@pytest.mark.slow
+@pytest.mark.realdata
 @pytest.mark.skipif(not (DATA / "graspnet").is_dir(), reason="../shared/data/graspnet is absent")
 def test_graspnet_both_cameras_mvs_depth_is_metric():
     """GraspNet scene_0000, views 16 and 135 of both cameras (512 px): the README's figures, as measured."""

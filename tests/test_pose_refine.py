@@ -130,3 +130,46 @@ def test_graspnet_views_of_two_time_steps_are_not_connected_and_keep_their_poses
     scene = loader.load(choose_view_ids(loader, None, 4, 0))
     res = refine_poses(scene)
     assert not res.applied and "2 groups" in res.reason, res.reason
+
+
+def _sensor_disagreement_mm(scene, Ts) -> float:
+    """Median over ordered view pairs of the median |dz| between view b's sensor depth and view a's sensor points
+    brought into b by the poses Ts (co-visible: |dz| < 3 cm)."""
+    meds = []
+    for a, va in enumerate(scene.views):
+        v, u = np.nonzero(va.depth > 0)
+        Xa = np.linalg.inv(va.K) @ np.stack([u, v, np.ones_like(u)]) * va.depth[v, u]
+        for b, vb in enumerate(scene.views):
+            if a == b:
+                continue
+            T_b_a = np.linalg.inv(Ts[b]) @ Ts[a]
+            Xb = T_b_a[:3, :3] @ Xa + T_b_a[:3, 3:]
+            p = vb.K @ Xb
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ub, vb_ = np.rint(p[0] / p[2]), np.rint(p[1] / p[2])
+            H, W = vb.depth.shape
+            ok = (Xb[2] > 0) & (ub >= 0) & (ub < W) & (vb_ >= 0) & (vb_ < H)
+            dz = vb.depth[vb_[ok].astype(int), ub[ok].astype(int)] - Xb[2][ok]
+            dz = dz[(vb.depth[vb_[ok].astype(int), ub[ok].astype(int)] > 0) & (np.abs(dz) < 0.03)]
+            meds.append(np.median(np.abs(dz)))
+    return float(np.median(meds) * 1000)
+
+
+@pytest.mark.realdata
+@pytest.mark.skipif(not (DATA / "tabletop_box").is_dir(), reason="../shared/data/tabletop_box is absent")
+def test_tabletop_box_supplied_poses_fit_the_sensor_depth_and_refined_ones_fit_the_images():
+    """Why pose refinement is not the default: measured (8 views, 512 px) sensor cross-view disagreement
+    2.64 mm with the supplied poses, 2.92 mm with the refined ones, while the image matches' epipolar error
+    drops from 0.35-2.6 px to 0.2-0.45 px. The sensor depth (the accuracy reference) and the colour images
+    disagree in geometry by about that much, so accuracy against sensor depth cannot judge the poses alone."""
+    from mg_factor.datasets.base import LoaderConfig, open_capture
+    from mg_factor.datasets.sampling import choose_view_ids
+
+    loader = open_capture(str(DATA / "tabletop_box"), "auto", "realsense", LoaderConfig(long_side_px=512))
+    scene = loader.load(choose_view_ids(loader, None, 8, 0))
+    res = refine_poses(scene)
+    assert res.applied, res.reason
+    supplied = _sensor_disagreement_mm(scene, [v.T_world_cam for v in scene.views])
+    refined = _sensor_disagreement_mm(scene, list(res.T_world_cam))
+    assert supplied < refined - 0.1, (supplied, refined)
+    assert np.median(list(res.epipolar_after_px.values())) < 0.5 * np.median(list(res.epipolar_before_px.values()))

@@ -36,8 +36,8 @@ class CompareConfig:
     """Pipeline settings."""
     sparse: cb.SparseBaselineConfig = field(default_factory=cb.SparseBaselineConfig)
     """COLMAP sparse baseline settings."""
-    refine_poses: bool = True
-    """Bundle-adjust the poses first (``ReconstructConfig.refine_poses``, default True). Both methods and the
+    refine_poses: bool = False
+    """Bundle-adjust the poses first (``ReconstructConfig.refine_poses``, default False). Both methods and the
     reference cloud then use the same (refined) poses; the per-pixel errors against sensor depth do not depend
     on the poses."""
 

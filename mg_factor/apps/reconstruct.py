@@ -45,12 +45,16 @@ class ReconstructConfig:
     """Stereo front-end settings."""
     mvs: MVSConfig = field(default_factory=MVSConfig)
     """Multi-view stereo front-end settings (frontend 'mvs')."""
-    refine_poses: bool = True
-    """Bundle-adjust the capture's poses on SIFT tracks before the front end (default True;
-    ``mg_factor.frontends.pose_refine``). It keeps the supplied poses, with the reason in report.json
+    refine_poses: bool = False
+    """Bundle-adjust the capture's poses on SIFT tracks before the front end (``mg_factor.frontends.pose_refine``;
+    default False: the poses as given). It keeps the supplied poses, with the reason in report.json
     ``pose_refinement``, when the matches do not connect every view or the reprojection error does not drop.
-    Measured on tabletop_box (5 views, 640x480): epipolar error of the verified matches 0.4-2.5 px -> 0.1-0.5 px;
-    multi-view stereo median error against sensor depth 5.18 -> 3.93 mm."""
+    Measured on tabletop_box at 512 px: epipolar error of the verified matches 0.35-2.6 px -> 0.2-0.45 px; the
+    multi-view stereo verifies 20-30 % more pixels and its fused points are more often within 5 mm of the sensor
+    (precision 0.78 -> 0.85 at 5 views, 0.85 -> 0.90 at 8). Against sensor depth per pixel it is mixed: SGBM's
+    refined median on its matched pixels 4.67 -> 5.67 mm at 8 views, because the supplied poses are the ones
+    consistent with the sensor depth (cross-view sensor disagreement 2.64 mm with them, 2.92 mm with the
+    refined poses), so it is not the default."""
     pose_refine: PoseRefineConfig = field(default_factory=PoseRefineConfig)
     """Settings of the pose refinement."""
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)

@@ -98,7 +98,7 @@ class PoseRefineResult:
         reason: why not, when ``applied`` is False.
         n_tracks, n_observations: verified tracks and their keypoint observations.
         reproj_before_px, reproj_after_px: median reprojection error of the observations (points triangulated
-            with the supplied poses, then jointly refined).
+            with the supplied poses, then jointly refined); None where not computed.
         epipolar_before_px, epipolar_after_px: per pair of views with >= 8 matches, the median distance of the
             verified matches to their epipolar lines ({"a-b": px}).
         rotation_change_deg, translation_change_m: per view, how far its pose moved.
@@ -109,8 +109,8 @@ class PoseRefineResult:
     reason: str
     n_tracks: int
     n_observations: int
-    reproj_before_px: float
-    reproj_after_px: float
+    reproj_before_px: Optional[float]
+    reproj_after_px: Optional[float]
     epipolar_before_px: dict = field(default_factory=dict)
     epipolar_after_px: dict = field(default_factory=dict)
     rotation_change_deg: tuple = ()
@@ -316,7 +316,7 @@ def refine_poses(scene: Scene, config: PoseRefineConfig = PoseRefineConfig(), pr
         tracks = [t for t, g in zip(tracks, good) if g]
         points = points[good]
     n_obs = int(sum(len(t) for t in tracks))
-    keep = lambda reason, before=float("nan"), after=float("nan"): PoseRefineResult(  # noqa: E731
+    keep = lambda reason, before=None, after=None: PoseRefineResult(  # noqa: E731
         tuple(T.copy() for T in T0), False, reason, len(tracks), n_obs, before, after, epi_before, epi_before,
         tuple(0.0 for _ in range(n)), tuple(0.0 for _ in range(n)))
     if len(tracks) < config.min_tracks:
