@@ -236,11 +236,13 @@ def test_graspnet_both_cameras_mvs_depth_is_metric():
 
 @pytest.mark.slow
 @pytest.mark.realdata
-@pytest.mark.parametrize("capture, camera, n_views, ratio, max_acc_mm", [
-    ("graspnet", "both", 2, 6.0, 2.5),      # measured: completeness 0.437 vs 0.053 (8.2x), accuracy 1.91 vs 1.69 mm
-    ("tabletop_box", "realsense", 5, 3.0, 3.0),  # measured: 0.198 vs 0.053 (3.7x), 2.37 vs 2.24 mm
+@pytest.mark.parametrize("capture, camera, n_views, ratio, max_acc_mm, refine_poses", [
+    ("graspnet", "both", 2, 6.0, 2.5, False),      # measured: completeness 0.437 vs 0.053 (8.2x), accuracy 1.91 vs 1.69 mm
+    ("tabletop_box", "realsense", 5, 3.0, 3.0, False),  # measured: 0.198 vs 0.053 (3.7x), 2.37 vs 2.24 mm
+    ("tabletop_box", "realsense", 5, 3.0, 2.1, True),   # --refine-poses: 0.207 vs 0.056 (3.7x), 1.91 vs 2.05 mm
 ])
-def test_mvs_against_colmap_sparse_on_the_same_frames(tmp_path, capture, camera, n_views, ratio, max_acc_mm):
+def test_mvs_against_colmap_sparse_on_the_same_frames(tmp_path, capture, camera, n_views, ratio, max_acc_mm,
+                                                      refine_poses):
     """The README's comparison with COLMAP sparse (fused completeness @ 5 mm, median point accuracy)."""
     from mg_factor.apps.compare import CompareConfig, compare_colmap
     from mg_factor.datasets.base import LoaderConfig, open_capture
@@ -251,10 +253,14 @@ def test_mvs_against_colmap_sparse_on_the_same_frames(tmp_path, capture, camera,
         pytest.skip(f"../shared/data/{capture} is absent")
     loader = open_capture(str(DATA / capture), "auto", camera, LoaderConfig(long_side_px=512))
     scene = loader.load(choose_view_ids(loader, None, n_views, 0))
-    out = compare_colmap(scene, tmp_path, CompareConfig(frontend="mvs", export_workspace=False), Progress(quiet=True))
+    out = compare_colmap(scene, tmp_path, CompareConfig(frontend="mvs", export_workspace=False,
+                                                        refine_poses=refine_poses), Progress(quiet=True))
     ours, sparse = out["ours"], out["colmap_sparse"]
     assert ours["completeness_5mm"] > ratio * sparse["completeness_5mm"], (ours, sparse)
     assert ours["median_accuracy_mm"] < max_acc_mm, ours
+    if refine_poses:  # with poses that fit the images, our points are the closer ones to the sensor
+        assert out["pose_refinement"]["applied"]
+        assert ours["median_accuracy_mm"] < sparse["median_accuracy_mm"], (ours, sparse)
 
 
 def test_flow_matches_are_independent_of_the_mvs_depth_and_land_on_the_truth(wide_scene, wide_result):
