@@ -106,7 +106,7 @@ def test_bad_settings_are_clear_errors():
 @pytest.mark.skipif(not (DATA / "tabletop_box").is_dir(), reason="../shared/data/tabletop_box is absent")
 def test_tabletop_box_poses_are_off_by_pixels_and_refinement_fixes_it():
     """Measured (5 sampled views, 640 x 480): the supplied poses put verified SIFT matches a median 0.4-2.5 px
-    from their epipolar lines (a fundamental matrix fitted per pair: 0.1-0.4 px); refined 0.1-0.5 px."""
+    from their epipolar lines; refined 0.13-0.45 px."""
     from mg_factor.datasets.base import LoaderConfig, open_capture
     from mg_factor.datasets.sampling import choose_view_ids
 
@@ -115,7 +115,7 @@ def test_tabletop_box_poses_are_off_by_pixels_and_refinement_fixes_it():
     res = refine_poses(scene)
     assert res.applied, res.reason
     assert max(res.epipolar_before_px.values()) > 1.5
-    assert max(res.epipolar_after_px.values()) < 0.7
+    assert max(res.epipolar_after_px.values()) < 0.5  # measured 0.45
     assert res.reproj_after_px < 0.5 * res.reproj_before_px
     assert max(res.translation_change_m) < 0.01 and max(res.rotation_change_deg) < 1.5
 
@@ -173,3 +173,4 @@ def test_tabletop_box_supplied_poses_fit_the_sensor_depth_and_refined_ones_fit_t
     refined = _sensor_disagreement_mm(scene, list(res.T_world_cam))
     assert supplied < refined - 0.1, (supplied, refined)
     assert np.median(list(res.epipolar_after_px.values())) < 0.5 * np.median(list(res.epipolar_before_px.values()))
+    assert max(res.epipolar_before_px.values()) > 1.5 and max(res.epipolar_after_px.values()) < 0.5

@@ -127,3 +127,16 @@ def test_missing_camera_poses_gives_one_line(tmp_path, capsys):
     assert main(["reconstruct", str(scene), "--format", "graspnet", "--out", str(tmp_path / "o"), "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "camera_poses.npy" in err[0], err
+
+
+@pytest.mark.slow
+@pytest.mark.realdata
+@pytest.mark.skipif(not (DATA / "tabletop_box").is_dir(), reason="../shared/data/tabletop_box is absent")
+def test_refined_poses_do_not_help_sgbm_against_sensor_depth_at_8_views():
+    """Why --refine-poses is not the default (README, Real captures): with SGBM at 8 views the refined median on
+    the matched pixels was measured at 4.67 mm with the supplied poses and 5.67 mm with the refined ones."""
+    from mg_factor.apps.reconstruct import ReconstructConfig, run_reconstruct
+
+    med = {rp: run_reconstruct(str(DATA / "tabletop_box"), ReconstructConfig(n_views=8, refine_poses=rp))
+           .report["metrics"]["refined"]["matched"]["median_abs_mm"] for rp in (False, True)}
+    assert med[False] < 5.0 and med[True] > med[False] + 0.5, med
