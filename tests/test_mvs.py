@@ -201,8 +201,8 @@ def test_tabletop_box_mvs_depth_is_metric_and_every_view_supported():
 @pytest.mark.skipif(not (DATA / "tabletop_box").is_dir(), reason="../shared/data/tabletop_box is absent")
 def test_tabletop_box_mvs_with_refined_poses_verifies_more_and_closer_to_the_sensor():
     """--refine-poses (5 views, 512 px), measured against the supplied poses in the same run: refined median on
-    the matched / fused pixels 4.85 / 5.28 -> 4.12 / 4.25 mm, fused precision @ 5 mm 0.78 -> 0.85, median point
-    accuracy 2.37 -> 1.91 mm, fused share of the segmentation 0.25 -> 0.29; completeness @ 5 mm 0.20 -> 0.21."""
+    the matched / fused pixels 4.85 / 5.28 -> 3.68 / 3.92 mm, fused precision @ 5 mm 0.78 -> 0.85, verified
+    pixels (sum of the views' shares) 1.30 -> 1.48; completeness @ 5 mm 0.20 -> 0.21."""
     from mg_factor.apps.reconstruct import ReconstructConfig, run_reconstruct
 
     runs = {rp: run_reconstruct(str(DATA / "tabletop_box"), ReconstructConfig(frontend="mvs", n_views=5,
@@ -210,8 +210,8 @@ def test_tabletop_box_mvs_with_refined_poses_verifies_more_and_closer_to_the_sen
             for rp in (False, True)}
     assert runs[True].report["pose_refinement"]["applied"] and not runs[False].report["pose_refinement"]["applied"]
     m = {rp: r.report["metrics"] for rp, r in runs.items()}
-    assert m[True]["refined"]["matched"]["median_abs_mm"] < min(4.4, m[False]["refined"]["matched"]["median_abs_mm"] - 0.4)
-    assert m[True]["refined"]["fused"]["median_abs_mm"] < min(4.5, m[False]["refined"]["fused"]["median_abs_mm"] - 0.5)
+    assert m[True]["refined"]["matched"]["median_abs_mm"] < min(3.9, m[False]["refined"]["matched"]["median_abs_mm"] - 1.0)
+    assert m[True]["refined"]["fused"]["median_abs_mm"] < min(4.2, m[False]["refined"]["fused"]["median_abs_mm"] - 1.0)
     assert m[True]["fused"]["precision_5mm"] > m[False]["fused"]["precision_5mm"] + 0.04
     verified = {rp: sum(v["depth_fraction"] for v in r.report["frontend"]["views"]) for rp, r in runs.items()}
     assert verified[True] > 1.1 * verified[False], verified
@@ -239,7 +239,7 @@ def test_graspnet_both_cameras_mvs_depth_is_metric():
 @pytest.mark.parametrize("capture, camera, n_views, ratio, max_acc_mm, refine_poses", [
     ("graspnet", "both", 2, 6.0, 2.5, False),      # measured: completeness 0.437 vs 0.053 (8.2x), accuracy 1.91 vs 1.69 mm
     ("tabletop_box", "realsense", 5, 3.0, 3.0, False),  # measured: 0.198 vs 0.053 (3.7x), 2.37 vs 2.24 mm
-    ("tabletop_box", "realsense", 5, 3.0, 2.1, True),   # --refine-poses: 0.207 vs 0.056 (3.7x), 1.91 vs 2.05 mm
+    ("tabletop_box", "realsense", 5, 3.0, 2.1, True),   # --refine-poses: 0.207 vs 0.055 (3.7x), 1.91 vs 2.02 mm
 ])
 def test_mvs_against_colmap_sparse_on_the_same_frames(tmp_path, capture, camera, n_views, ratio, max_acc_mm,
                                                       refine_poses):

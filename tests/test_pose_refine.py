@@ -62,7 +62,7 @@ def test_epipolar_distance_of_a_projected_point_is_zero_and_grows_across_the_lin
 
 
 def test_bundle_adjustment_recovers_perturbed_poses(arc_scene):
-    """Measured: relative error 0.97 deg / 5.0 mm -> 0.05 deg / 1.2 mm; reprojection 1.95 -> 0.065 px."""
+    """Measured: relative error 0.97 deg / 5.0 mm -> 0.04 deg / 1.2 mm; reprojection 1.93 -> 0.064 px."""
     rng = np.random.default_rng(0)
     T_true = [v.T_world_cam for v in arc_scene.views]
     noisy = replace(arc_scene, views=tuple(replace(v, T_world_cam=_perturbed(v.T_world_cam, rng, 0.5, 0.003))
@@ -80,7 +80,7 @@ def test_bundle_adjustment_recovers_perturbed_poses(arc_scene):
 
 
 def test_exact_poses_stay_where_they_are(arc_scene):
-    """Measured: the relative poses move by at most 0.06 deg / 0.3 mm (SIFT's own noise)."""
+    """Measured: the relative poses move by at most 0.03 deg / 0.2 mm (SIFT's own noise)."""
     res = refine_poses(arc_scene)
     rot, trans = _relative_errors(list(res.T_world_cam), [v.T_world_cam for v in arc_scene.views])
     assert rot < 0.12 and trans < 0.001, (rot, trans)
@@ -105,8 +105,8 @@ def test_bad_settings_are_clear_errors():
 @pytest.mark.realdata
 @pytest.mark.skipif(not (DATA / "tabletop_box").is_dir(), reason="../shared/data/tabletop_box is absent")
 def test_tabletop_box_poses_are_off_by_pixels_and_refinement_fixes_it():
-    """Measured (5 sampled views, 640 x 480): the supplied poses put verified SIFT matches a median 0.4-2.5 px
-    from their epipolar lines; refined 0.13-0.45 px."""
+    """Measured (5 sampled views, 640 x 480): the supplied poses put verified SIFT matches a median 0.33-2.51 px
+    from their epipolar lines, per pair; refined 0.25-0.43 px."""
     from mg_factor.datasets.base import LoaderConfig, open_capture
     from mg_factor.datasets.sampling import choose_view_ids
 
@@ -115,7 +115,7 @@ def test_tabletop_box_poses_are_off_by_pixels_and_refinement_fixes_it():
     res = refine_poses(scene)
     assert res.applied, res.reason
     assert max(res.epipolar_before_px.values()) > 1.5
-    assert max(res.epipolar_after_px.values()) < 0.5  # measured 0.45
+    assert max(res.epipolar_after_px.values()) < 0.5  # measured 0.43
     assert res.reproj_after_px < 0.5 * res.reproj_before_px
     assert max(res.translation_change_m) < 0.01 and max(res.rotation_change_deg) < 1.5
 
@@ -159,8 +159,8 @@ def _sensor_disagreement_mm(scene, Ts) -> float:
 @pytest.mark.skipif(not (DATA / "tabletop_box").is_dir(), reason="../shared/data/tabletop_box is absent")
 def test_tabletop_box_supplied_poses_fit_the_sensor_depth_and_refined_ones_fit_the_images():
     """Why pose refinement is not the default: measured (8 views, 512 px) sensor cross-view disagreement
-    2.64 mm with the supplied poses, 2.92 mm with the refined ones, while the image matches' epipolar error
-    drops from 0.35-2.6 px to 0.2-0.45 px. The sensor depth (the accuracy reference) and the colour images
+    2.64 mm with the supplied poses, 2.84 mm with the refined ones, while the image matches' epipolar error
+    drops from 0.35-2.59 px to 0.18-0.38 px. The sensor depth (the accuracy reference) and the colour images
     disagree in geometry by about that much, so accuracy against sensor depth cannot judge the poses alone."""
     from mg_factor.datasets.base import LoaderConfig, open_capture
     from mg_factor.datasets.sampling import choose_view_ids

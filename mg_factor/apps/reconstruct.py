@@ -49,11 +49,11 @@ class ReconstructConfig:
     """Bundle-adjust the capture's poses on SIFT tracks before the front end (``mg_factor.frontends.pose_refine``;
     default False: the poses as given). It keeps the supplied poses, with the reason in report.json
     ``pose_refinement``, when the matches do not connect every view or the reprojection error does not drop.
-    Measured on tabletop_box at 512 px: epipolar error of the verified matches 0.35-2.6 px -> 0.2-0.45 px; the
-    multi-view stereo verifies 20-30 % more pixels and its fused points are more often within 5 mm of the sensor
-    (precision 0.78 -> 0.85 at 5 views, 0.85 -> 0.90 at 8). Against sensor depth per pixel it is mixed: SGBM's
-    refined median on its matched pixels 4.67 -> 5.67 mm at 8 views, because the supplied poses are the ones
-    consistent with the sensor depth (cross-view sensor disagreement 2.64 mm with them, 2.92 mm with the
+    Measured on tabletop_box at 512 px: epipolar error of the verified matches 0.35-2.6 px -> 0.2-0.45 px; with
+    the multi-view stereo (5 views) the refined median against sensor depth on the matched / fused pixels drops
+    from 4.85 / 5.28 to 3.68 / 3.92 mm (fused precision @ 5 mm 0.78 -> 0.85). Against sensor depth it is mixed
+    for SGBM (see README, Real captures), because the supplied poses are the ones
+    consistent with the sensor depth (cross-view sensor disagreement 2.64 mm with them, 2.84 mm with the
     refined poses), so it is not the default."""
     pose_refine: PoseRefineConfig = field(default_factory=PoseRefineConfig)
     """Settings of the pose refinement."""

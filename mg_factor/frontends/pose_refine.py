@@ -1,19 +1,17 @@
 """Refinement of supplied camera poses by feature bundle adjustment, before any dense matching.
 
-Real captures come with poses from a robot's kinematics, a depth tracker (the tsdf-fusion sample's come from
-KinectFusion-style tracking) or a calibration board. A pose that is off by a few millimetres or a fraction of a
+Real captures come with poses from a robot's kinematics, a depth-camera tracker or a calibration board. A pose that is off by a few millimetres or a fraction of a
 degree shifts a view's epipolar lines by pixels, and a plane-sweep NCC over 7 x 7 windows, a 1 px round-trip
 consistency check and every triangulation then pay for it. Measured on ``../shared/data/tabletop_box`` (5 sampled
-views, SIFT matches that pass RANSAC on a fitted fundamental matrix): the supplied poses put those matches a
-median 0.35-2.75 px from their epipolar lines (four of eight pairs above 1 px), against 0.1-0.4 px for the fitted
-matrix, so the poses, not the images, limit the multi-view stereo there.
+views at 640 x 480, verified SIFT matches): the supplied poses put those matches a median 0.33-2.51 px from their
+epipolar lines, per pair; the refined poses 0.25-0.43 px (``tests/test_pose_refine.py``).
 
 Steps (:func:`refine_poses`):
 
-1. SIFT keypoints per view (OpenCV), matched on every pair of views (FLANN): Lowe ratio test, a loose gate on
-   the epipolar distance under the supplied poses (``epipolar_gate_px``), which rejects wrong matches without
-   assuming the poses are right to a pixel, then RANSAC on an essential matrix (``ransac_px``); a pair left with
-   fewer than ``min_pair_matches`` contributes nothing.
+1. SIFT keypoints per view (OpenCV), matched on every pair of views (exact nearest neighbours): Lowe ratio
+   test, a loose gate on the epipolar distance under the supplied poses (``epipolar_gate_px``), which rejects
+   wrong matches without assuming the poses are right to a pixel, then RANSAC on an essential matrix
+   (``ransac_px``); a pair left with fewer than ``min_pair_matches`` contributes nothing.
 2. Tracks by union-find over the pairwise matches; a track that holds two keypoints of one view is dropped.
    Each track is triangulated (linear, all its views) with the supplied poses; tracks with a point behind a
    camera or a triangulation angle under ``min_track_angle_deg`` are dropped.
@@ -38,6 +36,7 @@ from typing import Optional
 import cv2
 import gtsam
 import numpy as np
+import torch
 
 from mg_factor.errors import InputError
 from mg_factor.types import Scene
@@ -157,11 +156,14 @@ def _match_pair(fa, fb, F, K_a, K_b, config: PoseRefineConfig) -> np.ndarray:
     (pa, da), (pb, db) = fa, fb
     if len(da) < 2 or len(db) < 2:
         return np.zeros((0, 2), np.int64)
-    # FLANN k-d trees (exact brute force took 5x longer at 4000 keypoints); no mutual check: the epipolar
-    # gate and the essential-matrix RANSAC below reject what it would
-    flann = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 64})
-    pairs = [(m.queryIdx, m.trainIdx) for m, n in (x for x in flann.knnMatch(da, db, k=2) if len(x) == 2)
-             if m.distance < config.ratio * n.distance]
+    # exact nearest neighbours by one matrix product (deterministic, unlike FLANN's randomised trees, whose
+    # different matches moved the refined poses enough to change SGBM's median by 0.6 mm between runs)
+    A, B = torch.from_numpy(np.asarray(da, np.float32)), torch.from_numpy(np.asarray(db, np.float32))
+    d2 = (A * A).sum(1, keepdim=True) + (B * B).sum(1)[None] - 2.0 * A @ B.T
+    best, idx = torch.topk(d2, 2, dim=1, largest=False)
+    dist = best.clamp(min=0).sqrt().numpy()
+    keep = dist[:, 0] < config.ratio * dist[:, 1]
+    pairs = list(zip(np.flatnonzero(keep), idx[:, 0].numpy()[keep]))
     if not pairs:
         return np.zeros((0, 2), np.int64)
     pairs = np.array(pairs, np.int64)
