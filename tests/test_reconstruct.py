@@ -132,11 +132,15 @@ def test_missing_camera_poses_gives_one_line(tmp_path, capsys):
 @pytest.mark.slow
 @pytest.mark.realdata
 @pytest.mark.skipif(not (DATA / "tabletop_box").is_dir(), reason="../shared/data/tabletop_box is absent")
-def test_refined_poses_do_not_help_sgbm_against_sensor_depth_at_8_views():
-    """Why --refine-poses is not the default (README, Real captures): with SGBM at 8 views the refined median on
-    the matched pixels was measured at 4.67 mm with the supplied poses and 5.67 mm with the refined ones."""
+def test_refined_poses_leave_sgbm_refined_depth_unchanged_at_8_views():
+    """Why --refine-poses is not the default (README, Real captures): with SGBM at 8 views, measured against the
+    supplied poses: scaled median on the matched pixels 6.08 -> 4.70 mm, refined 4.67 -> 4.65 mm. The depth
+    graph already absorbs what the supplied poses get wrong."""
     from mg_factor.apps.reconstruct import ReconstructConfig, run_reconstruct
 
-    med = {rp: run_reconstruct(str(DATA / "tabletop_box"), ReconstructConfig(n_views=8, refine_poses=rp))
-           .report["metrics"]["refined"]["matched"]["median_abs_mm"] for rp in (False, True)}
-    assert med[False] < 5.0 and med[True] > med[False] + 0.5, med
+    m = {rp: run_reconstruct(str(DATA / "tabletop_box"), ReconstructConfig(n_views=8, refine_poses=rp))
+         .report["metrics"] for rp in (False, True)}
+    scaled = {rp: m[rp]["scaled"]["matched"]["median_abs_mm"] for rp in m}
+    refined = {rp: m[rp]["refined"]["matched"]["median_abs_mm"] for rp in m}
+    assert scaled[True] < scaled[False] - 1.0, scaled
+    assert abs(refined[True] - refined[False]) < 0.3 and refined[False] < 5.0, refined

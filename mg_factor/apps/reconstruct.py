@@ -51,10 +51,11 @@ class ReconstructConfig:
     ``pose_refinement``, when the matches do not connect every view or the reprojection error does not drop.
     Measured on tabletop_box at 512 px: epipolar error of the verified matches 0.35-2.6 px -> 0.2-0.45 px; with
     the multi-view stereo (5 views) the refined median against sensor depth on the matched / fused pixels drops
-    from 4.85 / 5.28 to 3.68 / 3.92 mm (fused precision @ 5 mm 0.78 -> 0.85). Against sensor depth it is mixed
-    for SGBM (see README, Real captures), because the supplied poses are the ones
-    consistent with the sensor depth (cross-view sensor disagreement 2.64 mm with them, 2.84 mm with the
-    refined poses), so it is not the default."""
+    from 4.85 / 5.28 to 3.68 / 3.92 mm (fused precision @ 5 mm 0.78 -> 0.85). With SGBM (8 views) the
+    refined median stays where it was, 4.67 -> 4.65 mm, and the supplied poses are the ones consistent with the
+    sensor depth
+    (cross-view sensor disagreement 2.64 mm with them, 2.84 mm with the refined poses), so it is not the
+    default (README, Real captures)."""
     pose_refine: PoseRefineConfig = field(default_factory=PoseRefineConfig)
     """Settings of the pose refinement."""
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
