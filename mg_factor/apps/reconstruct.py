@@ -53,9 +53,8 @@ class ReconstructConfig:
     the multi-view stereo (5 views) the refined median against sensor depth on the matched / fused pixels drops
     from 4.85 / 5.28 to 3.68 / 3.92 mm (fused precision @ 5 mm 0.78 -> 0.85). With SGBM (8 views) the
     refined median stays where it was, 4.67 -> 4.65 mm, and the supplied poses are the ones consistent with the
-    sensor depth
-    (cross-view sensor disagreement 2.64 mm with them, 2.84 mm with the refined poses), so it is not the
-    default (README, Real captures)."""
+    sensor depth (cross-view sensor disagreement 2.64 mm with them, 2.84 mm with the refined poses), so it is
+    not the default (README, Real captures)."""
     pose_refine: PoseRefineConfig = field(default_factory=PoseRefineConfig)
     """Settings of the pose refinement."""
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
