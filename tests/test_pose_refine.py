@@ -1,177 +1,228 @@
-"""Pose refinement by feature bundle adjustment: recovers perturbed poses of a synthetic scene, leaves exact ones
-(nearly) alone, refuses to move views that no match connects, and on the real tabletop capture lowers the
-epipolar error of the supplied poses."""
+"""Joint pose + depth refinement (``RefineConfig.pose_sigma``) on a rendered tabletop scene with noisy poses,
+and the pieces that make it right and fast: the Stage II similarity gauge, the closed-form depth elimination
+onto the poses (Schur complement), the prior-optimal gauge alignment."""
 from __future__ import annotations
 
 from dataclasses import replace
-from pathlib import Path
 
-import cv2
+import gtsam
 import numpy as np
 import pytest
 
-from mg_factor.datasets.synthetic import SyntheticSceneConfig, make_tabletop_scene
-from mg_factor.errors import InputError
-from mg_factor.frontends.pose_refine import (PoseRefineConfig, epipolar_distance, fundamental_from_poses,
-                                             refine_poses, with_refined_poses)
-from mg_factor.types import Scene
+from mg_factor.factors import fixtures as fx
+from mg_factor.factors import linear
+from mg_factor.factors import solver as fsolver
+from mg_factor.refine import RefineConfig, build_graph, refine_depths
+from mg_factor.types import DepthMaps, Scene
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-# Four views on a 45-degree arc: enough SIFT texture at 512 x 288 for ~2,000 tracks.
-ARC = SyntheticSceneConfig(n_views=4, width=512, height=288, azimuth_spread_deg=45.0, azimuth_jitter_deg=0.0,
-                           elevation_range_deg=(40.0, 45.0), distance_range_m=(0.5, 0.6))
+POSE_SIGMA = (np.deg2rad(1.0), 0.01)
+
+
+def _perturb(T: np.ndarray, rng, rot_rad: float, trans_m: float) -> np.ndarray:
+    """World-frame perturbation of exactly rot_rad about a random axis and trans_m along a random direction."""
+    w = rng.normal(size=3)
+    t = rng.normal(size=3)
+    out = T.copy()
+    out[:3, :3] = gtsam.Rot3.Expmap(w * rot_rad / np.linalg.norm(w)).matrix() @ T[:3, :3]
+    out[:3, 3] += t * trans_m / np.linalg.norm(t)
+    return out
+
+
+def _pose_errors(Ts, truth) -> np.ndarray:
+    """(N, 2): rotation error in degrees, translation error in mm, per view."""
+    out = []
+    for T, v in zip(Ts, truth.views):
+        dR = T[:3, :3] @ v.T_world_cam[:3, :3].T
+        ang = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+        out.append((ang, 1e3 * np.linalg.norm(T[:3, 3] - v.T_world_cam[:3, 3])))
+    return np.array(out)
+
+
+def _depth_error_mm(depth: DepthMaps, truth: Scene, masks) -> float:
+    e = []
+    for k, v in enumerate(truth.views):
+        ok = masks[k] & (depth.depth[k] > 0) & (v.depth > 0)
+        e.append(np.abs(depth.depth[k][ok] - v.depth[ok]))
+    return float(np.median(np.concatenate(e)) * 1e3)
+
+
+def _consistency_mm(depth: DepthMaps, scene: Scene, matches, poses) -> float:
+    from mg_factor.evaluation.metrics import consistency_mm
+    return consistency_mm(scene, depth, matches, poses)
 
 
 @pytest.fixture(scope="module")
-def arc_scene() -> Scene:
-    return make_tabletop_scene(0, ARC).scene
-
-
-def _perturbed(T: np.ndarray, rng, rot_deg: float, trans_m: float) -> np.ndarray:
-    w = rng.normal(size=3)
-    t = rng.normal(size=3)
-    D = np.eye(4)
-    D[:3, :3] = cv2.Rodrigues(w / np.linalg.norm(w) * np.radians(rot_deg))[0]
-    D[:3, 3] = t / np.linalg.norm(t) * trans_m
-    return T @ D
-
-
-def _relative_errors(Ts, Ts_true):
-    """Max over view pairs of the relative pose error: rotation (deg), translation (m)."""
-    rot, trans = [], []
-    for i in range(len(Ts)):
-        for j in range(i + 1, len(Ts)):
-            D = np.linalg.inv(np.linalg.inv(Ts_true[i]) @ Ts_true[j]) @ (np.linalg.inv(Ts[i]) @ Ts[j])
-            rot.append(np.degrees(np.linalg.norm(cv2.Rodrigues(D[:3, :3])[0])))
-            trans.append(np.linalg.norm(D[:3, 3]))
-    return max(rot), max(trans)
-
-
-def test_epipolar_distance_of_a_projected_point_is_zero_and_grows_across_the_line(arc_scene):
-    a, b = arc_scene.views[0], arc_scene.views[1]
-    X = np.array([0.01, -0.02, 0.03, 1.0])                      # a point near the table centre (world)
-    uv = []
-    for v in (a, b):
-        p = v.K @ (np.linalg.inv(v.T_world_cam) @ X)[:3]
-        uv.append(p[:2] / p[2])
-    F = fundamental_from_poses(a.K, a.T_world_cam, b.K, b.T_world_cam)
-    assert epipolar_distance(F, uv[0][None], uv[1][None])[0] < 1e-6
-    line = F @ np.r_[uv[0], 1.0]
-    normal = line[:2] / np.linalg.norm(line[:2])
-    assert epipolar_distance(F, uv[0][None], (uv[1] + 3.0 * normal)[None])[0] == pytest.approx(3.0, abs=1e-6)
-
-
-def test_bundle_adjustment_recovers_perturbed_poses(arc_scene):
-    """Measured: relative error 0.97 deg / 5.0 mm -> 0.04 deg / 1.2 mm; reprojection 1.93 -> 0.064 px."""
+def tabletop():
+    """5 views of a rendered tabletop (256 x 144), simulated front end, every pose off by 1 cm and 1 degree;
+    the pipeline up to scale recovery ran on the noisy poses (as a user with uncertain poses would)."""
+    from mg_factor.config import PipelineConfig
+    from mg_factor.datasets.synthetic import SyntheticSceneConfig, make_tabletop_scene
+    from mg_factor.frontends.simulator import (SimulatorConfig, all_ordered_pairs, simulate_correspondences,
+                                               simulate_predictions)
+    from mg_factor.pipeline import run_pipeline
+    truth = make_tabletop_scene(0, SyntheticSceneConfig(n_views=5, width=256, height=144)).scene
+    pairs = all_ordered_pairs(len(truth))
+    preds = simulate_predictions(truth, pairs, SimulatorConfig(), 0)
+    matches = simulate_correspondences(truth, pairs, SimulatorConfig(), 0)
     rng = np.random.default_rng(0)
-    T_true = [v.T_world_cam for v in arc_scene.views]
-    noisy = replace(arc_scene, views=tuple(replace(v, T_world_cam=_perturbed(v.T_world_cam, rng, 0.5, 0.003))
-                                            for v in arc_scene.views))
-    rot0, trans0 = _relative_errors([v.T_world_cam for v in noisy.views], T_true)
-    res = refine_poses(noisy)
-    assert res.applied, res.reason
-    rot1, trans1 = _relative_errors(list(res.T_world_cam), T_true)
-    assert rot0 > 0.5 and rot1 < 0.15, (rot0, rot1)
-    assert trans1 < 0.4 * trans0 and trans1 < 0.002, (trans0, trans1)
-    assert res.reproj_before_px > 1.0 and res.reproj_after_px < 0.15
-    assert max(res.epipolar_after_px.values()) < 0.3 < min(res.epipolar_before_px.values())
-    moved = with_refined_poses(noisy, res)
-    assert np.allclose(moved.views[2].T_world_cam, res.T_world_cam[2])
+    noisy = Scene(truth.name, tuple(replace(v, T_world_cam=_perturb(v.T_world_cam, rng, *POSE_SIGMA))
+                                    for v in truth.views))
+    cfg = PipelineConfig(refine=RefineConfig(pose_sigma=POSE_SIGMA), run_refinement=False, fuse_unrefined=False)
+    res = run_pipeline(noisy, preds, matches, cfg)
+    return truth, noisy, res.depth_scaled, res.matches
 
 
-def test_exact_poses_stay_where_they_are(arc_scene):
-    """Measured: the relative poses move by at most 0.03 deg / 0.2 mm (SIFT's own noise)."""
-    res = refine_poses(arc_scene)
-    rot, trans = _relative_errors(list(res.T_world_cam), [v.T_world_cam for v in arc_scene.views])
-    assert rot < 0.12 and trans < 0.001, (rot, trans)
+def test_noisy_poses_are_refined_towards_truth_and_depth_improves(tabletop):
+    truth, noisy, depth, matches = tabletop
+    r = refine_depths(noisy, depth, matches, RefineConfig(pose_sigma=POSE_SIGMA))
+    before = _pose_errors([v.T_world_cam for v in noisy.views], truth)
+    after = _pose_errors(r.T_world_cam_refined, truth)
+    np.testing.assert_allclose(before, [[1.0, 10.0]] * len(truth), rtol=1e-6)
+    # every view, both rotation and translation, closer to the truth than the noisy input
+    assert np.all(after[:, 0] < before[:, 0]) and np.all(after[:, 1] < before[:, 1]), after
+    # and by a clear margin on average (measured: ~0.3 deg, ~6.6 mm; the remaining error is the gauge, which
+    # only the pose priors see: the similarity of the truth closest to the noisy poses)
+    assert after[:, 0].mean() < 0.6 and after[:, 1].mean() < 8.5, after
+    # the geometry itself is recovered: up to a similarity, camera centres match the truth to < 1 mm
+    C = np.array([T[:3, 3] for T in r.T_world_cam_refined])
+    C_true = np.array([v.T_world_cam[:3, 3] for v in truth.views])
+    sim = gtsam.Similarity3.Align(list(zip(C_true, C)))                  # C_true ~ sim(C)
+    assert np.max(np.linalg.norm(np.array([sim.transformFrom(c) for c in C]) - C_true, axis=1)) < 1e-3
+    # no scale drift (the bug this guards against grew the scene by 44 %)
+    assert abs(sim.scale() - 1) < 0.02
+    # depth: closer to the exact depth at the refined pixels, and consistent across views
+    masks = [m > 0 for m in r.graph.vars.var_maps(np.ones(r.graph.vars.n_vars))]
+    e0, e2 = _depth_error_mm(depth, truth, masks), _depth_error_mm(r.depth_refined, truth, masks)
+    assert e2 < 0.5 * e0, (e0, e2)
+    c0 = _consistency_mm(depth, noisy, matches, [v.T_world_cam for v in noisy.views])
+    c2 = _consistency_mm(r.depth_refined, noisy, matches, r.T_world_cam_refined)
+    c2_true = _consistency_mm(r.depth_refined, truth, matches, [v.T_world_cam for v in truth.views])
+    assert c2 < c0 / 5 and c2_true < c0 / 2, (c0, c2, c2_true)
 
 
-def test_views_no_match_connects_keep_their_poses(arc_scene):
-    blank = replace(arc_scene.views[3], rgb=np.full_like(arc_scene.views[3].rgb, 128))
-    scene = replace(arc_scene, views=arc_scene.views[:3] + (blank,))
-    res = refine_poses(scene)
-    assert not res.applied and "2 groups" in res.reason and "0003" in res.reason, res.reason
-    assert all(np.array_equal(T, v.T_world_cam) for T, v in zip(res.T_world_cam, scene.views))
-    assert with_refined_poses(scene, res) is scene
+def test_stage2_cost_is_similarity_invariant():
+    """Stage II (reprojection) does not see a global similarity of depths + poses: the sub-pixel depth offsets
+    are relative, so scaling depths and camera positions together changes no residual."""
+    scene = fx.make_plane_scene(3, H=72, W=96, seed=3)
+    m = fx.exact_correspondences(scene, stride=2, noise_px=0.3, seed=4, both_orders=True)
+    Z = fx.perturb_depth(scene, smooth_rel=0.02, seed=5)
+    dz = DepthMaps(tuple(Z), tuple(np.ones_like(z) for z in Z))
+    g, _ = build_graph(scene, dz, m, RefineConfig(pose_sigma=POSE_SIGMA))
+    V = g.vars
+    assert np.abs(V.off_a).max() > 1e-4            # offsets are in play
+    poses = [T.copy() for T in g.poses0]
+    _, c0, _ = g.stage2(V.theta0, poses, jac=False)
+    R = gtsam.Rot3.Expmap(np.array([0.1, -0.2, 0.05])).matrix()
+    for s in (0.7, 1.3):
+        moved = []
+        for T in poses:
+            T2 = np.eye(4)
+            T2[:3, :3] = R @ T[:3, :3]
+            T2[:3, 3] = s * (R @ T[:3, 3]) + np.array([0.3, -0.1, 0.2])
+            moved.append(T2)
+        _, c1, _ = g.stage2(V.theta0 * s, moved, jac=False)
+        np.testing.assert_allclose(c1, c0, rtol=1e-9, atol=1e-9)
 
 
-def test_bad_settings_are_clear_errors():
-    with pytest.raises(InputError, match="prior_trans_m' must be > 0"):
-        PoseRefineConfig(prior_trans_m=0.0)
-    with pytest.raises(InputError, match="ratio"):
-        PoseRefineConfig(ratio=1.5)
+def test_schur_step_equals_full_system_step():
+    """Eliminating the (diagonal) depth block onto the poses in closed form gives GTSAM's full elimination step."""
+    scene = fx.make_plane_scene(3, H=48, W=64, seed=3)
+    m = fx.exact_correspondences(scene, stride=3, noise_px=0.3, seed=4, both_orders=True)
+    Z = fx.perturb_depth(scene, smooth_rel=0.02, seed=5)
+    dz = DepthMaps(tuple(Z), tuple(np.ones_like(z) for z in Z))
+    g, _ = build_graph(scene, dz, m, RefineConfig(pose_sigma=POSE_SIGMA))
+    V = g.vars
+    rng = np.random.default_rng(0)
+    poses = [_perturb(T, rng, 0.01, 0.005) for T in g.poses0]
+    terms, _, _ = fsolver._terms_and_costs(g, 2, V.theta0, poses, True)
+    priors, _ = g.pose_priors(poses)
+    lam = 1e-3
+    n = V.n_vars
+    layout = linear.KeyLayout(n, 1, len(poses), colamd=True)
+    full = linear.damped(linear.accumulate(terms, layout), layout, np.full(n, lam), lam)
+    dx_ref, dp_ref, _ = linear.solve(full, layout, priors)
+    sch = linear.accumulate_pose_schur(terms, n, len(poses))
+    np.testing.assert_allclose(sch.h, np.einsum("kii->ki", linear.accumulate(terms, layout).G_diag).ravel()[:n]
+                               * (sch.h > 0), rtol=1e-10, atol=1e-12)
+    dx, dp = linear.solve_pose_schur(sch, g.layout, np.full(n, lam), lam, priors)
+    np.testing.assert_allclose(dp, dp_ref, rtol=1e-6, atol=1e-10)
+    np.testing.assert_allclose(dx, dx_ref, rtol=1e-6, atol=1e-9)
 
 
-@pytest.mark.realdata
-@pytest.mark.skipif(not (DATA / "tabletop_box").is_dir(), reason="../shared/data/tabletop_box is absent")
-def test_tabletop_box_poses_are_off_by_pixels_and_refinement_fixes_it():
-    """Measured (5 sampled views, 640 x 480): the supplied poses put verified SIFT matches a median 0.33-2.51 px
-    from their epipolar lines, per pair; refined 0.25-0.43 px."""
-    from mg_factor.datasets.base import LoaderConfig, open_capture
-    from mg_factor.datasets.sampling import choose_view_ids
-
-    loader = open_capture(str(DATA / "tabletop_box"), "auto", "realsense", LoaderConfig(long_side_px=640))
-    scene = loader.load(choose_view_ids(loader, None, 5, 0))
-    res = refine_poses(scene)
-    assert res.applied, res.reason
-    assert max(res.epipolar_before_px.values()) > 1.5
-    assert max(res.epipolar_after_px.values()) < 0.5  # measured 0.43
-    assert res.reproj_after_px < 0.5 * res.reproj_before_px
-    assert max(res.translation_change_m) < 0.01 and max(res.rotation_change_deg) < 1.5
+def _similarity(T: np.ndarray, omega, s: float, t) -> np.ndarray:
+    R = gtsam.Rot3.Expmap(np.asarray(omega, float)).matrix()
+    out = np.eye(4)
+    out[:3, :3] = R @ T[:3, :3]
+    out[:3, 3] = s * (R @ T[:3, 3]) + np.asarray(t, float)
+    return out
 
 
-@pytest.mark.realdata
-@pytest.mark.skipif(not (DATA / "graspnet").is_dir(), reason="../shared/data/graspnet is absent")
-def test_graspnet_views_of_two_time_steps_are_not_connected_and_keep_their_poses():
-    from mg_factor.datasets.base import LoaderConfig, open_capture
-    from mg_factor.datasets.sampling import choose_view_ids
-
-    loader = open_capture(str(DATA / "graspnet"), "auto", "both", LoaderConfig(long_side_px=640))
-    scene = loader.load(choose_view_ids(loader, None, 4, 0))
-    res = refine_poses(scene)
-    assert not res.applied and "2 groups" in res.reason, res.reason
-
-
-def _sensor_disagreement_mm(scene, Ts) -> float:
-    """Median over ordered view pairs of the median |dz| between view b's sensor depth and view a's sensor points
-    brought into b by the poses Ts (co-visible: |dz| < 3 cm)."""
-    meds = []
-    for a, va in enumerate(scene.views):
-        v, u = np.nonzero(va.depth > 0)
-        Xa = np.linalg.inv(va.K) @ np.stack([u, v, np.ones_like(u)]) * va.depth[v, u]
-        for b, vb in enumerate(scene.views):
-            if a == b:
-                continue
-            T_b_a = np.linalg.inv(Ts[b]) @ Ts[a]
-            Xb = T_b_a[:3, :3] @ Xa + T_b_a[:3, 3:]
-            p = vb.K @ Xb
-            with np.errstate(divide="ignore", invalid="ignore"):
-                ub, vb_ = np.rint(p[0] / p[2]), np.rint(p[1] / p[2])
-            H, W = vb.depth.shape
-            ok = (Xb[2] > 0) & (ub >= 0) & (ub < W) & (vb_ >= 0) & (vb_ < H)
-            dz = vb.depth[vb_[ok].astype(int), ub[ok].astype(int)] - Xb[2][ok]
-            dz = dz[(vb.depth[vb_[ok].astype(int), ub[ok].astype(int)] > 0) & (np.abs(dz) < 0.03)]
-            meds.append(np.median(np.abs(dz)))
-    return float(np.median(meds) * 1000)
+def test_align_gauge_keeps_stage2_and_returns_each_group_to_its_priors():
+    """Two view groups without a correspondence between them, each moved off the prior means by its own
+    similarity: the alignment undoes both (each group has its own gauge) without touching Stage II."""
+    scene = fx.make_plane_scene(4, H=48, W=64, seed=3)
+    m = [c for c in fx.exact_correspondences(scene, stride=3, noise_px=0.3, seed=4, both_orders=True)
+         if {c.i, c.j} in ({0, 1}, {2, 3})]
+    Z = fx.perturb_depth(scene, smooth_rel=0.02, seed=5)
+    dz = DepthMaps(tuple(Z), tuple(np.ones_like(z) for z in Z))
+    g, stats = build_graph(scene, dz, m, RefineConfig(pose_sigma=POSE_SIGMA))
+    assert len(stats["view_groups"]) == 2 and sorted(map(sorted, g.view_groups())) == [[0, 1], [2, 3]]
+    moves = {0: ([0.0, 0.01, -0.01], 1.02, [0.01, 0.0, 0.01]), 1: ([0.02, 0.0, 0.01], 0.97, [0.0, -0.02, 0.0])}
+    group = {0: 0, 1: 0, 2: 1, 3: 1}
+    poses = [_similarity(T, *moves[group[v]]) for v, T in enumerate(g.poses0)]
+    theta = g.vars.theta0 * np.array([moves[group[int(v)]][1] for v in g.vars.view_of_var])
+    _, c0, _ = g.stage2(theta, poses, jac=False)
+    p0 = g.pose_priors(poses)[1]
+    theta2, poses2, p2 = g.align_gauge(theta, poses, stage=2)
+    _, c2, _ = g.stage2(theta2, poses2, jac=False)
+    np.testing.assert_allclose(c2, c0, rtol=1e-8, atol=1e-8)
+    assert p2 < 1e-6 * p0                       # back onto the prior means exactly
+    for T, T0 in zip(poses2, g.poses0):
+        np.testing.assert_allclose(T, T0, atol=1e-7)
+    np.testing.assert_allclose(theta2, g.vars.theta0, rtol=1e-7)
 
 
-@pytest.mark.realdata
-@pytest.mark.skipif(not (DATA / "tabletop_box").is_dir(), reason="../shared/data/tabletop_box is absent")
-def test_tabletop_box_supplied_poses_fit_the_sensor_depth_and_refined_ones_fit_the_images():
-    """Why pose refinement is not the default: measured (8 views, 512 px) sensor cross-view disagreement
-    2.64 mm with the supplied poses, 2.84 mm with the refined ones, while the image matches' epipolar error
-    drops from 0.35-2.59 px to 0.18-0.38 px. The sensor depth (the accuracy reference) and the colour images
-    disagree in geometry by about that much, so accuracy against sensor depth cannot judge the poses alone."""
-    from mg_factor.datasets.base import LoaderConfig, open_capture
-    from mg_factor.datasets.sampling import choose_view_ids
+def test_disconnected_groups_with_free_poses():
+    """Each view group is anchored by its own pose priors; the refinement runs and improves every group."""
+    scene = fx.make_plane_scene(4, H=72, W=96, seed=0)
+    m = [c for c in fx.exact_correspondences(scene, stride=2, noise_px=0.2, seed=1, both_orders=True)
+         if {c.i, c.j} in ({0, 1}, {2, 3})]
+    Z = fx.perturb_depth(scene, smooth_rel=0.01, seed=2)
+    dz = DepthMaps(tuple(Z), tuple(np.ones_like(z) for z in Z))
+    rng = np.random.default_rng(7)
+    noisy = Scene("noisy", tuple(replace(v, T_world_cam=_perturb(v.T_world_cam, rng, *POSE_SIGMA)) for v in scene.views))
+    r = refine_depths(noisy, dz, m, RefineConfig(pose_sigma=POSE_SIGMA))
+    assert len(r.stats["view_groups"]) == 2
 
-    loader = open_capture(str(DATA / "tabletop_box"), "auto", "realsense", LoaderConfig(long_side_px=512))
-    scene = loader.load(choose_view_ids(loader, None, 8, 0))
-    res = refine_poses(scene)
-    assert res.applied, res.reason
-    supplied = _sensor_disagreement_mm(scene, [v.T_world_cam for v in scene.views])
-    refined = _sensor_disagreement_mm(scene, list(res.T_world_cam))
-    assert supplied < refined - 0.1, (supplied, refined)
-    assert np.median(list(res.epipolar_after_px.values())) < 0.5 * np.median(list(res.epipolar_before_px.values()))
-    assert max(res.epipolar_before_px.values()) > 1.5 and max(res.epipolar_after_px.values()) < 0.5
-    assert max(res.rotation_change_deg) < 1.1 and max(res.translation_change_m) < 0.0055  # 0.96 deg, 5.0 mm
+    def rel_rot_deg(Ts, a, b):                   # error of the relative rotation R_a^T R_b, degrees
+        est = Ts[a][:3, :3].T @ Ts[b][:3, :3]
+        ref = scene.views[a].T_world_cam[:3, :3].T @ scene.views[b].T_world_cam[:3, :3]
+        return np.degrees(np.arccos(np.clip((np.trace(est @ ref.T) - 1) / 2, -1, 1)))
+    # within each group the relative pose is what the data determines (the gauge is each group's own)
+    for a, b in ((0, 1), (2, 3)):
+        before = rel_rot_deg([v.T_world_cam for v in noisy.views], a, b)
+        after = rel_rot_deg(r.T_world_cam_refined, a, b)
+        assert after < min(before, 0.15), (a, b, before, after)   # measured ~0.09 deg
+    st = r.stats
+    assert st["after_stage2"]["reproj_median_px"] < 0.5 * st["before"]["reproj_median_px"]
+
+
+def test_free_pose_covariances_are_exported(tmp_path):
+    """With pose_sigma set, depth/<view>.npz carries a symmetric positive semi-definite 3x3 world covariance
+    per refined pixel (depth and pose uncertainty together)."""
+    from dataclasses import replace as _replace
+
+    from mg_factor.demo import DemoConfig, run_demo, write_demo_outputs
+    from mg_factor.io.outputs import read_depth_npz
+    from mg_factor.refine import RefineConfig
+
+    cfg = DemoConfig(seed=0, n_views=3)
+    cfg = _replace(cfg, scene=_replace(cfg.scene, width=256, height=144),
+                   pipeline=_replace(cfg.pipeline, refine=RefineConfig(pose_sigma=(0.01, 0.005))))
+    res = run_demo(cfg)
+    write_demo_outputs(res, tmp_path)
+    d = read_depth_npz(sorted((tmp_path / "depth").glob("*.npz"))[0])
+    C, pix = d["cov_world"], d["cov_pixel"]
+    assert C.shape[1:] == (3, 3) and len(C) == len(pix) > 100
+    assert np.allclose(C, np.transpose(C, (0, 2, 1)), atol=1e-12)
+    assert np.all(np.linalg.eigvalsh(C.astype(np.float64)) > -1e-12)  # positive semi-definite

@@ -4,7 +4,7 @@ Real captures come with poses from a robot's kinematics, a depth-camera tracker 
 degree shifts a view's epipolar lines by pixels, and a plane-sweep NCC over 7 x 7 windows, a 1 px round-trip
 consistency check and every triangulation then pay for it. Measured on ``../shared/data/tabletop_box`` (5 sampled
 views at 640 x 480, verified SIFT matches): the supplied poses put those matches a median 0.33-2.51 px from their
-epipolar lines, per pair; the refined poses 0.25-0.43 px (``tests/test_pose_refine.py``).
+epipolar lines, per pair; the refined poses 0.25-0.43 px (``tests/test_frontend_pose_refine.py``).
 
 Steps (:func:`refine_poses`):
 
