@@ -175,3 +175,12 @@ def test_tabletop_box_supplied_poses_fit_the_sensor_depth_and_refined_ones_fit_t
     assert np.median(list(res.epipolar_after_px.values())) < 0.5 * np.median(list(res.epipolar_before_px.values()))
     assert max(res.epipolar_before_px.values()) > 1.5 and max(res.epipolar_after_px.values()) < 0.5
     assert max(res.rotation_change_deg) < 1.1 and max(res.translation_change_m) < 0.0055  # 0.96 deg, 5.0 mm
+
+
+def test_cli_flag_reaches_the_configs():
+    from mg_factor.cli import build_parser
+
+    p = build_parser()
+    assert p.parse_args(["reconstruct", "cap", "--out", "o", "--refine-poses"]).refine_poses
+    assert not p.parse_args(["reconstruct", "cap", "--out", "o"]).refine_poses
+    assert p.parse_args(["compare-colmap", "cap", "--out", "o", "--refine-poses"]).refine_poses
