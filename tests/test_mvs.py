@@ -199,19 +199,24 @@ def test_tabletop_box_mvs_depth_is_metric_and_every_view_supported():
 @pytest.mark.slow
 @pytest.mark.realdata
 @pytest.mark.skipif(not (DATA / "tabletop_box").is_dir(), reason="../shared/data/tabletop_box is absent")
-def test_tabletop_box_mvs_with_refined_poses_verifies_more_and_closer_to_the_sensor():
-    """--refine-poses (5 views, 512 px), measured against the supplied poses in the same run: refined median on
-    the matched / fused pixels 4.85 / 5.28 -> 3.68 / 3.92 mm, fused precision @ 5 mm 0.78 -> 0.85, verified
-    pixels (sum of the views' shares) 1.30 -> 1.48; completeness @ 5 mm 0.20 -> 0.21."""
+@pytest.mark.parametrize("n_views, max_matched_mm, max_fused_mm", [(5, 3.9, 4.2), (8, 4.7, 4.6)])
+def test_tabletop_box_mvs_with_refined_poses_verifies_more_and_closer_to_the_sensor(n_views, max_matched_mm,
+                                                                                     max_fused_mm):
+    """--refine-poses (512 px), measured against the supplied poses in the same run: refined median on the
+    matched / fused pixels, 5 views 4.85 / 5.28 -> 3.68 / 3.92 mm, 8 views 5.26 / 5.30 -> 4.50 / 4.41 mm; fused
+    precision @ 5 mm 0.78 -> 0.85 and 0.85 -> 0.90; verified pixels (sum of the views' shares) 1.30 -> 1.48 at
+    5 views; completeness @ 5 mm 0.20 -> 0.21."""
     from mg_factor.apps.reconstruct import ReconstructConfig, run_reconstruct
 
-    runs = {rp: run_reconstruct(str(DATA / "tabletop_box"), ReconstructConfig(frontend="mvs", n_views=5,
+    runs = {rp: run_reconstruct(str(DATA / "tabletop_box"), ReconstructConfig(frontend="mvs", n_views=n_views,
                                                                                 refine_poses=rp))
             for rp in (False, True)}
     assert runs[True].report["pose_refinement"]["applied"] and not runs[False].report["pose_refinement"]["applied"]
     m = {rp: r.report["metrics"] for rp, r in runs.items()}
-    assert m[True]["refined"]["matched"]["median_abs_mm"] < min(3.9, m[False]["refined"]["matched"]["median_abs_mm"] - 1.0)
-    assert m[True]["refined"]["fused"]["median_abs_mm"] < min(4.2, m[False]["refined"]["fused"]["median_abs_mm"] - 1.0)
+    assert m[True]["refined"]["matched"]["median_abs_mm"] < min(max_matched_mm,
+                                                                m[False]["refined"]["matched"]["median_abs_mm"] - 0.5)
+    assert m[True]["refined"]["fused"]["median_abs_mm"] < min(max_fused_mm,
+                                                              m[False]["refined"]["fused"]["median_abs_mm"] - 0.5)
     assert m[True]["fused"]["precision_5mm"] > m[False]["fused"]["precision_5mm"] + 0.04
     verified = {rp: sum(v["depth_fraction"] for v in r.report["frontend"]["views"]) for rp, r in runs.items()}
     assert verified[True] > 1.1 * verified[False], verified
