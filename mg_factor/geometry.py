@@ -1,4 +1,5 @@
-"""Camera geometry shared by every module: pixel rays (K^-1) and the look-at camera pose.
+"""Camera geometry shared by every module: pixel rays (K^-1), the look-at camera pose and the fundamental
+matrix of two posed views.
 
 One place for each, so that the skew term of K and the OpenCV axis convention (x right, y down, z forward)
 are written once. Depends on numpy only (``mg_factor.types`` builds on it, not the other way round).
@@ -40,3 +41,17 @@ def look_at(center, target, up=(0.0, 0.0, 1.0), roll_rad: float = 0.0) -> np.nda
     T[:3, :3] = np.stack([x, y, z], axis=1)
     T[:3, 3] = center
     return T
+
+
+def fundamental_from_poses(K_a: np.ndarray, T_world_a: np.ndarray, K_b: np.ndarray, T_world_b: np.ndarray) -> np.ndarray:
+    """F with x_b^T F x_a = 0 for pixels (OpenCV convention, homogeneous) of two posed views (T_world_cam)."""
+    T_b_a = np.linalg.inv(T_world_b) @ T_world_a
+    t = T_b_a[:3, 3]
+    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    return np.linalg.inv(K_b).T @ tx @ T_b_a[:3, :3] @ np.linalg.inv(K_a)
+
+
+def epipolar_distance(F: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.ndarray:
+    """Distance of the pixels x_b (N x 2) to the epipolar lines F x_a of the pixels x_a (N x 2), pixels."""
+    l = np.c_[x_a, np.ones(len(x_a))] @ F.T
+    return np.abs(np.sum(l[:, :2] * x_b, 1) + l[:, 2]) / np.maximum(np.linalg.norm(l[:, :2], axis=1), 1e-12)

@@ -12,8 +12,8 @@ import pytest
 
 from mg_factor.datasets.synthetic import SyntheticSceneConfig, make_tabletop_scene
 from mg_factor.errors import InputError
-from mg_factor.frontends.pose_refine import (PoseRefineConfig, epipolar_distance, fundamental_from_poses,
-                                             refine_poses, with_refined_poses)
+from mg_factor.frontends.pose_refine import PoseRefineConfig, refine_poses, with_refined_poses
+from mg_factor.geometry import epipolar_distance, fundamental_from_poses
 from mg_factor.types import Scene
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"

@@ -220,6 +220,8 @@ def test_tabletop_box_mvs_with_refined_poses_verifies_more_and_closer_to_the_sen
     assert m[True]["fused"]["precision_5mm"] > m[False]["fused"]["precision_5mm"] + 0.04
     verified = {rp: sum(v["depth_fraction"] for v in r.report["frontend"]["views"]) for rp, r in runs.items()}
     assert verified[True] > 1.1 * verified[False], verified
+    compl = {rp: m[rp]["fused"]["completeness_5mm"] for rp in m}   # README: unchanged, 0.20 -> 0.21
+    assert abs(compl[True] - compl[False]) < 0.03, compl
 
 
 @pytest.mark.slow

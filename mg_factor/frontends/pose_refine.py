@@ -29,19 +29,20 @@ z forward), so no conversion is needed.
 """
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass, field, replace
 from typing import Optional
 
 import cv2
 import gtsam
 import numpy as np
+import scipy.sparse as sp
 import torch
+from scipy.sparse.csgraph import connected_components
 
 from mg_factor.errors import InputError
+from mg_factor.frontends.stereo import sift_features
+from mg_factor.geometry import epipolar_distance, fundamental_from_poses
 from mg_factor.types import Scene
-
-log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -124,33 +125,6 @@ class PoseRefineResult:
                 "translation_change_m": list(self.translation_change_m)}
 
 
-def _skew(t: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-
-
-def fundamental_from_poses(K_a, T_world_a, K_b, T_world_b) -> np.ndarray:
-    """F with x_b^T F x_a = 0 for pixels (OpenCV convention, homogeneous) of views a and b."""
-    T_b_a = np.linalg.inv(T_world_b) @ T_world_a
-    R, t = T_b_a[:3, :3], T_b_a[:3, 3]
-    return np.linalg.inv(K_b).T @ _skew(t) @ R @ np.linalg.inv(K_a)
-
-
-def epipolar_distance(F: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.ndarray:
-    """Distance of x_b (N x 2) to the epipolar lines F x_a, pixels."""
-    l = np.c_[x_a, np.ones(len(x_a))] @ F.T
-    return np.abs(np.sum(l[:, :2] * x_b, 1) + l[:, 2]) / np.maximum(np.linalg.norm(l[:, :2], axis=1), 1e-12)
-
-
-def _features(scene: Scene, config: PoseRefineConfig):
-    sift = cv2.SIFT_create(config.n_features)
-    out = []
-    for v in scene.views:
-        kp, desc = sift.detectAndCompute(cv2.cvtColor(v.rgb, cv2.COLOR_RGB2GRAY), None)
-        pts = np.array([k.pt for k in kp], np.float64).reshape(-1, 2)
-        out.append((pts, desc if desc is not None else np.zeros((0, 128), np.float32)))
-    return out
-
-
 def _match_pair(fa, fb, F, K_a, K_b, config: PoseRefineConfig) -> np.ndarray:
     """(M, 2) keypoint indices (a, b): ratio test, epipolar gate, essential-matrix RANSAC."""
     (pa, da), (pb, db) = fa, fb
@@ -182,35 +156,24 @@ def _match_pair(fa, fb, F, K_a, K_b, config: PoseRefineConfig) -> np.ndarray:
     return pairs if len(pairs) >= config.min_pair_matches else np.zeros((0, 2), np.int64)
 
 
-def _tracks(n_views: int, feats, matches: dict) -> list:
-    """Union-find over (view, keypoint) nodes; tracks with two keypoints in one view are dropped."""
+def _tracks(feats, matches: dict) -> list:
+    """Connected components of the (view, keypoint) match graph; a track with two keypoints of one view is
+    dropped. Each track: [(view, keypoint index), ...]."""
     offset = np.cumsum([0] + [len(f[0]) for f in feats])
-    parent = np.arange(offset[-1])
-
-    def find(x):
-        root = x
-        while parent[root] != root:
-            root = parent[root]
-        while parent[x] != root:
-            parent[x], x = root, parent[x]
-        return root
-
-    for (a, b), m in matches.items():
-        for i, j in m:
-            ra, rb = find(offset[a] + i), find(offset[b] + j)
-            if ra != rb:
-                parent[rb] = ra
-    used = np.unique(np.concatenate([np.r_[offset[a] + m[:, 0], offset[b] + m[:, 1]]
-                                     for (a, b), m in matches.items() if len(m)] or [np.zeros(0, np.int64)]))
-    groups: dict = {}
-    for node in used:
-        groups.setdefault(find(node), []).append(node)
+    edges = [np.c_[offset[a] + m[:, 0], offset[b] + m[:, 1]] for (a, b), m in matches.items() if len(m)]
+    if not edges:
+        return []
+    e = np.concatenate(edges)
+    g = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(offset[-1], offset[-1]))
+    _, label = connected_components(g, directed=False)
+    nodes = np.unique(e)
+    view = np.searchsorted(offset, nodes, side="right") - 1
     tracks = []
-    for nodes in groups.values():
-        views = np.searchsorted(offset, nodes, side="right") - 1
-        if len(nodes) < 2 or len(np.unique(views)) != len(views):
-            continue
-        tracks.append([(int(v), int(node - offset[v])) for v, node in zip(views, nodes)])
+    order = np.argsort(label[nodes], kind="stable")
+    for grp in np.split(order, np.flatnonzero(np.diff(label[nodes][order])) + 1):
+        v = view[grp]
+        if len(grp) >= 2 and len(np.unique(v)) == len(v):
+            tracks.append([(int(vi), int(nodes[g_] - offset[vi])) for vi, g_ in zip(v, grp)])
     return tracks
 
 
@@ -277,35 +240,25 @@ def _epipolar_medians(scene, feats, matches, Ts) -> dict:
 
 def _view_groups(n: int, matches: dict) -> list:
     """Connected components of the views under the pairs that kept verified matches."""
-    parent = list(range(n))
-
-    def find(a):
-        while parent[a] != a:
-            a = parent[a]
-        return a
-
-    for (a, b), m in matches.items():
-        if len(m):
-            parent[find(b)] = find(a)
-    groups: dict = {}
-    for k in range(n):
-        groups.setdefault(find(k), []).append(k)
-    return sorted(groups.values())
+    pairs = [(a, b) for (a, b), m in matches.items() if len(m)]
+    g = sp.coo_matrix((np.ones(len(pairs)), ([a for a, _ in pairs], [b for _, b in pairs])), shape=(n, n))
+    k, label = connected_components(g, directed=False)
+    return [np.flatnonzero(label == c).tolist() for c in range(k)]
 
 
-def refine_poses(scene: Scene, config: PoseRefineConfig = PoseRefineConfig(), progress=None) -> PoseRefineResult:
+def refine_poses(scene: Scene, config: PoseRefineConfig = PoseRefineConfig()) -> PoseRefineResult:
     """Bundle-adjust the scene's poses on SIFT tracks with priors at the supplied poses (module docstring)."""
     n = len(scene)
     Ks = [np.asarray(v.K, np.float64) for v in scene.views]
     T0 = [np.asarray(v.T_world_cam, np.float64) for v in scene.views]
-    feats = _features(scene, config)
+    feats = [sift_features(v.rgb, config.n_features) for v in scene.views]
     matches = {}
     for a in range(n):
         for b in range(a + 1, n):
             F = fundamental_from_poses(Ks[a], T0[a], Ks[b], T0[b])
             matches[(a, b)] = _match_pair(feats[a], feats[b], F, Ks[a], Ks[b], config)
     epi_before = _epipolar_medians(scene, feats, matches, T0)
-    tracks = [[(v, feats[v][0][k]) for v, k in tr] for tr in _tracks(n, feats, matches)]
+    tracks = [[(v, feats[v][0][k]) for v, k in tr] for tr in _tracks(feats, matches)]
     points = np.zeros((0, 3))
     if tracks:
         points = _triangulate(tracks, Ks, T0)

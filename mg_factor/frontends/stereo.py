@@ -49,6 +49,7 @@ import numpy as np
 from scipy import ndimage
 
 from mg_factor.errors import DegenerateError, InputError
+from mg_factor.geometry import fundamental_from_poses
 from mg_factor.types import Correspondences, PairPrediction, Scene, View, backproject, pixel_grid, project, \
     sample_bilinear, transform
 
@@ -568,12 +569,16 @@ def _texture_term(view: View, config: StereoConfig) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- wide pairs (no stereo)
+def sift_features(rgb: np.ndarray, n_features: int):
+    """OpenCV SIFT on an RGB image: keypoint pixels (N x 2, float64) and descriptors (N x 128)."""
+    kp, desc = cv2.SIFT_create(nfeatures=n_features).detectAndCompute(_grey(rgb), None)
+    pts = np.array([k.pt for k in kp], np.float64).reshape(-1, 2)
+    return pts, desc if desc is not None else np.zeros((0, 128), np.float32)
+
+
 def _sift(view: View, config: StereoConfig, cache: dict):
     if view.name not in cache:
-        sift = cv2.SIFT_create(nfeatures=config.sift_features)
-        kp, desc = sift.detectAndCompute(_grey(view.rgb), None)
-        pts = np.array([k.pt for k in kp], np.float64).reshape(-1, 2)
-        cache[view.name] = (pts, desc if desc is not None else np.zeros((0, 128), np.float32))
+        cache[view.name] = sift_features(view.rgb, config.sift_features)
     return cache[view.name]
 
 
@@ -594,11 +599,7 @@ def _triangulated_depths(va: View, vb: View, uv_a: np.ndarray, uv_b: np.ndarray)
 
 
 def _fundamental(va: View, vb: View) -> np.ndarray:
-    """F with x_b^T F x_a = 0 from the known poses (pixels, OpenCV convention)."""
-    T_b_a = vb.T_cam_world @ va.T_world_cam
-    t = T_b_a[:3, 3]
-    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-    return np.linalg.inv(vb.K).T @ tx @ T_b_a[:3, :3] @ np.linalg.inv(va.K)
+    return fundamental_from_poses(va.K, va.T_world_cam, vb.K, vb.T_world_cam)
 
 
 def wide_pair_matches(scene: Scene, a: int, b: int, config: StereoConfig = StereoConfig(),
