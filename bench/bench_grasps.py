@@ -6,7 +6,10 @@ Goals (issue 12): generation <= 1.0 s for one 5-view scene, evaluation of 50 gra
 Reported: medians of wall time and of process CPU time (less sensitive to other load on a shared machine),
 and ratios against baselines timed in the same run:
 
-* generation vs one Open3D normal estimation of the whole fused cloud (radius 1 cm, 30 neighbours);
+* generation (as ``mg-factor grasps`` runs it: the grasp surface = fused cloud plus the dense depth's object
+  pixels, depth obstacles, outlier removal, normals, pairs, collision checks, NMS) vs one Open3D normal
+  estimation of the whole fused cloud (radius 1 cm, 30 neighbours), and vs generation on the fused cloud
+  alone (``--surface fused``);
 * evaluation (lazy SDF nodes) vs the same evaluation on eagerly computed full 100^3 SDF grids of the evaluated
   objects (what a precomputed dex-net SDF costs), timed once.
 """
@@ -38,7 +41,7 @@ def main(argv=None) -> dict:
 
     from mg_factor.datasets.synthetic import make_tabletop_scene
     from mg_factor.demo import DemoConfig, run_demo
-    from mg_factor.evaluation.grasp_ap import cloud_grasps
+    from mg_factor.evaluation.grasp_ap import GraspBenchConfig, cloud_grasps, grasp_surface
     from mg_factor.evaluation.grasp_quality import SceneGraspEvaluator
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -55,7 +58,11 @@ def main(argv=None) -> dict:
         pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.01, max_nn=30))
 
     n_wall, n_cpu, _ = _timed(normals, reps)
-    g_wall, g_cpu, gs = _timed(lambda: cloud_grasps(cloud, syn.scene), reps)
+    depth = res.depth_refined
+    g_wall, g_cpu, gs = _timed(lambda: cloud_grasps(grasp_surface(cloud, syn.scene, depth), syn.scene, depth=depth),
+                               reps)
+    fused = GraspBenchConfig(surface="fused")
+    f_wall, _, _ = _timed(lambda: cloud_grasps(cloud, syn.scene, fused, depth), reps)
     grasps = gs.grasps
 
     def evaluate(eager: bool):
@@ -75,6 +82,7 @@ def main(argv=None) -> dict:
         "n_points": len(cloud), "n_grasps": int(len(grasps)), "n_evaluated": int(len(r["scores"])),
         "generation_s_median": g_wall, "generation_cpu_s_median": g_cpu,
         "generation_goal_s": 1.0, "generation_vs_open3d_normals": g_wall / n_wall,
+        "generation_fused_only_s_median": f_wall, "generation_vs_fused_only": g_wall / f_wall,
         "evaluation_s_median": e_wall, "evaluation_cpu_s_median": e_cpu, "evaluation_goal_s": 2.0,
         "evaluation_eager_sdf_s_median": b_wall, "evaluation_speedup_vs_eager_sdf": b_wall / e_wall,
         "ap": r["ap"],

@@ -28,8 +28,8 @@ import numpy as np
 from mg_factor.config import PipelineConfig
 from mg_factor.datasets.synthetic import make_tabletop_scene
 from mg_factor.demo import DemoConfig, run_demo
-from mg_factor.evaluation.grasp_ap import (GraspBenchConfig, cloud_grasps, clouds_grasp_ap, gt_depth_cloud,
-                                           gt_depth_maps)
+from mg_factor.evaluation.grasp_ap import (GraspBenchConfig, cloud_grasps, clouds_grasp_ap, grasp_surface,
+                                           gt_depth_cloud, gt_depth_maps)
 from mg_factor.evaluation.grasp_quality import SceneGraspEvaluator
 from mg_factor.fuse import FusedCloud
 from mg_factor.io.atomic import write_json
@@ -166,6 +166,7 @@ def plot_kept_rejected(path: Path, cloud: FusedCloud, scene, config: GraspBenchC
     from mg_factor.grasping.selection import effective_support
     from mg_factor.grasps import filter_grasps
 
+    cloud = grasp_surface(cloud, scene, depth, config)
     g = cloud_grasps(cloud, scene, config, depth).grasps[:40]
     fig, ax = plt.subplots(figsize=(6, 5))
     sc = ax.scatter(cloud.points[:, 0], cloud.points[:, 1], c=cloud.sigma * 1000, s=0.3, cmap="viridis",

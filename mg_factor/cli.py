@@ -124,12 +124,13 @@ def _cmd_filter_grasps(args) -> int:
     return 0
 
 
-def _grasps_into(folder, progress=None, detector: str = "antipodal", rank_by_support: bool = False) -> dict:
+def _grasps_into(folder, progress=None, detector: str = "antipodal", rank_by_support: bool = False,
+                 surface: str = "dense") -> dict:
     """Grasps (antipodal, or ``detector``) on a written output folder -> grasps.npy / grasps.json there
     (``mg-factor grasps``)."""
     from mg_factor.grasping.files import grasps_for_folder, write_grasps
 
-    gs, plane = grasps_for_folder(folder, detector=detector, rank_by_support=rank_by_support)
+    gs, plane = grasps_for_folder(folder, detector=detector, rank_by_support=rank_by_support, surface=surface)
     info = write_grasps(folder, gs, plane)
     for m in gs.messages:
         print(f"mg-factor grasps: note: {m}", file=sys.stderr)
@@ -143,7 +144,8 @@ def _cmd_grasps(args) -> int:
     from mg_factor.grasping.files import summary_json, write_graspnet_dump
 
     rerun = check_output_file(args.rerun) if args.rerun else None  # before any work
-    info = _grasps_into(Path(args.out_dir), detector=args.detector, rank_by_support=args.rank_by_support)
+    info = _grasps_into(Path(args.out_dir), detector=args.detector, rank_by_support=args.rank_by_support,
+                        surface=args.surface)
     if rerun is not None:
         from mg_factor.io.recording import write_folder_recording
 
@@ -386,6 +388,10 @@ def build_parser() -> argparse.ArgumentParser:
     gg.add_argument("--rank-by-support", action="store_true",
                     help="multiply each score by its sigma-weighted support between the fingers and re-sort "
                          "(raised AP on every simulator family: docs/grasps.md); default off: score = quality only")
+    gg.add_argument("--surface", default="dense", choices=["dense", "fused"],
+                    help="what the antipodal generator works on: the fused cloud plus every object pixel of the "
+                         "dense depth maps (default; faces one view alone sees hold the opposite contacts), or "
+                         "the fused cloud alone (docs/grasps.md)")
     gg.add_argument("--dump-graspnet", default=None, metavar="ROOT",
                     help="also write graspnetAPI dump files ROOT/scene_XXXX/<camera>/<ann_id>.npy (camera frames)")
     gg.add_argument("--scene-id", type=int, default=0, help="GraspNet scene id of the dump (default: %(default)s)")

@@ -95,9 +95,13 @@ def test_cube_grasps_are_antipodal_collision_free_and_succeed(cube_grasps):
     # jaws close on the fingertip line t + depth x: inside the cube, across two opposite side faces
     centre = g[:, 13:16] + g[:, 3:4] * R[:, :, 0]
     assert np.all(np.abs(centre[:, :2]) < CUBE / 2 + 1e-3) and np.all((centre[:, 2] >= 0) & (centre[:, 2] < CUBE))
-    # within 10 deg (diagonal pairs would be 45): the working cloud is thinned on a 4 mm voxel (atan(4 mm / 4 cm) = 5.7 deg) and normals
-    # average over 1.5 cm, which bends them near the 4 cm cube's edges
-    assert np.all(np.max(np.abs(R[:, :2, 1]), axis=1) > np.cos(np.deg2rad(10)))
+    # the closing axis leaves the face normal by at most the angle its own score admits (score <= 1 - tan(alpha)
+    # / mu, mu = 0.5), plus 1 deg; the best grasps within 6 deg (diagonal pairs would be 45): the working cloud
+    # is thinned on a 4 mm voxel (atan(4 mm / 4 cm) = 5.7 deg) and normals average over 1.5 cm, which bends
+    # them near the 4 cm cube's edges, where the outlier removal also thins the corners
+    off_face = np.degrees(np.arccos(np.clip(np.max(np.abs(R[:, :2, 1]), axis=1), -1, 1)))
+    assert np.all(off_face <= np.degrees(np.arctan((1 - g[:, 0]) * 0.5)) + 1.0)
+    assert np.all(off_face[g[:, 0] > 0.9] < 6.0) and np.count_nonzero(g[:, 0] > 0.9) >= 5
     np.testing.assert_allclose(g[:, 1], CUBE + 2 * 0.01, atol=0.003)
     n_col, n_in = check_against_points(g, P)
     assert np.all(n_col == 0) and np.all(n_in >= 10)
@@ -105,9 +109,12 @@ def test_cube_grasps_are_antipodal_collision_free_and_succeed(cube_grasps):
     assert min(corners_z) >= 0.003
     kept = nms(g)
     assert len(kept) == len(g)
-    # scored on the exact mesh by GraspNet's procedure, every evaluated grasp is in force closure at mu 0.2
+    # scored on the exact mesh by GraspNet's procedure: every evaluated grasp is in force closure, those the
+    # generator scores above 0.9 at mu 0.2 (the 11 deg ones next need 0.4: tan(11.3 deg) = 0.2 is the edge)
     r = SceneGraspEvaluator([cube_mesh()]).evaluate(g)
-    assert len(r["scores"]) == min(10, len(g)) and np.all(r["scores"] == 0.2)
+    best = r["grasps"][:, 0] > 0.9
+    assert len(r["scores"]) == min(10, len(g)) and np.all(r["scores"] > 0) and np.all(r["scores"][best] == 0.2)
+    assert np.count_nonzero(best) >= 5
     assert r["ap"] > 15   # 10 grasps of one object cap precision@k at 10 / k
 
 
@@ -287,3 +294,69 @@ def test_cli_grasps_rank_by_support_equals_the_library_ranking(tmp_path):
     assert np.all(ranked[:, 0] < plain[:, 0].max() + 1e-12)                   # the factor is below 1
     info = json.loads((tmp_path / "grasps.json").read_text())
     assert info["stats"]["ranking"] == "support" and "n_eff" in info["conventions"]
+
+
+def _face_depth_map(x_face: float, hw=(120, 160), f=150.0):
+    """A camera 0.3 m out on +x looking at the cube's +x face: analytic depth of the plane x = x_face inside
+    the face (|y| < 2 cm, 0 < z < 4 cm), its K and T_world_cam."""
+    H, W = hw
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
+    T = look_at(np.array([0.3, 0.0, CUBE / 2]), np.array([0.0, 0.0, CUBE / 2]), np.array([0.0, 0.0, 1.0]))
+    v, u = np.mgrid[0:H, 0:W]
+    ray = np.stack([(u - K[0, 2]) / f, (v - K[1, 2]) / f, np.ones_like(u, float)], -1) @ T[:3, :3].T
+    z = (x_face - T[0, 3]) / ray[..., 0]                          # camera z-depth: rays have unit z in camera
+    p = T[:3, 3] + z[..., None] * ray
+    inside = (np.abs(p[..., 1]) < CUBE / 2) & (p[..., 2] > 0) & (p[..., 2] < CUBE)
+    return np.where(inside, z, 0.0), inside.astype(np.int32), K, T
+
+
+def test_dense_surface_supplies_the_face_the_fused_cloud_lacks():
+    """A face one view alone sees has no correspondence, so the fused cloud lacks it and no grasp closes across
+    it; the dense depth of that view brings it back (``mg_factor.grasping.scene.dense_surface``)."""
+    from mg_factor.grasping.scene import dense_surface, with_dense_surface
+
+    P = cube_points()
+    P = P[P[:, 0] < CUBE / 2 - 1e-6]                              # the +x face is missing
+    n = len(P)
+    fused = FusedCloud(P, np.zeros((n, 3)), np.full(n, 0.001), np.zeros(n), np.zeros((n, 2)))
+    depth, inst, K, T = _face_depth_map(CUBE / 2)
+    sigma = np.where(inst > 0, 0.001, 0.0)
+    conf = np.where(inst > 0, 5.0, 0.0)
+    conf[:10] = 1.0                                               # low confidence: left out
+    dense = dense_surface([depth], [K], [T], [inst], P, [sigma], [conf], 3.0, PLANE)
+    m = (inst > 0) & (conf > 3.0)
+    assert len(dense) == int(m.sum()) > 400
+    np.testing.assert_allclose(dense.points[:, 0], CUBE / 2, atol=1e-9)    # unprojected onto the face
+    assert np.all(dense.sigma == 0.001) and np.all(dense.view == 0)
+    ids = np.ones(n, np.int64)
+
+    def x_axis_grasps(cloud, obj):
+        g = generate_grasps(cloud.points, obj, support_plane=PLANE).grasps
+        R = g[:, 4:13].reshape(-1, 3, 3)
+        return g[np.abs(R[:, 0, 1]) > np.cos(np.deg2rad(10))]       # closing along x
+
+    assert len(x_axis_grasps(fused, ids)) == 0
+    both = with_dense_surface(fused, dense)
+    gx = x_axis_grasps(both, np.ones(len(both), np.int64))
+    assert len(gx) >= 2
+    r = SceneGraspEvaluator([cube_mesh()]).evaluate(gx)
+    assert np.all(r["scores"] > 0)
+
+
+def test_outlier_removal_lets_grasps_through_stray_points():
+    """Stray points 5-15 mm off the cube's side faces (a heavy-tailed reconstruction's outliers) sit where the
+    fingers go and veto the grasps; the statistical outlier removal drops them and the grasps return."""
+    rng = np.random.default_rng(3)
+    P = cube_points()
+    side = P[(np.abs(P[:, 0]) > CUBE / 2 - 1e-6) | (np.abs(P[:, 1]) > CUBE / 2 - 1e-6)]
+    pick = side[rng.choice(len(side), 40, replace=False)]
+    out = np.where(np.abs(pick[:, :1]) > CUBE / 2 - 1e-6, np.sign(pick[:, :1]) * [[1, 0, 0]], np.sign(pick[:, 1:2]) * [[0, 1, 0]])
+    stray = pick + out * rng.uniform(0.005, 0.015, (40, 1))
+    Q = np.concatenate([P, stray])
+    ids = np.ones(len(Q), np.int64)
+    kept = generate_grasps(Q, ids, support_plane=PLANE)
+    vetoed = generate_grasps(Q, ids, support_plane=PLANE, config=AntipodalConfig(outlier_neighbors=0))
+    assert kept.stats["n_outliers"] >= 30
+    assert len(kept.grasps) >= 2 * max(1, len(vetoed.grasps))
+    r = SceneGraspEvaluator([cube_mesh()]).evaluate(kept.grasps)
+    assert np.all(r["scores"] > 0)

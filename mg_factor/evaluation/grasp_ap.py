@@ -17,7 +17,8 @@ from mg_factor.evaluation.grasp_quality import GraspEvalConfig, SceneGraspEvalua
 from mg_factor.fuse import FuseConfig, FusedCloud, merge_duplicates, segmentation_masks, unproject_views
 from mg_factor.grasping.antipodal import AntipodalConfig
 from mg_factor.grasping.contact_graspnet import ContactGraspNetConfig, unavailable_reason
-from mg_factor.grasping.scene import background_points, depth_obstacles, grasps_for_views
+from mg_factor.grasping.scene import (background_points, dense_surface, depth_obstacles, grasps_for_views,
+                                      with_dense_surface)
 from mg_factor.grasping.selection import SigmaRankConfig, filter_by_sigma, rank_by_sigma
 from mg_factor.grasps import GraspFilterConfig
 from mg_factor.types import DepthMaps, Scene
@@ -34,6 +35,10 @@ class GraspBenchConfig:
 
     generator: AntipodalConfig = field(default_factory=AntipodalConfig)
     """Antipodal generator."""
+    surface: str = "dense"
+    """What the antipodal generator sees: 'dense' (default: the fused cloud plus every object pixel of the
+    dense depth maps it was fused from, ``mg_factor.grasping.scene.dense_surface``) or 'fused' (the fused
+    cloud alone, the paper's matched pixels). Contact-GraspNet always gets the fused cloud."""
     detector: str = "antipodal"
     """Grasp detector: 'antipodal' (``generator``) or 'contact-graspnet' (``contact_graspnet``, extra 'cgn')."""
     contact_graspnet: ContactGraspNetConfig = field(default_factory=ContactGraspNetConfig)
@@ -57,6 +62,19 @@ def gt_depth_cloud(scene: Scene, fuse: FuseConfig = FuseConfig()) -> FusedCloud:
     S = segmentation_masks(scene, fuse)
     cloud = unproject_views(scene, gt_depth_maps(scene), [S[k] & (v.depth > fuse.min_depth_m) for k, v in enumerate(scene.views)])
     return merge_duplicates(cloud, fuse.merge_voxel_m)
+
+
+def grasp_surface(cloud: FusedCloud, scene: Scene, depth: Optional[DepthMaps],
+                  config: GraspBenchConfig = GraspBenchConfig()) -> FusedCloud:
+    """The cloud the detector works on (see ``GraspBenchConfig.surface``); sigma selections use it too."""
+    if config.surface not in ("dense", "fused"):
+        raise ValueError(f"unknown grasp surface {config.surface!r}, choose 'dense' or 'fused'")
+    if depth is None or config.surface == "fused" or config.detector != "antipodal":
+        return cloud
+    dense = dense_surface(depth.depth, [v.K for v in scene.views], [v.T_world_cam for v in scene.views],
+                          [v.instance_ids for v in scene.views], cloud.points, depth.sigma, depth.conf,
+                          config.generator.dense_min_conf, TABLE_PLANE, view_names=cloud.view_names)
+    return with_dense_surface(cloud, dense)
 
 
 def cloud_grasps(cloud: FusedCloud, scene: Scene, config: GraspBenchConfig = GraspBenchConfig(),
@@ -105,7 +123,9 @@ def clouds_grasp_ap(clouds: Mapping[str, FusedCloud], scene: Scene, object_meshe
     out: dict = {}
     for name, cloud in clouds.items():
         t0 = time.perf_counter()
-        gs = cloud_grasps(cloud, scene, config, (depths or {}).get(name))
+        depth = (depths or {}).get(name)
+        cloud = grasp_surface(cloud, scene, depth, config)
+        gs = cloud_grasps(cloud, scene, config, depth)
         t_gen = time.perf_counter() - t0
         cell = {}
         for how in selections:

@@ -1,6 +1,7 @@
 """Weight-free antipodal grasp generator on a fused cloud (``mg-factor grasps``).
 
-1. The cloud is thinned on a ``voxel_m`` grid (one representative point per cell) and Open3D estimates
+1. The cloud is thinned on a ``voxel_m`` grid (one representative point per cell), Open3D's statistical
+   outlier removal drops points far from their neighbours (``outlier_neighbors``), and Open3D estimates
    normals, oriented towards the camera that observed each point (``camera_centers``) or, without cameras,
    away from the point's object centroid.
 2. Per object (segmentation ids per point; without them Open3D DBSCAN clusters stand in), seed points p1
@@ -47,6 +48,18 @@ class AntipodalConfig:
     pixel-noise clouds: AP 64 vs 84 on one scene)."""
     normal_max_nn: int = 30
     """Open3D hybrid normal search neighbour cap (default 30)."""
+    outlier_neighbors: int = 20
+    """Open3D statistical outlier removal on the working cloud before normals: a point whose mean distance
+    to its ``outlier_neighbors`` nearest points exceeds the cloud's mean by ``outlier_std_ratio`` standard
+    deviations is dropped, as a contact and as an obstacle (default 20; 0 = off). Reconstruction outliers
+    (heavy-tailed depth errors, flying pixels) otherwise sit in the fingers' path and veto every grasp
+    around them; measured in docs/grasps.md."""
+    outlier_std_ratio: float = 1.0
+    """Standard-deviation ratio of the outlier removal (default 1.0; 2.0 kept too many outliers on
+    heavy-tailed clouds, docs/grasps.md)."""
+    dense_min_conf: float = 3.0
+    """Pixels of the dense depth maps join the grasp surface only with C_hat above this (``FuseConfig.tau_c``'s
+    default, 3.0), see ``mg_factor.grasping.scene.dense_surface``."""
     friction_mu: float = 0.5
     """Friction cone of the pair test: both contact angles <= arctan(mu) (default 0.5, 26.6 degrees)."""
     max_variation_quantile: float = 0.8
@@ -114,6 +127,8 @@ def _check(config: AntipodalConfig) -> None:
         raise InputError("AntipodalConfig: voxel_m, normal_radius_m, friction_mu, line_radius_m must be > 0")
     if c.n_seeds < 1 or c.n_approach < 1 or c.max_pairs_per_object < 1 or c.max_grasps < 1:
         raise InputError("AntipodalConfig: n_seeds, n_approach, max_pairs_per_object, max_grasps must be >= 1")
+    if c.outlier_neighbors < 0 or not c.outlier_std_ratio > 0:
+        raise InputError("AntipodalConfig: outlier_neighbors must be >= 0 and outlier_std_ratio > 0")
     if not 0 < c.max_variation_quantile <= 1:
         raise InputError("AntipodalConfig: max_variation_quantile must be in (0, 1]")
     if not 0 <= c.approach_weight < 1 or c.clearance_m < c.min_clearance_m or c.min_clearance_m < 0:
@@ -317,6 +332,11 @@ def generate_grasps(points: np.ndarray, object_ids: Optional[np.ndarray] = None,
         msgs.append(msg)
         return GraspSet(EMPTY.copy(), tuple(msgs), stats)
     keep = voxel_representatives(P0, config.voxel_m)
+    if config.outlier_neighbors > 0 and len(keep) > config.outlier_neighbors:
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P0[keep]))
+        _, inliers = pcd.remove_statistical_outlier(config.outlier_neighbors, config.outlier_std_ratio)
+        stats["n_outliers"] = int(len(keep) - len(inliers))
+        keep = keep[np.sort(np.asarray(inliers, np.int64))]
     P = P0[keep]
     ids = (cluster_objects(P) if object_ids is None else np.asarray(object_ids, np.int64)[keep])
     N, variation = estimate_normals(P, config.normal_radius_m, config.normal_max_nn)

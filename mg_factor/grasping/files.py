@@ -21,7 +21,8 @@ import numpy as np
 
 from mg_factor.errors import InputError
 from mg_factor.grasping.antipodal import AntipodalConfig, GraspSet
-from mg_factor.grasping.scene import background_points, depth_obstacles, fit_support_plane, grasps_for_views
+from mg_factor.grasping.scene import (background_points, dense_surface, depth_obstacles, fit_support_plane,
+                                      grasps_for_views, with_dense_surface)
 from mg_factor.io.atomic import atomic_write, write_json
 
 CONVENTIONS = ("GraspGroup rows [score, width, height, depth, R row-major (9), t (3), object_id], world frame; "
@@ -52,14 +53,22 @@ DETECTORS = ("antipodal", "contact-graspnet")
 learned Contact-GraspNet (optional extra 'cgn', ``mg_factor.grasping.contact_graspnet``)."""
 
 
+SURFACES = ("dense", "fused")
+"""What the antipodal generator works on (``mg-factor grasps --surface``): the fused cloud plus every object
+pixel of the dense depth maps (default, ``mg_factor.grasping.scene.dense_surface``), or the fused cloud alone."""
+
+
 def grasps_for_folder(out_dir, config: AntipodalConfig = AntipodalConfig(),
-                      detector: str = "antipodal", rank_by_support: bool = False) -> tuple[GraspSet, Optional[np.ndarray]]:
+                      detector: str = "antipodal", rank_by_support: bool = False,
+                      surface: str = "dense") -> tuple[GraspSet, Optional[np.ndarray]]:
     """Grasps on an output folder's cloud; returns (GraspSet, support plane or None). ``rank_by_support``:
     scores multiplied by the sigma-weighted support factor and re-sorted
     (``mg_factor.grasping.selection.rank_by_sigma``; measured to raise AP on every simulator family,
-    docs/grasps.md)."""
+    docs/grasps.md). ``surface``: see ``SURFACES`` (the antipodal detector only)."""
     if detector not in DETECTORS:
         raise InputError(f"grasps: unknown detector '{detector}', choose from {', '.join(DETECTORS)}")
+    if surface not in SURFACES:
+        raise InputError(f"grasps: unknown surface '{surface}', choose from {', '.join(SURFACES)}")
     if detector == "contact-graspnet":
         from mg_factor.grasping.contact_graspnet import unavailable_reason
 
@@ -80,7 +89,15 @@ def grasps_for_folder(out_dir, config: AntipodalConfig = AntipodalConfig(),
 
         gs = detect_for_views(cloud.points, cloud.view, cloud.pixel, Ts, inst if have_ids else [], plane, bg, obs)
     else:
+        if surface == "dense":
+            confs = [r.get("conf") for r in recs]
+            dense = dense_surface([r["depth"] for r in recs], [r["K"] for r in recs], Ts, inst if have_ids else [],
+                                  cloud.points, [r["sigma"] for r in recs],
+                                  confs if all(c is not None for c in confs) else None, config.dense_min_conf,
+                                  plane, view_names=cloud.view_names)
+            cloud = with_dense_surface(cloud, dense)
         gs = grasps_for_views(cloud.points, cloud.view, cloud.pixel, Ts, inst if have_ids else [], plane, config, obs)
+        gs = GraspSet(gs.grasps, gs.messages, {**gs.stats, "surface": surface})
     if plane is None:
         gs = GraspSet(gs.grasps, gs.messages + ("no support plane found in the depth maps: the table is not an "
                                                 "obstacle",), gs.stats)

@@ -12,6 +12,7 @@ import numpy as np
 import open3d as o3d
 
 from mg_factor.errors import InputError
+from mg_factor.fuse import FusedCloud
 from mg_factor.geometry import pixel_rays
 from mg_factor.grasping.antipodal import AntipodalConfig, GraspSet, generate_grasps
 
@@ -78,6 +79,61 @@ def background_points(depths: Sequence[np.ndarray], Ks: Sequence[np.ndarray], T_
         pc = pixel_rays(np.stack([uu, vv], 1), K) * z[:, None]
         out.append(pc @ T[:3, :3].T + T[:3, 3])
     return np.concatenate(out) if out else np.zeros((0, 3))
+
+
+def dense_surface(depths: Sequence[np.ndarray], Ks: Sequence[np.ndarray], T_world_cams: Sequence[np.ndarray],
+                  instance_maps: Sequence[Optional[np.ndarray]], cloud_points: np.ndarray,
+                  sigmas: Optional[Sequence[np.ndarray]] = None, confs: Optional[Sequence[np.ndarray]] = None,
+                  min_conf: float = 3.0, support_plane: Optional[np.ndarray] = None, margin_m: float = 0.1,
+                  view_names: Sequence[str] = ()) -> FusedCloud:
+    """Every object pixel of the dense depth maps as a cloud (view, pixel and sigma kept), for grasping.
+
+    Object pixels: instance > 0 when every view is labelled, else pixels more than 5 mm above the support
+    plane within ``margin_m`` of the fused cloud's bounding box. Where sigma / confidence maps are given, a
+    pixel also needs sigma > 0 (an estimate exists) and C_hat > ``min_conf`` (the fusion's tau_C).
+
+    Why: the fused cloud keeps only matched pixels (paper eq. 13), so a face that one view alone sees is
+    missing, and with it the opposite contact of every grasp across the object. The dense depth has that
+    face, with its sigma (measured in docs/grasps.md: AP on the AB cloud 72 -> 82 over eight families).
+    """
+    if len(cloud_points) == 0 or len(depths) == 0:
+        return FusedCloud(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros((0, 2)),
+                          tuple(view_names))
+    have = len(instance_maps) == len(depths) and all(m is not None for m in instance_maps)
+    lo, hi = cloud_points.min(axis=0) - margin_m, cloud_points.max(axis=0) + margin_m
+    pts, sig, view, pix = [], [], [], []
+    for k, (d, K, T) in enumerate(zip(depths, Ks, T_world_cams)):
+        d = np.asarray(d, float)
+        m = (d > 0) & np.isfinite(d)
+        if have:
+            m &= np.asarray(instance_maps[k]) > 0
+        if sigmas is not None:
+            m &= np.asarray(sigmas[k]) > 0
+        if confs is not None:
+            m &= np.asarray(confs[k]) > min_conf
+        v, u = np.nonzero(m)
+        uv = np.stack([u, v], 1)
+        pw = (pixel_rays(uv, K) * d[v, u][:, None]) @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3]
+        keep = np.all((pw > lo) & (pw < hi), axis=1)
+        if not have and support_plane is not None:
+            keep &= pw @ support_plane[:3] + support_plane[3] > 0.005
+        pts.append(pw[keep])
+        sig.append(np.asarray(sigmas[k], float)[v, u][keep] if sigmas is not None else np.zeros(int(keep.sum())))
+        view.append(np.full(int(keep.sum()), k))
+        pix.append(uv[keep])
+    P = np.concatenate(pts)
+    return FusedCloud(P, np.zeros((len(P), 3)), np.concatenate(sig), np.concatenate(view), np.concatenate(pix),
+                      tuple(view_names))
+
+
+def with_dense_surface(cloud: FusedCloud, dense: FusedCloud) -> FusedCloud:
+    """The fused cloud followed by the dense surface's points (the generator's voxel thinning keeps the first
+    point per cell, so matched, refined points win where both exist)."""
+    if len(dense) == 0:
+        return cloud
+    return FusedCloud(np.concatenate([cloud.points, dense.points]), np.concatenate([cloud.colors, dense.colors]),
+                      np.concatenate([cloud.sigma, dense.sigma]), np.concatenate([cloud.view, dense.view]),
+                      np.concatenate([cloud.pixel, dense.pixel]), cloud.view_names)
 
 
 def depth_obstacles(depths: Sequence[np.ndarray], Ks: Sequence[np.ndarray], T_world_cams: Sequence[np.ndarray],
