@@ -52,32 +52,32 @@ def measured():
 
 @pytest.mark.slow
 def test_support_ranking_raises_precision_and_never_lowers_ap(measured):
-    """Ranking by sigma-weighted support (the default ``SigmaRankConfig``), measured: AP +3.8 (smooth) and
-    +1.7 (flat_descriptors), precision@10 +5.0 and +6.7."""
+    """Ranking by sigma-weighted support (the default ``SigmaRankConfig``), measured on the dense grasp
+    surface: AP +2.2 (smooth) and +7.6 (flat_descriptors), precision@10 +0.0 (already 100) and +5.8."""
     # the README's figures (AP, precision@10)
-    np.testing.assert_allclose(measured["smooth"]["plain"], [86.9, 90.8], atol=1.0)
-    np.testing.assert_allclose(measured["smooth"]["ranked"], [90.7, 95.8], atol=1.0)
-    np.testing.assert_allclose(measured["flat_descriptors"]["plain"], [77.4, 78.3], atol=1.0)
-    np.testing.assert_allclose(measured["flat_descriptors"]["ranked"], [79.1, 85.0], atol=1.0)
+    np.testing.assert_allclose(measured["smooth"]["plain"], [92.5, 100.0], atol=1.0)
+    np.testing.assert_allclose(measured["smooth"]["ranked"], [94.7, 100.0], atol=1.0)
+    np.testing.assert_allclose(measured["flat_descriptors"]["plain"], [85.9, 94.2], atol=1.0)
+    np.testing.assert_allclose(measured["flat_descriptors"]["ranked"], [93.5, 100.0], atol=1.0)
     d = {f: measured[f]["ranked"] - measured[f]["plain"] for f in FAMILIES}
-    assert d["smooth"][0] > 3.0 and d["flat_descriptors"][0] > 1.0
-    assert d["smooth"][1] > 4.5 and d["flat_descriptors"][1] > 6.0
+    assert d["smooth"][0] > 1.5 and d["flat_descriptors"][0] > 6.0
+    assert d["smooth"][1] >= 0.0 and d["flat_descriptors"][1] > 4.5
     assert min(x[0] for x in d.values()) >= -1.0
 
 
 @pytest.mark.slow
 def test_default_filter_does_not_lower_ap(measured):
     """The default filter (20 points in the closing region, contact sigma <= 0.1 m) changes AP by less than
-    1 point (measured +0.3 smooth, 0.0 flat_descriptors); the former 5 mm contact bound lowered it
-    (docs/grasps.md)."""
+    1 point (measured 0.0 on both: on the dense grasp surface it rejects none of these grasps); the former
+    5 mm contact bound lowered it (docs/grasps.md)."""
     for f in FAMILIES:
         assert abs(measured[f]["filtered"][0] - measured[f]["plain"][0]) < 1.0
 
 
 @pytest.mark.slow
 def test_ab_cloud_ap_against_ground_truth_cloud(measured):
-    """AB / ground-truth-cloud AP, measured 0.88 (smooth) and 0.78 (flat_descriptors): short of issue 12's
-    0.9 on these scenes."""
+    """AB / ground-truth-cloud AP, measured 0.94 (smooth) and 0.87 (flat_descriptors) on the dense grasp
+    surface (0.88 and 0.78 on the fused cloud alone, before it): issue 12's 0.9 holds on smooth only."""
     ratio = {f: measured[f]["plain"][0] / measured[f]["gt"][0] for f in FAMILIES}
-    assert ratio["smooth"] == pytest.approx(0.88, abs=0.03)
-    assert ratio["flat_descriptors"] == pytest.approx(0.78, abs=0.03)
+    assert ratio["smooth"] == pytest.approx(0.94, abs=0.03)
+    assert ratio["flat_descriptors"] == pytest.approx(0.87, abs=0.03)

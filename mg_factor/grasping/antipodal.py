@@ -138,7 +138,9 @@ def _check(config: AntipodalConfig) -> None:
 def voxel_representatives(points: np.ndarray, voxel_m: float) -> np.ndarray:
     """Index of one point (the first) per occupied ``voxel_m`` cell, sorted."""
     key = np.floor((points - points.min(axis=0)) / voxel_m).astype(np.int64)
-    _, first = np.unique(key, axis=0, return_index=True)
+    # one int64 per cell: np.unique on rows (axis=0) is ~40x slower on the dense grasp surface's 10^5 points
+    lin = np.ravel_multi_index(key.T, tuple(key.max(axis=0) + 1))
+    _, first = np.unique(lin, return_index=True)         # stable: the first point of each cell
     return np.sort(first)
 
 
