@@ -360,3 +360,15 @@ def test_outlier_removal_lets_grasps_through_stray_points():
     assert len(kept.grasps) >= 2 * max(1, len(vetoed.grasps))
     r = SceneGraspEvaluator([cube_mesh()]).evaluate(kept.grasps)
     assert np.all(r["scores"] > 0)
+
+
+def test_dense_surface_names_the_view_whose_maps_disagree():
+    from mg_factor.errors import InputError
+    from mg_factor.grasping.scene import dense_surface
+
+    depth, inst, K, T = _face_depth_map(CUBE / 2)
+    with pytest.raises(InputError, match="view cam7: sigma map is \\(3, 3\\), depth is \\(120, 160\\)"):
+        dense_surface([depth], [K], [T], [inst], cube_points(), [np.ones((3, 3))], None, 3.0, PLANE,
+                      view_names=("cam7",))
+    empty = dense_surface([depth], [K], [T], [inst], np.zeros((0, 3)))
+    assert len(empty) == 0

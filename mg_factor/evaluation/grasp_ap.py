@@ -73,7 +73,8 @@ def grasp_surface(cloud: FusedCloud, scene: Scene, depth: Optional[DepthMaps],
         return cloud
     dense = dense_surface(depth.depth, [v.K for v in scene.views], [v.T_world_cam for v in scene.views],
                           [v.instance_ids for v in scene.views], cloud.points, depth.sigma, depth.conf,
-                          config.generator.dense_min_conf, TABLE_PLANE, view_names=cloud.view_names)
+                          config.generator.dense_min_conf, TABLE_PLANE, view_names=cloud.view_names,
+                          stride=config.generator.dense_stride_px)
     return with_dense_surface(cloud, dense)
 
 

@@ -60,6 +60,8 @@ class AntipodalConfig:
     dense_min_conf: float = 3.0
     """Pixels of the dense depth maps join the grasp surface only with C_hat above this (``FuseConfig.tau_c``'s
     default, 3.0), see ``mg_factor.grasping.scene.dense_surface``."""
+    dense_stride_px: int = 1
+    """Every this-many-th row and column of the dense depth maps joins the grasp surface (default 1)."""
     friction_mu: float = 0.5
     """Friction cone of the pair test: both contact angles <= arctan(mu) (default 0.5, 26.6 degrees)."""
     max_variation_quantile: float = 0.8
@@ -127,6 +129,8 @@ def _check(config: AntipodalConfig) -> None:
         raise InputError("AntipodalConfig: voxel_m, normal_radius_m, friction_mu, line_radius_m must be > 0")
     if c.n_seeds < 1 or c.n_approach < 1 or c.max_pairs_per_object < 1 or c.max_grasps < 1:
         raise InputError("AntipodalConfig: n_seeds, n_approach, max_pairs_per_object, max_grasps must be >= 1")
+    if c.dense_stride_px < 1:
+        raise InputError("AntipodalConfig: dense_stride_px must be >= 1")
     if c.outlier_neighbors < 0 or not c.outlier_std_ratio > 0:
         raise InputError("AntipodalConfig: outlier_neighbors must be >= 0 and outlier_std_ratio > 0")
     if not 0 < c.max_variation_quantile <= 1:

@@ -94,7 +94,8 @@ def grasps_for_folder(out_dir, config: AntipodalConfig = AntipodalConfig(),
             dense = dense_surface([r["depth"] for r in recs], [r["K"] for r in recs], Ts, inst if have_ids else [],
                                   cloud.points, [r["sigma"] for r in recs],
                                   confs if all(c is not None for c in confs) else None, config.dense_min_conf,
-                                  plane, view_names=cloud.view_names)
+                                  plane, view_names=cloud.view_names,
+                                  stride=config.dense_stride_px)
             cloud = with_dense_surface(cloud, dense)
         gs = grasps_for_views(cloud.points, cloud.view, cloud.pixel, Ts, inst if have_ids else [], plane, config, obs)
         gs = GraspSet(gs.grasps, gs.messages, {**gs.stats, "surface": surface})

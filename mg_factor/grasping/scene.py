@@ -85,12 +85,13 @@ def dense_surface(depths: Sequence[np.ndarray], Ks: Sequence[np.ndarray], T_worl
                   instance_maps: Sequence[Optional[np.ndarray]], cloud_points: np.ndarray,
                   sigmas: Optional[Sequence[np.ndarray]] = None, confs: Optional[Sequence[np.ndarray]] = None,
                   min_conf: float = 3.0, support_plane: Optional[np.ndarray] = None, margin_m: float = 0.1,
-                  view_names: Sequence[str] = ()) -> FusedCloud:
+                  view_names: Sequence[str] = (), stride: int = 1) -> FusedCloud:
     """Every object pixel of the dense depth maps as a cloud (view, pixel and sigma kept), for grasping.
 
     Object pixels: instance > 0 when every view is labelled, else pixels more than 5 mm above the support
     plane within ``margin_m`` of the fused cloud's bounding box. Where sigma / confidence maps are given, a
-    pixel also needs sigma > 0 (an estimate exists) and C_hat > ``min_conf`` (the fusion's tau_C).
+    pixel also needs sigma > 0 (an estimate exists) and C_hat > ``min_conf`` (the fusion's tau_C). Only every
+    ``stride``-th row and column is taken.
 
     Why: the fused cloud keeps only matched pixels (paper eq. 13), so a face that one view alone sees is
     missing, and with it the opposite contact of every grasp across the object. The dense depth has that
@@ -104,7 +105,14 @@ def dense_surface(depths: Sequence[np.ndarray], Ks: Sequence[np.ndarray], T_worl
     pts, sig, view, pix = [], [], [], []
     for k, (d, K, T) in enumerate(zip(depths, Ks, T_world_cams)):
         d = np.asarray(d, float)
-        m = (d > 0) & np.isfinite(d)
+        for what, maps in (("instance map", instance_maps if have else None), ("sigma map", sigmas),
+                           ("confidence map", confs)):
+            if maps is not None and np.shape(maps[k]) != d.shape:
+                name = view_names[k] if k < len(view_names) else k
+                raise InputError(f"dense_surface: view {name}: {what} is {np.shape(maps[k])}, depth is {d.shape}")
+        m = np.zeros(d.shape, bool)
+        m[::stride, ::stride] = True
+        m &= (d > 0) & np.isfinite(d)
         if have:
             m &= np.asarray(instance_maps[k]) > 0
         if sigmas is not None:
