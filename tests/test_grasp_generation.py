@@ -372,3 +372,17 @@ def test_dense_surface_names_the_view_whose_maps_disagree():
                       view_names=("cam7",))
     empty = dense_surface([depth], [K], [T], [inst], np.zeros((0, 3)))
     assert len(empty) == 0
+
+
+def test_support_plane_from_noisy_table_that_objects_stand_on():
+    """Stereo depth of a textureless table: 15 % of the points within 5 mm of the plane, the rest spread by
+    several cm. The objects standing on it make it the support plane; the same plane 5 cm below them is not."""
+    rng = np.random.default_rng(2)
+    n = 4000
+    z = np.where(rng.uniform(size=n) < 0.15, rng.normal(0, 0.001, n), rng.uniform(-0.06, 0.06, n))
+    table = np.c_[rng.uniform(-0.3, 0.3, (n, 2)), z]
+    cube = cube_points()
+    plane = fit_support_plane(table, objects=cube)
+    assert plane is not None and plane[2] > 0.99 and abs(plane[3]) < 0.003
+    assert fit_support_plane(table, objects=cube, min_share_standing=1.0) is None     # the 30 % test alone fails
+    assert fit_support_plane(table, objects=cube + [0, 0, 0.05]) is None              # objects float above it

@@ -39,9 +39,15 @@ def cloud_object_ids(view: np.ndarray, pixel: np.ndarray, instance_maps: Sequenc
 
 
 def fit_support_plane(points: np.ndarray, objects: Optional[np.ndarray] = None, distance_m: float = 0.005,
-                      seed: int = 0) -> Optional[np.ndarray]:
-    """Dominant plane (n, d) of background points, n oriented towards ``objects`` (their median side);
-    None when fewer than 100 points or no plane holds 30 % of them."""
+                      seed: int = 0, min_share: float = 0.3, min_share_standing: float = 0.1) -> Optional[np.ndarray]:
+    """Dominant plane (n, d) of background points, n oriented towards ``objects`` (their median side).
+
+    Accepted when it holds ``min_share`` of the background points within ``distance_m``, or, with object
+    points given, at least ``min_share_standing`` of them while the objects stand on it: at most 5 % of
+    the object points lie more than 1 cm below it and their 5th percentile height is within 1 cm of it.
+    The second test is for stereo depth of a textureless table, whose noise leaves few inliers at 5 mm
+    (measured on the GraspNet sample: 16 %, with the objects' 5th percentile at 0 mm). None when fewer than
+    100 points or neither test passes."""
     P = np.asarray(points, float)
     P = P[np.all(np.isfinite(P), axis=1)]
     if len(P) < 100:
@@ -57,13 +63,19 @@ def fit_support_plane(points: np.ndarray, objects: Optional[np.ndarray] = None, 
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
     o3d.utility.random.seed(seed)
     plane, inl = pcd.segment_plane(distance_m, 3, 200)
-    if len(inl) < 0.3 * len(P):
-        return None
     plane = np.asarray(plane, float)
     plane /= np.linalg.norm(plane[:3])
-    if objects is not None and len(objects) and np.median(objects @ plane[:3] + plane[3]) < 0:
+    have_objects = objects is not None and len(objects) > 0
+    if have_objects and np.median(objects @ plane[:3] + plane[3]) < 0:
         plane = -plane
-    return plane
+    share = len(inl) / len(P)
+    if share >= min_share:
+        return plane
+    if have_objects and share >= min_share_standing:
+        h = objects @ plane[:3] + plane[3]
+        if np.mean(h < -0.01) <= 0.05 and abs(np.quantile(h, 0.05)) <= 0.01:
+            return plane
+    return None
 
 
 def background_points(depths: Sequence[np.ndarray], Ks: Sequence[np.ndarray], T_world_cams: Sequence[np.ndarray],
