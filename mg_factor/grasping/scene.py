@@ -100,14 +100,15 @@ def dense_surface(depths: Sequence[np.ndarray], Ks: Sequence[np.ndarray], T_worl
                   view_names: Sequence[str] = (), stride: int = 1) -> FusedCloud:
     """Every object pixel of the dense depth maps as a cloud (view, pixel and sigma kept), for grasping.
 
-    Object pixels: instance > 0 when every view is labelled, else pixels more than 5 mm above the support
-    plane within ``margin_m`` of the fused cloud's bounding box. Where sigma / confidence maps are given, a
+    Object pixels: instance > 0 when every view is labelled, else pixels within ``margin_m`` of the fused
+    cloud's bounding box and more than 5 mm above the support plane (all of them without a plane). Where sigma / confidence maps are given, a
     pixel also needs sigma > 0 (an estimate exists) and C_hat > ``min_conf`` (the fusion's tau_C). Only every
     ``stride``-th row and column is taken.
 
     Why: the fused cloud keeps only matched pixels (paper eq. 13), so a face that one view alone sees is
     missing, and with it the opposite contact of every grasp across the object. The dense depth has that
-    face, with its sigma (measured in docs/grasps.md: AP on the AB cloud 72 -> 82 over eight families).
+    face, with its sigma (measured in docs/grasps.md over eight families: AB's AP 71.7 -> 79.8, AB / ground
+    truth 0.72 -> 0.82).
     """
     if len(cloud_points) == 0 or len(depths) == 0:
         return FusedCloud(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros((0, 2)),
