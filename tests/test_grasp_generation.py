@@ -7,6 +7,7 @@ import numpy as np
 import open3d as o3d
 import pytest
 
+from mg_factor.errors import InputError
 from mg_factor.evaluation.grasp_quality import SceneGraspEvaluator
 from mg_factor.fuse import FusedCloud
 from mg_factor.geometry import look_at
@@ -296,12 +297,13 @@ def test_cli_grasps_rank_by_support_equals_the_library_ranking(tmp_path):
     assert info["stats"]["ranking"] == "support" and "n_eff" in info["conventions"]
 
 
-def _face_depth_map(x_face: float, hw=(120, 160), f=150.0):
-    """A camera 0.3 m out on +x looking at the cube's +x face: analytic depth of the plane x = x_face inside
-    the face (|y| < 2 cm, 0 < z < 4 cm), its K and T_world_cam."""
+def _face_depth_map(x_face: float, hw=(120, 160), f=150.0, T=None):
+    """A camera 0.3 m out on +x (by default level with the cube's centre) looking at the cube's +x face:
+    analytic depth of the plane x = x_face inside the face (|y| < 2 cm, 0 < z < 4 cm), its K and T_world_cam."""
     H, W = hw
     K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
-    T = look_at(np.array([0.3, 0.0, CUBE / 2]), np.array([0.0, 0.0, CUBE / 2]), np.array([0.0, 0.0, 1.0]))
+    if T is None:
+        T = look_at(np.array([0.3, 0.0, CUBE / 2]), np.array([0.0, 0.0, CUBE / 2]), np.array([0.0, 0.0, 1.0]))
     v, u = np.mgrid[0:H, 0:W]
     ray = np.stack([(u - K[0, 2]) / f, (v - K[1, 2]) / f, np.ones_like(u, float)], -1) @ T[:3, :3].T
     z = (x_face - T[0, 3]) / ray[..., 0]                          # camera z-depth: rays have unit z in camera
@@ -363,7 +365,6 @@ def test_outlier_removal_lets_grasps_through_stray_points():
 
 
 def test_dense_surface_names_the_view_whose_maps_disagree():
-    from mg_factor.errors import InputError
     from mg_factor.grasping.scene import dense_surface
 
     depth, inst, K, T = _face_depth_map(CUBE / 2)
@@ -386,3 +387,31 @@ def test_support_plane_from_noisy_table_that_objects_stand_on():
     assert plane is not None and plane[2] > 0.99 and abs(plane[3]) < 0.003
     assert fit_support_plane(table, objects=cube, min_share_standing=1.0) is None     # the 30 % test alone fails
     assert fit_support_plane(table, objects=cube + [0, 0, 0.05]) is None              # objects float above it
+
+
+def test_grasps_for_folder_uses_the_dense_depth_by_default(tmp_path):
+    """``mg-factor grasps``' path: the fused cloud lacks the +x face, view 0003's depth file has it (with
+    sigma and C_hat). --surface dense (default) closes grasps across x, --surface fused cannot."""
+    P = cube_points()
+    _write_folder(tmp_path, P[P[:, 0] < CUBE / 2 - 1e-6])
+    depth, inst, K, T = _face_depth_map(CUBE / 2, T=CAMS[0])
+    write_npz(tmp_path / "depth" / "0003.npz", depth=depth.astype(np.float32),
+              sigma=np.where(inst > 0, 0.001, 0.0).astype(np.float32), valid=inst > 0,
+              conf=np.full(depth.shape, 5.0, np.float32), K=K, T_world_cam=T, name=np.array("0003"),
+              instance_ids=inst)
+
+    def n_x_axis(gs):
+        R = gs.grasps[:, 4:13].reshape(-1, 3, 3)
+        return int(np.count_nonzero(np.abs(R[:, 0, 1]) > np.cos(np.deg2rad(10))))
+
+    dense, _ = grasps_for_folder(tmp_path)
+    fused, _ = grasps_for_folder(tmp_path, surface="fused")
+    assert dense.stats["surface"] == "dense" and fused.stats["surface"] == "fused"
+    assert n_x_axis(fused) == 0 and n_x_axis(dense) >= 2
+    assert dense.stats["n_points"] > fused.stats["n_points"] + 400
+    with pytest.raises(InputError, match="unknown surface 'mesh'"):
+        grasps_for_folder(tmp_path, surface="mesh")
+    from mg_factor.cli import main
+
+    assert main(["grasps", str(tmp_path), "--surface", "fused"]) == 0
+    assert json.loads((tmp_path / "grasps.json").read_text())["stats"]["surface"] == "fused"
