@@ -3,9 +3,10 @@
     python bench/grasp_selection_signals.py --out DIR [--seeds 0 1 2] [--families smooth pixel_noise ...]
                                             [--views 5]
 
-Per family and seed: the AB cloud of ``mg-factor demo`` (triangulated scale + refinement), its antipodal
-grasps (``mg_factor.evaluation.grasp_ap.cloud_grasps``) and every grasp's GraspNet score on the exact
-meshes (not only the evaluated top 50). Per grasp signals: the worse finger's contact-patch sigma and the
+Per family and seed: the AB cloud of ``mg-factor demo`` (triangulated scale + refinement) on its grasp surface
+(``grasp_surface``: plus the dense depth's object pixels), its antipodal grasps
+(``mg_factor.evaluation.grasp_ap.cloud_grasps``) and every grasp's GraspNet score on the exact meshes (not
+only the evaluated top 50). Per grasp signals: the worse finger's contact-patch sigma and the
 closing-region point count (``filter_grasps``), the sigma-weighted support n_eff
 (``mg_factor.grasping.selection.effective_support``). Printed and written to DIR/selection_signals.{json,md}:
 
@@ -25,7 +26,7 @@ import numpy as np
 from mg_factor.config import PipelineConfig
 from mg_factor.datasets.synthetic import make_tabletop_scene
 from mg_factor.demo import DemoConfig, run_demo
-from mg_factor.evaluation.grasp_ap import GraspBenchConfig, cloud_grasps
+from mg_factor.evaluation.grasp_ap import GraspBenchConfig, cloud_grasps, grasp_surface
 from mg_factor.evaluation.grasp_quality import SceneGraspEvaluator, grasp_score
 from mg_factor.grasping.selection import SigmaRankConfig, effective_support, rank_by_sigma
 from mg_factor.grasps import GraspFilterConfig, filter_grasps
@@ -69,7 +70,7 @@ def scene_rows(family: str, seed: int, n_views: int, config: GraspBenchConfig) -
     syn = make_tabletop_scene(seed, replace(DemoConfig().scene, n_views=n_views))
     ev = SceneGraspEvaluator(syn.object_meshes, config.evaluation)
     res = run_demo(_demo_config(family, seed, n_views))
-    cloud = res.cloud
+    cloud = grasp_surface(res.cloud, syn.scene, res.depth_refined, config)    # what the grasps were made on
     g = cloud_grasps(cloud, syn.scene, config, res.depth_refined).grasps
     # every grasp's own score (the evaluator's assignment, collision / empty test and force closure)
     gc = g.copy()
