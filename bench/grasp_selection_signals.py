@@ -57,12 +57,12 @@ def _demo_config(family: str, seed: int, n_views: int) -> DemoConfig:
     return DemoConfig(seed=seed, n_views=n_views, family=family, pipeline=pipeline)
 
 
-def auc(x: np.ndarray, fail: np.ndarray) -> float:
-    """P(x of a failing grasp > x of a succeeding one), ties count half; NaN without both kinds."""
+def auc(x: np.ndarray, fail: np.ndarray) -> float | None:
+    """P(x of a failing grasp > x of a succeeding one), ties count half; None (JSON null) without both kinds."""
     ok = np.isfinite(x)
     a, b = x[ok & fail], x[ok & ~fail]
     if len(a) == 0 or len(b) == 0:
-        return float("nan")
+        return None
     return float(np.mean((a[:, None] > b[None]) + 0.5 * (a[:, None] == b[None])))
 
 
@@ -109,8 +109,9 @@ def markdown(summary: dict) -> str:
     L = ["# Grasp selection signals (AB cloud)", "", "| family | grasps (failing) | AUC contact sigma | "
          "AUC few points | AUC low n_eff |", "|---|---|---|---|---|"]
     for f, s in summary.items():
-        L.append(f"| {f} | {s['n_grasps']} ({s['n_fail']}) | {s['auc_contact_sigma']:.2f} | "
-                 f"{s['auc_few_points']:.2f} | {s['auc_low_n_eff']:.2f} |")
+        a = {k: "n/a" if s[k] is None else f"{s[k]:.2f}" for k in ("auc_contact_sigma", "auc_few_points", "auc_low_n_eff")}
+        L.append(f"| {f} | {s['n_grasps']} ({s['n_fail']}) | {a['auc_contact_sigma']} | {a['auc_few_points']} | "
+                 f"{a['auc_low_n_eff']} |")
     L += ["", "AP / precision@10 (percent, mean over seeds):", "", "| rule | " + " | ".join(summary) + " |",
           "|---|" + "---|" * len(summary)]
     for k in RULES:
