@@ -100,14 +100,21 @@ def test_noisy_poses_are_refined_towards_truth_and_depth_improves(tabletop):
     assert c2 < c0 / 5 and c2_true < c0 / 2, (c0, c2, c2_true)
 
 
+def _plane_graph(n_views: int, H: int, W: int, stride: int, pairs=None):
+    """(graph, stats) of ``build_graph`` with free poses on a plane scene: exact matches with 0.3 px noise
+    (only between the view pairs in ``pairs`` when given) and a smooth 2 % depth error."""
+    scene = fx.make_plane_scene(n_views, H=H, W=W, seed=3)
+    m = [c for c in fx.exact_correspondences(scene, stride=stride, noise_px=0.3, seed=4, both_orders=True)
+         if pairs is None or {c.i, c.j} in pairs]
+    Z = fx.perturb_depth(scene, smooth_rel=0.02, seed=5)
+    return build_graph(scene, DepthMaps(tuple(Z), tuple(np.ones_like(z) for z in Z)), m,
+                       RefineConfig(pose_sigma=POSE_SIGMA))
+
+
 def test_stage2_cost_is_similarity_invariant():
     """Stage II (reprojection) does not see a global similarity of depths + poses: the sub-pixel depth offsets
     are relative, so scaling depths and camera positions together changes no residual."""
-    scene = fx.make_plane_scene(3, H=72, W=96, seed=3)
-    m = fx.exact_correspondences(scene, stride=2, noise_px=0.3, seed=4, both_orders=True)
-    Z = fx.perturb_depth(scene, smooth_rel=0.02, seed=5)
-    dz = DepthMaps(tuple(Z), tuple(np.ones_like(z) for z in Z))
-    g, _ = build_graph(scene, dz, m, RefineConfig(pose_sigma=POSE_SIGMA))
+    g, _ = _plane_graph(3, 72, 96, stride=2)
     V = g.vars
     assert np.abs(V.off_a).max() > 1e-4            # offsets are in play
     poses = [T.copy() for T in g.poses0]
@@ -126,11 +133,7 @@ def test_stage2_cost_is_similarity_invariant():
 
 def test_schur_step_equals_full_system_step():
     """Eliminating the (diagonal) depth block onto the poses in closed form gives GTSAM's full elimination step."""
-    scene = fx.make_plane_scene(3, H=48, W=64, seed=3)
-    m = fx.exact_correspondences(scene, stride=3, noise_px=0.3, seed=4, both_orders=True)
-    Z = fx.perturb_depth(scene, smooth_rel=0.02, seed=5)
-    dz = DepthMaps(tuple(Z), tuple(np.ones_like(z) for z in Z))
-    g, _ = build_graph(scene, dz, m, RefineConfig(pose_sigma=POSE_SIGMA))
+    g, _ = _plane_graph(3, 48, 64, stride=3)
     V = g.vars
     rng = np.random.default_rng(0)
     poses = [_perturb(T, rng, 0.01, 0.005) for T in g.poses0]
@@ -160,12 +163,7 @@ def _similarity(T: np.ndarray, omega, s: float, t) -> np.ndarray:
 def test_align_gauge_keeps_stage2_and_returns_each_group_to_its_priors():
     """Two view groups without a correspondence between them, each moved off the prior means by its own
     similarity: the alignment undoes both (each group has its own gauge) without touching Stage II."""
-    scene = fx.make_plane_scene(4, H=48, W=64, seed=3)
-    m = [c for c in fx.exact_correspondences(scene, stride=3, noise_px=0.3, seed=4, both_orders=True)
-         if {c.i, c.j} in ({0, 1}, {2, 3})]
-    Z = fx.perturb_depth(scene, smooth_rel=0.02, seed=5)
-    dz = DepthMaps(tuple(Z), tuple(np.ones_like(z) for z in Z))
-    g, stats = build_graph(scene, dz, m, RefineConfig(pose_sigma=POSE_SIGMA))
+    g, stats = _plane_graph(4, 48, 64, stride=3, pairs=({0, 1}, {2, 3}))
     assert len(stats["view_groups"]) == 2 and sorted(map(sorted, g.view_groups())) == [[0, 1], [2, 3]]
     moves = {0: ([0.0, 0.01, -0.01], 1.02, [0.01, 0.0, 0.01]), 1: ([0.02, 0.0, 0.01], 0.97, [0.0, -0.02, 0.0])}
     group = {0: 0, 1: 0, 2: 1, 3: 1}

@@ -598,10 +598,6 @@ def _triangulated_depths(va: View, vb: View, uv_a: np.ndarray, uv_b: np.ndarray)
     return sa, sb
 
 
-def _fundamental(va: View, vb: View) -> np.ndarray:
-    return fundamental_from_poses(va.K, va.T_world_cam, vb.K, vb.T_world_cam)
-
-
 def wide_pair_matches(scene: Scene, a: int, b: int, config: StereoConfig = StereoConfig(),
                       cache: Optional[dict] = None):
     """Guided SIFT matches of a pair too wide for rectified stereo.
@@ -616,7 +612,7 @@ def wide_pair_matches(scene: Scene, a: int, b: int, config: StereoConfig = Stere
     pb, db = _sift(vb, config, cache)
     if len(pa) < 2 or len(pb) < 2:
         return f"too few SIFT features ({len(pa)}, {len(pb)})"
-    F = _fundamental(va, vb)
+    F = fundamental_from_poses(va.K, va.T_world_cam, vb.K, vb.T_world_cam)
     la = np.c_[pa, np.ones(len(pa))] @ F.T  # epipolar lines in b of a's features
     lb = np.c_[pb, np.ones(len(pb))] @ F    # epipolar lines in a of b's features
     xa, xb = np.c_[pa, np.ones(len(pa))], np.c_[pb, np.ones(len(pb))]
