@@ -415,3 +415,82 @@ def test_grasps_for_folder_uses_the_dense_depth_by_default(tmp_path):
 
     assert main(["grasps", str(tmp_path), "--surface", "fused"]) == 0
     assert json.loads((tmp_path / "grasps.json").read_text())["stats"]["surface"] == "fused"
+
+
+def _wall_view(depth_m=0.3, hw=(40, 60), f=50.0):
+    """A camera at the origin looking along +z at a wall z = depth_m: (depth map, K, T_world_cam = I)."""
+    K = np.array([[f, 0, hw[1] / 2], [0, f, hw[0] / 2], [0, 0, 1.0]])
+    return np.full(hw, depth_m), K, np.eye(4)
+
+
+def test_seen_through_counts_the_views_that_observe_free_space():
+    from mg_factor.grasping.scene import seen_through
+
+    d, K, T = _wall_view()
+    d[:, 40:] = 0.0                                                # no depth on the right: no evidence
+    P = np.array([[0.0, 0.0, 0.25],                                # 5 cm in front of the wall: seen through
+                  [0.0, 0.0, 0.303],                               # on the wall within 5 mm
+                  [0.0, 0.0, 0.40],                                # behind the wall: occluded, not evidence
+                  [1.0, 0.0, 0.25],                                # outside the image
+                  [0.0, 0.0, -0.1],                                # behind the camera
+                  [0.15 * 0.25 / 0.3 * 1.5, 0.0, 0.25]])           # projects onto the pixels without depth
+    assert (P[5, 0] / P[5, 2]) * 50 + 30 > 40
+    np.testing.assert_array_equal(seen_through(P, [d], [K], [T]), [1, 0, 0, 0, 0, 0])
+    np.testing.assert_array_equal(seen_through(P, [d, d], [K, K], [T, T]), [2, 0, 0, 0, 0, 0])
+    # a silhouette: foreground at 0.2 m on columns < 30; a point on the foreground's edge, projecting onto
+    # the first background column, is kept by the 3-pixel window's minimum and dropped without it
+    s = np.where(np.arange(60)[None, :] < 30, 0.2, 0.3) * np.ones((40, 1))
+    edge = np.array([[(30 - 30) / 50 * 0.2, 0.0, 0.2]])            # u = 30.0
+    assert seen_through(edge, [s], [K], [T], window_px=3)[0] == 0
+    assert seen_through(edge, [s], [K], [T], window_px=1)[0] == 1
+
+
+def test_exact_depth_is_never_seen_through():
+    """Every pixel of the exact depth maps of a synthetic scene, unprojected, is seen through by no view."""
+    from mg_factor.datasets.synthetic import SyntheticSceneConfig, make_tabletop_scene
+    from mg_factor.grasping.scene import background_points, seen_through
+
+    sc = make_tabletop_scene(3, SyntheticSceneConfig(n_views=4, width=128, height=72)).scene
+    depths, Ks, Ts = [v.depth for v in sc.views], [v.K for v in sc.views], [v.T_world_cam for v in sc.views]
+    P = background_points(depths, Ks, Ts, [np.ones(v.hw, bool) for v in sc.views], stride=1)
+    assert len(P) > 4 * 128 * 72 * 0.9
+    assert np.count_nonzero(seen_through(P, depths, Ks, Ts)) == 0
+    # the same points moved 1 cm towards their own camera are seen through by other views
+    assert np.count_nonzero(seen_through(P + [0, 0, 0.01], depths, Ks, Ts)) > 0.2 * len(P)
+
+
+def test_phantom_sheet_above_the_cube_is_dropped_and_top_grasps_return():
+    """A 9 x 9 cm double sheet of flying pixels 7-12 mm above the cube (dense, so the statistical outlier removal
+    keeps it) blocks every grasp approaching from above. A camera above the cube sees the top face through it, so
+    ``antipodal_surface`` drops the sheet, and the top grasps come back, all succeeding on the mesh."""
+    from mg_factor.grasping.scene import antipodal_surface
+
+    P = cube_points()
+    s = np.arange(-0.045, 0.045 + 1e-9, 0.002)
+    a, b = [m.ravel() for m in np.meshgrid(s, s)]
+    sheet = np.concatenate([np.stack([a, b, np.full_like(a, CUBE + dz)], 1) for dz in (0.007, 0.012)])
+    Q = np.concatenate([P, sheet])
+    n = len(Q)
+    cloud = FusedCloud(Q, np.zeros((n, 3)), np.full(n, 0.001), np.zeros(n), np.zeros((n, 2)))
+    H, W, f = 120, 160, 150.0
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
+    T = look_at(np.array([0.0, 0.0, 0.3]), np.array([0.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
+    v, u = np.mgrid[0:H, 0:W]
+    ray = np.stack([(u - K[0, 2]) / f, (v - K[1, 2]) / f, np.ones((H, W))], -1) @ T[:3, :3].T
+    z_top = (CUBE - 0.3) / ray[..., 2]
+    on_top = np.all(np.abs(T[:3, 3][:2] + z_top[..., None] * ray[..., :2]) < CUBE / 2, axis=-1)
+    depth = np.where(on_top, z_top, -0.3 / ray[..., 2])           # the top face, else the table z = 0
+    surf, n_dropped = antipodal_surface(cloud, [depth], [K], [T], [None], PLANE, dense=False)
+    assert n_dropped == len(sheet) and len(surf) == len(P)
+    off, n_off = antipodal_surface(cloud, [depth], [K], [T], [None], PLANE, AntipodalConfig(free_space_tol_m=0),
+                                   dense=False)
+    assert n_off == 0 and len(off) == n
+
+    def from_above(points):
+        g = generate_grasps(points, np.ones(len(points), np.int64), support_plane=PLANE).grasps
+        return g[g[:, 4:13].reshape(-1, 3, 3)[:, 2, 0] < -np.cos(np.deg2rad(30))]   # approach x points down
+
+    assert len(from_above(off.points)) == 0
+    top = from_above(surf.points)
+    assert len(top) >= 2
+    assert np.all(SceneGraspEvaluator([cube_mesh()]).evaluate(top)["scores"] > 0)

@@ -17,8 +17,8 @@ from mg_factor.evaluation.grasp_quality import GraspEvalConfig, SceneGraspEvalua
 from mg_factor.fuse import FuseConfig, FusedCloud, merge_duplicates, segmentation_masks, unproject_views
 from mg_factor.grasping.antipodal import AntipodalConfig
 from mg_factor.grasping.contact_graspnet import ContactGraspNetConfig, unavailable_reason
-from mg_factor.grasping.scene import (background_points, dense_surface, depth_obstacles, grasps_for_views,
-                                      with_dense_surface)
+from mg_factor.grasping.scene import (antipodal_obstacles, antipodal_surface, background_points, depth_obstacles,
+                                      grasps_for_views)
 from mg_factor.grasping.selection import SigmaRankConfig, filter_by_sigma, rank_by_sigma
 from mg_factor.grasps import GraspFilterConfig
 from mg_factor.types import DepthMaps, Scene
@@ -66,16 +66,17 @@ def gt_depth_cloud(scene: Scene, fuse: FuseConfig = FuseConfig()) -> FusedCloud:
 
 def grasp_surface(cloud: FusedCloud, scene: Scene, depth: Optional[DepthMaps],
                   config: GraspBenchConfig = GraspBenchConfig()) -> FusedCloud:
-    """The cloud the detector works on (see ``GraspBenchConfig.surface``); sigma selections use it too."""
+    """The cloud the detector works on (see ``GraspBenchConfig.surface``; the antipodal detector also drops
+    points that another view sees through, ``mg_factor.grasping.scene.antipodal_surface``); sigma selections
+    use it too."""
     if config.surface not in ("dense", "fused"):
         raise ValueError(f"unknown grasp surface {config.surface!r}, choose 'dense' or 'fused'")
-    if depth is None or config.surface == "fused" or config.detector != "antipodal":
+    if depth is None or config.detector != "antipodal":
         return cloud
-    dense = dense_surface(depth.depth, [v.K for v in scene.views], [v.T_world_cam for v in scene.views],
-                          [v.instance_ids for v in scene.views], cloud.points, depth.sigma, depth.conf,
-                          config.generator.dense_min_conf, TABLE_PLANE, view_names=cloud.view_names,
-                          stride=config.generator.dense_stride_px)
-    return with_dense_surface(cloud, dense)
+    surf, _ = antipodal_surface(cloud, depth.depth, [v.K for v in scene.views], [v.T_world_cam for v in scene.views],
+                                [v.instance_ids for v in scene.views], TABLE_PLANE, config.generator,
+                                config.surface == "dense", depth.sigma, depth.conf)
+    return surf
 
 
 def cloud_grasps(cloud: FusedCloud, scene: Scene, config: GraspBenchConfig = GraspBenchConfig(),
@@ -84,20 +85,21 @@ def cloud_grasps(cloud: FusedCloud, scene: Scene, config: GraspBenchConfig = Gra
     dense depth maps the cloud was fused from, whose pixels are collision obstacles too (as
     ``mg-factor grasps`` does with depth/<view>.npz)."""
     Ts = [v.T_world_cam for v in scene.views]
+    Ks = [v.K for v in scene.views]
     inst = [v.instance_ids for v in scene.views]
-    obs = None
-    if depth is not None:
-        obs = depth_obstacles(depth.depth, [v.K for v in scene.views], Ts, inst, cloud.points, TABLE_PLANE)
     if config.detector == "contact-graspnet":
         from mg_factor.grasping.contact_graspnet import detect_for_views
 
+        obs = depth_obstacles(depth.depth, Ks, Ts, inst, cloud.points, TABLE_PLANE) if depth is not None else None
         # the network's table: background pixels of the same depth maps (none without them)
-        bg = (background_points(depth.depth, [v.K for v in scene.views], Ts, [np.asarray(m) == 0 for m in inst])
+        bg = (background_points(depth.depth, Ks, Ts, [np.asarray(m) == 0 for m in inst])
               if depth is not None else None)
         return detect_for_views(cloud.points, cloud.view, cloud.pixel, Ts, inst, TABLE_PLANE, bg, obs,
                                 config.contact_graspnet)
     if config.detector != "antipodal":
         raise ValueError(f"unknown detector {config.detector!r}")
+    obs = (antipodal_obstacles(depth.depth, Ks, Ts, inst, cloud.points, TABLE_PLANE, config.generator)
+           if depth is not None else None)
     return grasps_for_views(cloud.points, cloud.view, cloud.pixel, Ts, inst, TABLE_PLANE, config.generator, obs)
 
 

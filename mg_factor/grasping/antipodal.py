@@ -62,6 +62,15 @@ class AntipodalConfig:
     default, 3.0), see ``mg_factor.grasping.scene.dense_surface``."""
     dense_stride_px: int = 1
     """Every this-many-th row and column of the dense depth maps joins the grasp surface (default 1)."""
+    free_space_tol_m: float = 0.005
+    """Grasp-surface points and depth obstacles that another view sees through by more than this are dropped
+    (``mg_factor.grasping.scene.seen_through``; default 0.005; 0 = off). Flying pixels, bled edges and
+    heavy-tailed depth errors in front of a surface otherwise veto the grasps around them. Measured over
+    eight simulator families (docs/grasps.md): AB's AP 79.8 -> 91.4 (mixed 38.0 -> 91.7); 4, 6 and 10 mm
+    gave 92.4, 90.7, 88.8; a sigma-scaled tolerance lost mixed (70.9), whose sigmas are inflated."""
+    free_space_window_px: int = 3
+    """The other view's depth is the minimum over this window around the projection (default 3), so that a
+    point on a silhouette is not seen through by the background next to it."""
     friction_mu: float = 0.5
     """Friction cone of the pair test: both contact angles <= arctan(mu) (default 0.5, 26.6 degrees)."""
     max_variation_quantile: float = 0.8
@@ -131,6 +140,8 @@ def _check(config: AntipodalConfig) -> None:
         raise InputError("AntipodalConfig: n_seeds, n_approach, max_pairs_per_object, max_grasps must be >= 1")
     if c.dense_stride_px < 1:
         raise InputError("AntipodalConfig: dense_stride_px must be >= 1")
+    if not c.free_space_tol_m >= 0 or c.free_space_window_px < 1:
+        raise InputError("AntipodalConfig: free_space_tol_m must be >= 0 and free_space_window_px >= 1")
     if c.outlier_neighbors < 0 or not c.outlier_std_ratio > 0:
         raise InputError("AntipodalConfig: outlier_neighbors must be >= 0 and outlier_std_ratio > 0")
     if not 0 < c.max_variation_quantile <= 1:

@@ -21,8 +21,8 @@ import numpy as np
 
 from mg_factor.errors import InputError
 from mg_factor.grasping.antipodal import AntipodalConfig, GraspSet
-from mg_factor.grasping.scene import (background_points, dense_surface, depth_obstacles, fit_support_plane,
-                                      grasps_for_views, with_dense_surface)
+from mg_factor.grasping.scene import (antipodal_obstacles, antipodal_surface, background_points, depth_obstacles,
+                                      fit_support_plane, grasps_for_views)
 from mg_factor.io.atomic import atomic_write, write_json
 
 CONVENTIONS = ("GraspGroup rows [score, width, height, depth, R row-major (9), t (3), object_id], world frame; "
@@ -83,22 +83,21 @@ def grasps_for_folder(out_dir, config: AntipodalConfig = AntipodalConfig(),
     masks = [(np.asarray(m) == 0) if have_ids else ~np.asarray(r["valid"], bool) for m, r in zip(inst, recs)]
     bg = background_points([r["depth"] for r in recs], [r["K"] for r in recs], Ts, masks)
     plane = fit_support_plane(bg, cloud.points if len(cloud) else None)
-    obs = depth_obstacles([r["depth"] for r in recs], [r["K"] for r in recs], Ts, inst, cloud.points, plane)
+    depths, Ks = [r["depth"] for r in recs], [r["K"] for r in recs]
+    inst_or_none = inst if have_ids else []
     if detector == "contact-graspnet":
         from mg_factor.grasping.contact_graspnet import detect_for_views
 
-        gs = detect_for_views(cloud.points, cloud.view, cloud.pixel, Ts, inst if have_ids else [], plane, bg, obs)
+        obs = depth_obstacles(depths, Ks, Ts, inst, cloud.points, plane)
+        gs = detect_for_views(cloud.points, cloud.view, cloud.pixel, Ts, inst_or_none, plane, bg, obs)
     else:
-        if surface == "dense":
-            confs = [r.get("conf") for r in recs]
-            dense = dense_surface([r["depth"] for r in recs], [r["K"] for r in recs], Ts, inst if have_ids else [],
-                                  cloud.points, [r["sigma"] for r in recs],
-                                  confs if all(c is not None for c in confs) else None, config.dense_min_conf,
-                                  plane, view_names=cloud.view_names,
-                                  stride=config.dense_stride_px)
-            cloud = with_dense_surface(cloud, dense)
-        gs = grasps_for_views(cloud.points, cloud.view, cloud.pixel, Ts, inst if have_ids else [], plane, config, obs)
-        gs = GraspSet(gs.grasps, gs.messages, {**gs.stats, "surface": surface})
+        confs = [r.get("conf") for r in recs]
+        obs = antipodal_obstacles(depths, Ks, Ts, inst, cloud.points, plane, config)
+        cloud, n_seen = antipodal_surface(cloud, depths, Ks, Ts, inst_or_none, plane, config, surface == "dense",
+                                          [r["sigma"] for r in recs],
+                                          confs if all(c is not None for c in confs) else None)
+        gs = grasps_for_views(cloud.points, cloud.view, cloud.pixel, Ts, inst_or_none, plane, config, obs)
+        gs = GraspSet(gs.grasps, gs.messages, {**gs.stats, "surface": surface, "n_seen_through": n_seen})
     if plane is None:
         gs = GraspSet(gs.grasps, gs.messages + ("no support plane found in the depth maps: the table is not an "
                                                 "obstacle",), gs.stats)

@@ -10,6 +10,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 import open3d as o3d
+from scipy.ndimage import minimum_filter
 
 from mg_factor.errors import InputError
 from mg_factor.fuse import FusedCloud
@@ -175,6 +176,71 @@ def depth_obstacles(depths: Sequence[np.ndarray], Ks: Sequence[np.ndarray], T_wo
     if support_plane is not None and len(O):
         O = O[O @ support_plane[:3] + support_plane[3] > 0.005]
     return O
+
+
+def seen_through(points: np.ndarray, depths: Sequence[np.ndarray], Ks: Sequence[np.ndarray],
+                 T_world_cams: Sequence[np.ndarray], tol_m: float = 0.005, window_px: int = 3) -> np.ndarray:
+    """Per world point, the number of views that see through it: the point projects into the view and even
+    the nearest depth within ``window_px`` x ``window_px`` pixels of its projection lies more than ``tol_m``
+    beyond it. Such a point is in space that view observed as empty: a flying pixel, an edge bled onto the
+    background, a heavy-tailed depth error in front of a surface.
+
+    No evidence is no violation: outside the image, behind the camera, pixels without depth (0). A point's
+    own view does not see through it (its own depth is in the window), and the window's minimum keeps
+    silhouettes: a point on a foreground edge projects next to foreground pixels in the other view too."""
+    P = np.asarray(points, np.float64).reshape(-1, 3)
+    n = np.zeros(len(P), np.int32)
+    for d, K, T in zip(depths, Ks, T_world_cams):
+        d = np.asarray(d, np.float64)
+        near = np.where(d > 0, d, np.inf)
+        if window_px > 1:
+            near = minimum_filter(near, size=window_px, mode="nearest")
+        T = np.asarray(T, np.float64)
+        pc = (P - T[:3, 3]) @ T[:3, :3]
+        uvw = pc @ np.asarray(K, np.float64).T
+        z = pc[:, 2]
+        front = z > 1e-6
+        zs = np.where(front, uvw[:, 2], 1.0)
+        u = np.round(uvw[:, 0] / zs).astype(np.int64)
+        v = np.round(uvw[:, 1] / zs).astype(np.int64)
+        H, W = d.shape
+        idx = np.flatnonzero(front & (u >= 0) & (u < W) & (v >= 0) & (v < H))
+        seen = near[v[idx], u[idx]]
+        n[idx[np.isfinite(seen) & (seen > z[idx] + tol_m)]] += 1
+    return n
+
+
+def antipodal_surface(cloud: FusedCloud, depths: Sequence[np.ndarray], Ks: Sequence[np.ndarray],
+                      T_world_cams: Sequence[np.ndarray], instance_maps: Sequence[Optional[np.ndarray]],
+                      support_plane: Optional[np.ndarray], config: AntipodalConfig = AntipodalConfig(),
+                      dense: bool = True, sigmas: Optional[Sequence[np.ndarray]] = None,
+                      confs: Optional[Sequence[np.ndarray]] = None) -> tuple[FusedCloud, int]:
+    """(grasp surface, number of its points dropped as seen through) for the antipodal generator.
+
+    The surface is the fused cloud, followed (``dense``) by the dense depth's object pixels
+    (``dense_surface``); then every point that another view sees through by more than
+    ``config.free_space_tol_m`` is dropped (``seen_through``; off at 0)."""
+    surf = cloud
+    if dense:
+        d = dense_surface(depths, Ks, T_world_cams, instance_maps, cloud.points, sigmas, confs,
+                          config.dense_min_conf, support_plane, view_names=cloud.view_names,
+                          stride=config.dense_stride_px)
+        surf = with_dense_surface(cloud, d)
+    if config.free_space_tol_m <= 0 or len(surf) == 0:
+        return surf, 0
+    keep = seen_through(surf.points, depths, Ks, T_world_cams, config.free_space_tol_m,
+                        config.free_space_window_px) == 0
+    return surf.subset(keep), int(np.count_nonzero(~keep))
+
+
+def antipodal_obstacles(depths: Sequence[np.ndarray], Ks: Sequence[np.ndarray], T_world_cams: Sequence[np.ndarray],
+                        instance_maps: Sequence[Optional[np.ndarray]], cloud_points: np.ndarray,
+                        support_plane: Optional[np.ndarray], config: AntipodalConfig = AntipodalConfig()) -> np.ndarray:
+    """``depth_obstacles`` less the points another view sees through (as ``antipodal_surface``)."""
+    O = depth_obstacles(depths, Ks, T_world_cams, instance_maps, cloud_points, support_plane)
+    if config.free_space_tol_m <= 0 or len(O) == 0:
+        return O
+    return O[seen_through(O, depths, Ks, T_world_cams, config.free_space_tol_m, config.free_space_window_px) == 0]
 
 
 def grasps_for_views(points: np.ndarray, view: np.ndarray, pixel: np.ndarray,
