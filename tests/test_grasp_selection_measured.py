@@ -2,8 +2,8 @@
 
 Synthetic scenes with exact meshes, 5 views, the AB cloud (triangulated scale + refinement) of
 ``mg-factor demo``; grasps from the antipodal generator, scored by GraspNet-1Billion's procedure
-(``SceneGraspEvaluator``). Two families x two seeds (smooth, flat_descriptors; seeds 0-1): the full table
-over eight families and seeds 0-2 comes from ``bench/measure_grasps.py`` (docs/grasps.md).
+(``SceneGraspEvaluator``). Three families x two seeds (smooth, flat_descriptors, heavy_tail; seeds 0-1): the
+full table over eight families and seeds 0-4 comes from ``bench/measure_grasps.py`` (docs/grasps.md).
 """
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-FAMILIES = ("smooth", "flat_descriptors")
+FAMILIES = ("smooth", "flat_descriptors", "heavy_tail")
 SEEDS = (0, 1)
 
 
@@ -53,31 +53,36 @@ def measured():
 @pytest.mark.slow
 def test_support_ranking_raises_precision_and_never_lowers_ap(measured):
     """Ranking by sigma-weighted support (the default ``SigmaRankConfig``), measured on the dense grasp
-    surface: AP +2.2 (smooth) and +7.6 (flat_descriptors), precision@10 +0.0 (already 100) and +5.8."""
+    surface with the free-space test: AP +1.7 (smooth), +1.0 (flat_descriptors), +1.7 (heavy_tail);
+    precision@10 +0.0, +0.0 (both already 100) and +5.0."""
     # the README's figures (AP, precision@10)
-    np.testing.assert_allclose(measured["smooth"]["plain"], [92.5, 100.0], atol=1.0)
-    np.testing.assert_allclose(measured["smooth"]["ranked"], [94.7, 100.0], atol=1.0)
-    np.testing.assert_allclose(measured["flat_descriptors"]["plain"], [85.9, 94.2], atol=1.0)
-    np.testing.assert_allclose(measured["flat_descriptors"]["ranked"], [93.5, 100.0], atol=1.0)
+    np.testing.assert_allclose(measured["smooth"]["plain"], [93.7, 100.0], atol=1.0)
+    np.testing.assert_allclose(measured["smooth"]["ranked"], [95.4, 100.0], atol=1.0)
+    np.testing.assert_allclose(measured["flat_descriptors"]["plain"], [92.9, 100.0], atol=1.0)
+    np.testing.assert_allclose(measured["flat_descriptors"]["ranked"], [93.9, 100.0], atol=1.0)
+    np.testing.assert_allclose(measured["heavy_tail"]["plain"], [83.9, 80.0], atol=1.0)
+    np.testing.assert_allclose(measured["heavy_tail"]["ranked"], [85.6, 85.0], atol=1.0)
     d = {f: measured[f]["ranked"] - measured[f]["plain"] for f in FAMILIES}
-    assert d["smooth"][0] > 1.5 and d["flat_descriptors"][0] > 6.0
-    assert d["smooth"][1] >= 0.0 and d["flat_descriptors"][1] > 4.5
-    assert min(x[0] for x in d.values()) >= -1.0
+    assert min(x[0] for x in d.values()) >= -1.0            # issue 12: never lowers AP by more than 1 point
+    assert d["heavy_tail"][1] >= 4.5
+    assert min(x[1] for x in d.values()) >= 0.0
 
 
 @pytest.mark.slow
 def test_default_filter_does_not_lower_ap(measured):
     """The default filter (20 points in the closing region, contact sigma <= 0.1 m) changes AP by less than
-    1 point (measured 0.0 on both: on the dense grasp surface it rejects none of these grasps); the former
-    5 mm contact bound lowered it (docs/grasps.md)."""
+    1 point (measured 0.0 on all three: on the dense grasp surface it rejects none of these grasps); the
+    former 5 mm contact bound lowered it (docs/grasps.md)."""
     for f in FAMILIES:
         assert abs(measured[f]["filtered"][0] - measured[f]["plain"][0]) < 1.0
 
 
 @pytest.mark.slow
 def test_ab_cloud_ap_against_ground_truth_cloud(measured):
-    """AB / ground-truth-cloud AP, measured 0.94 (smooth) and 0.87 (flat_descriptors) on the dense grasp
-    surface (0.88 and 0.78 on the fused cloud alone, before it): issue 12's 0.9 holds on smooth only."""
+    """AB / ground-truth-cloud AP, measured 0.95 (smooth), 0.94 (flat_descriptors) and 0.85 (heavy_tail) with
+    the free-space test; smooth and flat_descriptors were 0.94 and 0.87 before it, 0.88 and 0.78 on the
+    fused cloud alone."""
     ratio = {f: measured[f]["plain"][0] / measured[f]["gt"][0] for f in FAMILIES}
-    assert ratio["smooth"] == pytest.approx(0.94, abs=0.03)
-    assert ratio["flat_descriptors"] == pytest.approx(0.87, abs=0.03)
+    assert ratio["smooth"] == pytest.approx(0.95, abs=0.03)
+    assert ratio["flat_descriptors"] == pytest.approx(0.94, abs=0.03)
+    assert ratio["heavy_tail"] == pytest.approx(0.85, abs=0.03)

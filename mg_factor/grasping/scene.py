@@ -190,23 +190,25 @@ def seen_through(points: np.ndarray, depths: Sequence[np.ndarray], Ks: Sequence[
     silhouettes: a point on a foreground edge projects next to foreground pixels in the other view too."""
     P = np.asarray(points, np.float64).reshape(-1, 3)
     n = np.zeros(len(P), np.int32)
+    # 3 x N float32: one BLAS product per view (N x 3 products are 2-4x slower); float32 is sub-micron here
+    Pt = np.ascontiguousarray(P.T, dtype=np.float32)
     for d, K, T in zip(depths, Ks, T_world_cams):
-        d = np.asarray(d, np.float64)
-        near = np.where(d > 0, d, np.inf)
+        d = np.asarray(d, np.float32)
+        near = np.where(d > 0, d, np.float32(np.inf))
         if window_px > 1:
             near = minimum_filter(near, size=window_px, mode="nearest")
-        T = np.asarray(T, np.float64)
-        pc = (P - T[:3, 3]) @ T[:3, :3]
-        uvw = pc @ np.asarray(K, np.float64).T
-        z = pc[:, 2]
-        front = z > 1e-6
-        zs = np.where(front, uvw[:, 2], 1.0)
-        u = np.round(uvw[:, 0] / zs).astype(np.int64)
-        v = np.round(uvw[:, 1] / zs).astype(np.int64)
+        K, T = np.asarray(K, np.float64), np.asarray(T, np.float64)
+        if not np.allclose(K[2], [0.0, 0.0, 1.0]):
+            raise InputError(f"seen_through: intrinsics must have last row (0, 0, 1), got {K[2].tolist()}")
+        M = K @ T[:3, :3].T                                   # world -> (u z, v z, z)
+        uvw = M.astype(np.float32) @ Pt - (M @ T[:3, 3]).astype(np.float32)[:, None]
+        z = uvw[2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u, v = uvw[0] / z + 0.5, uvw[1] / z + 0.5          # + 0.5 then truncation: nearest pixel
         H, W = d.shape
-        idx = np.flatnonzero(front & (u >= 0) & (u < W) & (v >= 0) & (v < H))
-        seen = near[v[idx], u[idx]]
-        n[idx[np.isfinite(seen) & (seen > z[idx] + tol_m)]] += 1
+        idx = np.flatnonzero((z > 1e-6) & (u >= 0) & (u < W) & (v >= 0) & (v < H))
+        seen = near[v[idx].astype(np.int64), u[idx].astype(np.int64)]
+        n[idx[seen > z[idx] + np.float32(tol_m)]] += 1
     return n
 
 
