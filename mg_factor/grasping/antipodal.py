@@ -231,11 +231,17 @@ def _thin_pairs(P: np.ndarray, pairs: list, config: AntipodalConfig) -> list:
     return [pairs[b] for b in best]
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis (np.cross costs ~0.3 ms per call on these tiny arrays)."""
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+
+
 def _orthonormal(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     ref = np.array([0.0, 0.0, 1.0]) if abs(y[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    u = np.cross(y, ref)
+    u = _cross(y, ref)
     u /= np.linalg.norm(u)
-    return u, np.cross(y, u)
+    return u, _cross(y, u)
 
 
 def _grasps_for_pair(p1, p2, alpha, obj_id, tree_all: cKDTree, P_all: np.ndarray, plane, config: AntipodalConfig):
@@ -255,36 +261,41 @@ def _grasps_for_pair(p1, p2, alpha, obj_id, tree_all: cKDTree, P_all: np.ndarray
         X = X[X @ up < 0.5]                                                   # from below: always in the table
         if len(X) == 0:
             return []
-    Z = np.cross(X, y)
+    Z = _cross(X, np.broadcast_to(y, X.shape))
     R = np.stack([X, np.broadcast_to(y, X.shape), Z], axis=2)                # K x 3 x 3, columns x, y, z
     dmax = max(geom.depths)
     reach = np.sqrt((dmax + geom.depth_base + geom.finger_width) ** 2 + (width / 2 + geom.finger_width) ** 2
                     + (geom.height / 2) ** 2)
     idx = tree_all.query_ball_point(c, reach + 1e-6)
-    # gripper axes, origin c; float32 halves the memory traffic of the K x D x L tests below
-    Q = np.matmul((P_all[idx] - c).astype(np.float32)[None], R.astype(np.float32))  # K x L x 3
-    # With t = c - d x the gripper x coordinate is x' + d, so every box is an interval of x' that depends on
-    # d alone: evaluate all depths at once (K approaches x D depths x L points).
     fw, db, w2 = geom.finger_width, geom.depth_base, width / 2
-    xq, yq, zq = Q[..., 0], Q[..., 1], Q[..., 2]
-    zin = np.abs(zq) < geom.height / 2
-    finger = zin & (np.abs(yq) > w2) & (np.abs(yq) < w2 + fw)
-    band = zin & (np.abs(yq) < w2 + fw)
-    inner_band = zin & (np.abs(yq) <= w2)
+    # gripper coordinates with origin c, float32. y is shared by all approaches: every box lies in the band
+    # |y| < w/2 + fw, and only (approach, point) pairs inside the boxes' height |z| < h/2 are kept, so the
+    # depth tests below run on those pairs alone (with t = c - d x the gripper x coordinate is x' + d, so
+    # every box is an interval of x' that depends on d alone).
+    Dp = (P_all[idx] - c).astype(np.float32)
+    yq = Dp @ y.astype(np.float32)
+    band = np.abs(yq) < w2 + fw
+    Dp, yq = Dp[band], yq[band]
+    k_i, l_i = np.nonzero(np.abs(Z.astype(np.float32) @ Dp.T) < geom.height / 2)
+    x = np.einsum("ij,ij->i", Dp[l_i], X.astype(np.float32)[k_i])
+    ya = np.abs(yq[l_i])
+    finger, inner = ya > w2, ya <= w2
+    K = len(X)
     depths = np.asarray(sorted(geom.depths))
-    lo = -(depths + db)[None, :, None]                                        # 1 x D x 1
-    xa = xq[:, None, :]
-    lo = lo.astype(np.float32)
-    in_x = (xa > lo) & (xa < 0)
-    n_col = (np.count_nonzero(in_x & finger[:, None, :], axis=2)
-             + np.count_nonzero((xa > lo - fw) & (xa < lo) & band[:, None, :], axis=2))
-    n_in = np.count_nonzero(in_x & inner_band[:, None, :], axis=2)
-    ok = (n_col < config.collision_points) & (n_in >= config.min_points)     # K x D
+    ok = np.zeros((K, len(depths)), bool)
+    for n, d in enumerate(depths):
+        lo = np.float32(-(d + db))
+        in_x = (x > lo) & (x < 0)
+        n_col = (np.bincount(k_i[in_x & finger], minlength=K)
+                 + np.bincount(k_i[(x > lo - np.float32(fw)) & (x < lo)], minlength=K))
+        n_in = np.bincount(k_i[in_x & inner], minlength=K)
+        ok[:, n] = (n_col < config.collision_points) & (n_in >= config.min_points)
     if up is not None:
         corners = np.stack([box_corners(width, d, geom) for d in depths])    # D x 24 x 3 (gripper frame)
-        # world corner = R (corner) + c - d x  ->  height above the plane
-        h = (np.einsum("dnj,kij,i->kdn", corners, R, up) + (c @ up + plane[3])
-             - depths[None, :, None] * (R[:, :, 0] @ up)[:, None, None])
+        # world corner = R (corner) + c - d x  ->  height above the plane = corner . (R^T up) + ...
+        g = np.einsum("kij,i->kj", R, up)
+        h = (np.einsum("dnj,kj->kdn", corners, g) + (c @ up + plane[3])
+             - depths[None, :, None] * g[:, 0][:, None, None])
         ok &= h.min(axis=2) >= config.plane_clearance_m
     rows = []
     base_score = 1.0 - np.tan(alpha) / config.friction_mu
