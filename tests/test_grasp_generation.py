@@ -433,8 +433,8 @@ def test_seen_through_counts_the_views_that_observe_free_space():
                   [0.0, 0.0, 0.40],                                # behind the wall: occluded, not evidence
                   [1.0, 0.0, 0.25],                                # outside the image
                   [0.0, 0.0, -0.1],                                # behind the camera
-                  [0.15 * 0.25 / 0.3 * 1.5, 0.0, 0.25]])           # projects onto the pixels without depth
-    assert (P[5, 0] / P[5, 2]) * 50 + 30 > 40
+                  [0.1, 0.0, 0.25]])                               # projects onto the pixels without depth
+    assert 42 < (P[5, 0] / P[5, 2]) * 50 + 30 < 58
     np.testing.assert_array_equal(seen_through(P, [d], [K], [T]), [1, 0, 0, 0, 0, 0])
     np.testing.assert_array_equal(seen_through(P, [d, d], [K, K], [T, T]), [2, 0, 0, 0, 0, 0])
     # a silhouette: foreground at 0.2 m on columns < 30; a point on the foreground's edge, projecting onto

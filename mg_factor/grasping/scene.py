@@ -208,7 +208,7 @@ def seen_through(points: np.ndarray, depths: Sequence[np.ndarray], Ks: Sequence[
         H, W = d.shape
         idx = np.flatnonzero((z > 1e-6) & (u >= 0) & (u < W) & (v >= 0) & (v < H))
         seen = near[v[idx].astype(np.int64), u[idx].astype(np.int64)]
-        n[idx[seen > z[idx] + np.float32(tol_m)]] += 1
+        n[idx[np.isfinite(seen) & (seen > z[idx] + np.float32(tol_m))]] += 1   # inf: no depth there
     return n
 
 
