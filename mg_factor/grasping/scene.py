@@ -8,9 +8,9 @@ from __future__ import annotations
 
 from typing import Optional, Sequence
 
+import cv2
 import numpy as np
 import open3d as o3d
-from scipy.ndimage import minimum_filter
 
 from mg_factor.errors import InputError
 from mg_factor.fuse import FusedCloud
@@ -190,25 +190,26 @@ def seen_through(points: np.ndarray, depths: Sequence[np.ndarray], Ks: Sequence[
     silhouettes: a point on a foreground edge projects next to foreground pixels in the other view too."""
     P = np.asarray(points, np.float64).reshape(-1, 3)
     n = np.zeros(len(P), np.int32)
-    # 3 x N float32: one BLAS product per view (N x 3 products are 2-4x slower); float32 is sub-micron here
-    Pt = np.ascontiguousarray(P.T, dtype=np.float32)
+    Pt = np.ascontiguousarray(P.T)                            # 3 x N: one BLAS product per view (N x 3: 2x slower)
     for d, K, T in zip(depths, Ks, T_world_cams):
         d = np.asarray(d, np.float32)
         near = np.where(d > 0, d, np.float32(np.inf))
         if window_px > 1:
-            near = minimum_filter(near, size=window_px, mode="nearest")
+            # OpenCV's erosion is the window minimum (replicated border), 20x faster than scipy's here
+            near = cv2.erode(near, np.ones((window_px, window_px), np.uint8), borderType=cv2.BORDER_REPLICATE)
         K, T = np.asarray(K, np.float64), np.asarray(T, np.float64)
         if not np.allclose(K[2], [0.0, 0.0, 1.0]):
             raise InputError(f"seen_through: intrinsics must have last row (0, 0, 1), got {K[2].tolist()}")
         M = K @ T[:3, :3].T                                   # world -> (u z, v z, z)
-        uvw = M.astype(np.float32) @ Pt - (M @ T[:3, 3]).astype(np.float32)[:, None]
+        uvw = M @ Pt - (M @ T[:3, 3])[:, None]
         z = uvw[2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u, v = uvw[0] / z + 0.5, uvw[1] / z + 0.5          # + 0.5 then truncation: nearest pixel
+        front = z > 1e-6
+        zs = np.where(front, z, 1.0)
+        u, v = np.round(uvw[0] / zs).astype(np.int64), np.round(uvw[1] / zs).astype(np.int64)
         H, W = d.shape
-        idx = np.flatnonzero((z > 1e-6) & (u >= 0) & (u < W) & (v >= 0) & (v < H))
-        seen = near[v[idx].astype(np.int64), u[idx].astype(np.int64)]
-        n[idx[np.isfinite(seen) & (seen > z[idx] + np.float32(tol_m))]] += 1   # inf: no depth there
+        idx = np.flatnonzero(front & (u >= 0) & (u < W) & (v >= 0) & (v < H))
+        seen = near[v[idx], u[idx]]
+        n[idx[np.isfinite(seen) & (seen > z[idx] + tol_m)]] += 1   # inf: no depth there
     return n
 
 
