@@ -26,7 +26,6 @@ does **not** enter ``score``; ``mg_factor.grasping.selection`` ranks or filters 
 from __future__ import annotations
 
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -114,9 +113,6 @@ class AntipodalConfig:
     """Objects with fewer working-cloud points get no grasps (a message says so) (default 20)."""
     seed: int = 0
     """Seed of the seed-point draw (deterministic output)."""
-    workers: int = 2
-    """Threads that place the gripper on the antipodal pairs (default 2, the cores of the machine the speed
-    goal is set on; 1 = no threads). The output is the same for any value."""
     gripper: GripperGeometry = field(default_factory=GripperGeometry)
     """GraspNet gripper geometry."""
 
@@ -140,8 +136,6 @@ def _check(config: AntipodalConfig) -> None:
     c = config
     if not (c.voxel_m > 0 and c.normal_radius_m > 0 and c.friction_mu > 0 and c.line_radius_m > 0):
         raise InputError("AntipodalConfig: voxel_m, normal_radius_m, friction_mu, line_radius_m must be > 0")
-    if c.workers < 1:
-        raise InputError("AntipodalConfig: workers must be >= 1")
     if c.n_seeds < 1 or c.n_approach < 1 or c.max_pairs_per_object < 1 or c.max_grasps < 1:
         raise InputError("AntipodalConfig: n_seeds, n_approach, max_pairs_per_object, max_grasps must be >= 1")
     if c.dense_stride_px < 1:
@@ -414,15 +408,8 @@ def generate_grasps(points: np.ndarray, object_ids: Optional[np.ndarray] = None,
         n_obj_pairs[o] = len(pairs)
         tasks += [(o, Po[i], Po[j], alpha) for i, j, alpha in pairs]
 
-    def place(task):
-        return _grasps_for_pair(task[1], task[2], task[3], task[0], tree_all, P_obs, support_plane, config)
-
-    if config.workers > 1 and len(tasks) > 1:
-        # numpy and the k-d tree release the GIL; map keeps the task order, so the output is the same
-        with ThreadPoolExecutor(config.workers) as pool:
-            placed = list(pool.map(place, tasks))
-    else:
-        placed = [place(t) for t in tasks]
+    # (two threads over the tasks measured 5 % faster on 2 cores, at 1.4x the CPU time: not kept)
+    placed = [_grasps_for_pair(p1, p2, alpha, o, tree_all, P_obs, support_plane, config) for o, p1, p2, alpha in tasks]
     by_object: dict = {o: [] for o in n_obj_pairs}
     for task, r in zip(tasks, placed):
         by_object[task[0]] += r
