@@ -64,10 +64,18 @@ def _pipeline_config(args):
     from mg_factor.config import PipelineConfig
 
     cfg = PipelineConfig()
+    if getattr(args, "free_space_mm", None):
+        cfg = replace(cfg, fuse=replace(cfg.fuse, free_space_tol_m=args.free_space_mm / 1000.0))
     if getattr(args, "pose_sigma", None):
         rot_deg, trans_mm = args.pose_sigma
         cfg = replace(cfg, refine=replace(cfg.refine, pose_sigma=(math.radians(rot_deg), trans_mm / 1000.0)))
     return cfg
+
+
+def _add_free_space(parser) -> None:
+    parser.add_argument("--free-space-mm", type=float_in(0, 1000, lo_open=True), default=None, metavar="MM",
+                        help="drop fused pixels that another view sees through by more than MM (e.g. 5: flying "
+                             "pixels, bled edges; README 'Fused cloud: free-space test'); default: off")
 
 
 def _add_pose_sigma(parser) -> None:
@@ -347,6 +355,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="per-view scale estimator (default: median)")
     d.add_argument("--quiet", action="store_true", help="no progress lines")
     _add_pose_sigma(d)
+    _add_free_space(d)
     d.add_argument("--grasps", action="store_true", help="also write antipodal grasps (grasps.npy, grasps.json; "
                    "see `mg-factor grasps`)")
     add_output_options(d)
@@ -447,6 +456,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run even when the up-front estimate exceeds 30 min or 75%% of the memory")
     r.add_argument("--quiet", action="store_true", help="no progress lines")
     _add_pose_sigma(r)
+    _add_free_space(r)
     r.add_argument("--grasps", action="store_true", help="also write antipodal grasps (grasps.npy, grasps.json; "
                    "see `mg-factor grasps`)")
     add_output_options(r)

@@ -48,6 +48,13 @@ class FuseConfig:
     the unmerged observations of all views (``filter_before_merge``), like the paper's concatenated cloud.
     At 512x288 a surface 0.5 m away imaged per pixel gives ~2000 observations per view in a 3 cm disc, and
     even the 4 px matching grid ~150, so 60 removes isolated clusters and thin slivers only."""
+    free_space_tol_m: float = 0.0
+    """Drop the fused points that another view sees through by more than this, metres (0 = off, the
+    default; ``mg_factor.geometry.seen_through``, 3 x 3 window): flying pixels, bled edges and heavy-tailed
+    errors in front of a surface. The last step, on the merged points (on the unmerged observations, before
+    the radius filter, smooth seed 0 gave Chamfer 1.76 mm instead of 1.69). Measured with 5 mm on the AB
+    clouds of seeds 0-2 (README "Fused cloud: free-space test"); off by default until the figures pinned in
+    the tests are re-measured with it."""
     merge_voxel_m: float = 0.002
     """Edge of the voxel grid on which duplicate observations of one surface are merged, metres (default
     0.002, about two pixel footprints at 512x288 and 0.5 m). 0 disables merging (plain concatenation)."""
@@ -155,8 +162,8 @@ def _check_config(c: FuseConfig) -> None:
         raise InputError(f"FuseConfig.sigma_merge is '{c.sigma_merge}', choose from {SIGMA_MERGE_MODES}")
     if not c.radius_m > 0:
         raise InputError(f"FuseConfig.radius_m must be > 0, got {c.radius_m}")
-    if c.n_min < 0 or c.merge_voxel_m < 0 or c.match_dilate_px < 0:
-        raise InputError("FuseConfig: n_min, merge_voxel_m and match_dilate_px must be >= 0")
+    if c.n_min < 0 or c.merge_voxel_m < 0 or c.match_dilate_px < 0 or not c.free_space_tol_m >= 0:
+        raise InputError("FuseConfig: n_min, merge_voxel_m, match_dilate_px and free_space_tol_m must be >= 0")
 
 
 # --------------------------------------------------------------------------- masks
@@ -423,9 +430,17 @@ def fuse(scene: Scene, depth: DepthMaps, matches: Sequence[Correspondences],
     cloud = unproject_views(scene, depth, V)
     if config.filter_before_merge:
         cloud = radius_filter(cloud, config.radius_m, config.n_min)
-        return merge_duplicates(cloud, config.merge_voxel_m, config.sigma_merge)
-    cloud = merge_duplicates(cloud, config.merge_voxel_m, config.sigma_merge)
-    return radius_filter(cloud, config.radius_m, config.n_min)
+        cloud = merge_duplicates(cloud, config.merge_voxel_m, config.sigma_merge)
+    else:
+        cloud = radius_filter(merge_duplicates(cloud, config.merge_voxel_m, config.sigma_merge), config.radius_m,
+                              config.n_min)
+    if config.free_space_tol_m > 0:
+        from mg_factor.geometry import seen_through
+
+        seen = seen_through(cloud.points, depth.depth, [v.K for v in scene.views],
+                            [v.T_world_cam for v in scene.views], config.free_space_tol_m)
+        cloud = cloud.subset(seen == 0)
+    return cloud
 
 
 GT_VOXEL_M = 0.002

@@ -1,12 +1,17 @@
-"""Camera geometry shared by every module: pixel rays (K^-1), the look-at camera pose and the fundamental
-matrix of two posed views.
+"""Camera geometry shared by every module: pixel rays (K^-1), the look-at camera pose, the fundamental
+matrix of two posed views, and the free-space test of points against posed depth maps (``seen_through``).
 
 One place for each, so that the skew term of K and the OpenCV axis convention (x right, y down, z forward)
-are written once. Depends on numpy only (``mg_factor.types`` builds on it, not the other way round).
+are written once. Depends on numpy (and OpenCV inside ``seen_through``); ``mg_factor.types`` builds on
+it, not the other way round.
 """
 from __future__ import annotations
 
+from typing import Sequence
+
 import numpy as np
+
+from mg_factor.errors import InputError
 
 
 def pixel_rays(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -55,3 +60,40 @@ def epipolar_distance(F: np.ndarray, x_a: np.ndarray, x_b: np.ndarray) -> np.nda
     """Distance of the pixels x_b (N x 2) to the epipolar lines F x_a of the pixels x_a (N x 2), pixels."""
     l = np.c_[x_a, np.ones(len(x_a))] @ F.T
     return np.abs(np.sum(l[:, :2] * x_b, 1) + l[:, 2]) / np.maximum(np.linalg.norm(l[:, :2], axis=1), 1e-12)
+
+
+def seen_through(points: np.ndarray, depths: Sequence[np.ndarray], Ks: Sequence[np.ndarray],
+                 T_world_cams: Sequence[np.ndarray], tol_m: float = 0.005, window_px: int = 3) -> np.ndarray:
+    """Per world point, the number of views that see through it: the point projects into the view and even
+    the nearest depth within ``window_px`` x ``window_px`` pixels of its projection lies more than ``tol_m``
+    beyond it. Such a point is in space that view observed as empty: a flying pixel, an edge bled onto the
+    background, a heavy-tailed depth error in front of a surface.
+
+    No evidence is no violation: outside the image, behind the camera, pixels without depth (0). A point's
+    own view does not see through it (its own depth is in the window), and the window's minimum keeps
+    silhouettes: a point on a foreground edge projects next to foreground pixels in the other view too."""
+    import cv2
+
+    P = np.asarray(points, np.float64).reshape(-1, 3)
+    n = np.zeros(len(P), np.int32)
+    Pt = np.ascontiguousarray(P.T)                            # 3 x N: one BLAS product per view (N x 3: 2x slower)
+    for d, K, T in zip(depths, Ks, T_world_cams):
+        d = np.asarray(d, np.float32)
+        near = np.where(d > 0, d, np.float32(np.inf))
+        if window_px > 1:
+            # OpenCV's erosion is the window minimum (replicated border), 20x faster than scipy's here
+            near = cv2.erode(near, np.ones((window_px, window_px), np.uint8), borderType=cv2.BORDER_REPLICATE)
+        K, T = np.asarray(K, np.float64), np.asarray(T, np.float64)
+        if not np.allclose(K[2], [0.0, 0.0, 1.0]):
+            raise InputError(f"seen_through: intrinsics must have last row (0, 0, 1), got {K[2].tolist()}")
+        M = K @ T[:3, :3].T                                   # world -> (u z, v z, z)
+        uvw = M @ Pt - (M @ T[:3, 3])[:, None]
+        z = uvw[2]
+        front = z > 1e-6
+        zs = np.where(front, z, 1.0)
+        u, v = np.round(uvw[0] / zs).astype(np.int64), np.round(uvw[1] / zs).astype(np.int64)
+        H, W = d.shape
+        idx = np.flatnonzero(front & (u >= 0) & (u < W) & (v >= 0) & (v < H))
+        seen = near[v[idx], u[idx]]
+        n[idx[np.isfinite(seen) & (seen > z[idx] + tol_m)]] += 1   # inf: no depth there
+    return n

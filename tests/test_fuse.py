@@ -396,3 +396,29 @@ def test_dilated_pixels_need_an_estimate_when_sigma_is_given(scene):
         assert added.any() and (added & (sig[k] == 0)).any()
         assert not (V_sig[k] & ~M0[k] & (sig[k] == 0)).any()
         assert np.array_equal(V_plain[k], M2[k] & V_plain[k])
+
+
+def test_free_space_test_drops_a_dense_phantom_that_the_radius_filter_keeps(scene, matches):
+    """A 12 x 12 pixel block of view 0's box pixels pulled 2 cm towards its camera: dense enough for the radius
+    filter, but the other views see the box behind it, so ``FuseConfig.free_space_tol_m`` drops it. On the
+    exact depth the test drops nothing."""
+    depth_maps = [v.depth.copy() for v in scene.views]
+    M = correspondence_masks(matches, len(scene), HW)[0]
+    rows, cols = np.nonzero((scene.views[0].instance_ids > 0) & M)
+    r0, c0 = int(np.median(rows)), int(np.median(cols))
+    block = (slice(r0 - 6, r0 + 6), slice(c0 - 6, c0 + 6))
+    assert np.all(scene.views[0].instance_ids[block] > 0)
+    depth_maps[0][block] -= 0.02
+    conf = tuple(np.full(HW, 5.0, np.float32) for _ in scene.views)
+    depth = DepthMaps(tuple(depth_maps), conf)
+    ref = gt_cloud(scene, FuseConfig())
+    off_surface = lambda c: int(np.count_nonzero(nn_distances(c.points, ref) > 0.01))
+    kept = fuse(scene, depth, matches, FuseConfig())
+    cleaned = fuse(scene, depth, matches, FuseConfig(free_space_tol_m=0.005))
+    assert off_surface(kept) >= 60
+    assert off_surface(cleaned) == 0
+    assert len(kept) - len(cleaned) <= 2 * 144                       # the block (and its merged duplicates) only
+    exact = exact_depth(scene)
+    assert len(fuse(scene, exact, matches, FuseConfig(free_space_tol_m=0.005))) == len(fuse(scene, exact, matches))
+    with pytest.raises(InputError, match="free_space_tol_m"):
+        fuse(scene, exact, matches, FuseConfig(free_space_tol_m=-1.0))

@@ -424,7 +424,7 @@ def _wall_view(depth_m=0.3, hw=(40, 60), f=50.0):
 
 
 def test_seen_through_counts_the_views_that_observe_free_space():
-    from mg_factor.grasping.scene import seen_through
+    from mg_factor.geometry import seen_through
 
     d, K, T = _wall_view()
     d[:, 40:] = 0.0                                                # no depth on the right: no evidence
@@ -448,7 +448,8 @@ def test_seen_through_counts_the_views_that_observe_free_space():
 def test_exact_depth_is_never_seen_through():
     """Every pixel of the exact depth maps of a synthetic scene, unprojected, is seen through by no view."""
     from mg_factor.datasets.synthetic import SyntheticSceneConfig, make_tabletop_scene
-    from mg_factor.grasping.scene import background_points, seen_through
+    from mg_factor.geometry import seen_through
+    from mg_factor.grasping.scene import background_points
 
     sc = make_tabletop_scene(3, SyntheticSceneConfig(n_views=4, width=128, height=72)).scene
     depths, Ks, Ts = [v.depth for v in sc.views], [v.K for v in sc.views], [v.T_world_cam for v in sc.views]

@@ -66,8 +66,8 @@ class AntipodalConfig:
     """Grasp-surface points and depth obstacles that another view sees through by more than this are dropped
     (``mg_factor.grasping.scene.seen_through``; default 0.005; 0 = off). Flying pixels, bled edges and
     heavy-tailed depth errors in front of a surface otherwise veto the grasps around them. Measured over
-    eight simulator families (docs/grasps.md): AB's AP 79.8 -> 91.4 (mixed 38.0 -> 91.7); 4, 6 and 10 mm
-    gave 92.4, 90.7, 88.8; a sigma-scaled tolerance lost mixed (70.9), whose sigmas are inflated."""
+    eight simulator families, seeds 0-2 (docs/grasps.md): AB's AP 79.8 -> 91.4 (mixed 38.0 -> 91.7); 4, 6
+    and 10 mm gave 92.4, 90.7, 88.8; a sigma-scaled tolerance lost mixed (70.9), whose sigmas are inflated."""
     free_space_window_px: int = 3
     """The other view's depth is the minimum over this window around the projection (default 3), so that a
     point on a silhouette is not seen through by the background next to it."""

@@ -8,13 +8,12 @@ from __future__ import annotations
 
 from typing import Optional, Sequence
 
-import cv2
 import numpy as np
 import open3d as o3d
 
 from mg_factor.errors import InputError
 from mg_factor.fuse import FusedCloud
-from mg_factor.geometry import pixel_rays
+from mg_factor.geometry import pixel_rays, seen_through
 from mg_factor.grasping.antipodal import AntipodalConfig, GraspSet, generate_grasps
 
 
@@ -176,41 +175,6 @@ def depth_obstacles(depths: Sequence[np.ndarray], Ks: Sequence[np.ndarray], T_wo
     if support_plane is not None and len(O):
         O = O[O @ support_plane[:3] + support_plane[3] > 0.005]
     return O
-
-
-def seen_through(points: np.ndarray, depths: Sequence[np.ndarray], Ks: Sequence[np.ndarray],
-                 T_world_cams: Sequence[np.ndarray], tol_m: float = 0.005, window_px: int = 3) -> np.ndarray:
-    """Per world point, the number of views that see through it: the point projects into the view and even
-    the nearest depth within ``window_px`` x ``window_px`` pixels of its projection lies more than ``tol_m``
-    beyond it. Such a point is in space that view observed as empty: a flying pixel, an edge bled onto the
-    background, a heavy-tailed depth error in front of a surface.
-
-    No evidence is no violation: outside the image, behind the camera, pixels without depth (0). A point's
-    own view does not see through it (its own depth is in the window), and the window's minimum keeps
-    silhouettes: a point on a foreground edge projects next to foreground pixels in the other view too."""
-    P = np.asarray(points, np.float64).reshape(-1, 3)
-    n = np.zeros(len(P), np.int32)
-    Pt = np.ascontiguousarray(P.T)                            # 3 x N: one BLAS product per view (N x 3: 2x slower)
-    for d, K, T in zip(depths, Ks, T_world_cams):
-        d = np.asarray(d, np.float32)
-        near = np.where(d > 0, d, np.float32(np.inf))
-        if window_px > 1:
-            # OpenCV's erosion is the window minimum (replicated border), 20x faster than scipy's here
-            near = cv2.erode(near, np.ones((window_px, window_px), np.uint8), borderType=cv2.BORDER_REPLICATE)
-        K, T = np.asarray(K, np.float64), np.asarray(T, np.float64)
-        if not np.allclose(K[2], [0.0, 0.0, 1.0]):
-            raise InputError(f"seen_through: intrinsics must have last row (0, 0, 1), got {K[2].tolist()}")
-        M = K @ T[:3, :3].T                                   # world -> (u z, v z, z)
-        uvw = M @ Pt - (M @ T[:3, 3])[:, None]
-        z = uvw[2]
-        front = z > 1e-6
-        zs = np.where(front, z, 1.0)
-        u, v = np.round(uvw[0] / zs).astype(np.int64), np.round(uvw[1] / zs).astype(np.int64)
-        H, W = d.shape
-        idx = np.flatnonzero(front & (u >= 0) & (u < W) & (v >= 0) & (v < H))
-        seen = near[v[idx], u[idx]]
-        n[idx[np.isfinite(seen) & (seen > z[idx] + tol_m)]] += 1   # inf: no depth there
-    return n
 
 
 def antipodal_surface(cloud: FusedCloud, depths: Sequence[np.ndarray], Ks: Sequence[np.ndarray],
