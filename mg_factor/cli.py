@@ -75,7 +75,7 @@ def _pipeline_config(args):
 def _add_free_space(parser) -> None:
     parser.add_argument("--free-space-mm", type=float_in(0, 1000, lo_open=True), default=None, metavar="MM",
                         help="drop fused pixels that another view sees through by more than MM (e.g. 5: flying "
-                             "pixels, bled edges; README 'Fused cloud: free-space test'); default: off")
+                             "pixels, bled edges; docs/fusion.md); default: off")
 
 
 def _add_pose_sigma(parser) -> None:

@@ -53,8 +53,8 @@ class FuseConfig:
     default; ``mg_factor.geometry.seen_through``, 3 x 3 window): flying pixels, bled edges and heavy-tailed
     errors in front of a surface. The last step, on the merged points (on the unmerged observations, before
     the radius filter, smooth seed 0 gave Chamfer 1.76 mm instead of 1.69). Measured with 5 mm on the AB
-    clouds of seeds 0-2 (README "Fused cloud: free-space test"); off by default until the figures pinned in
-    the tests are re-measured with it."""
+    clouds of eight families, seeds 0-4, and on a real capture (docs/fusion.md); off by default: on the real
+    capture it trades completeness for precision, and the figures pinned in the tests were measured without it."""
     merge_voxel_m: float = 0.002
     """Edge of the voxel grid on which duplicate observations of one surface are merged, metres (default
     0.002, about two pixel footprints at 512x288 and 0.5 m). 0 disables merging (plain concatenation)."""

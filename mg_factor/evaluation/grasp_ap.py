@@ -38,7 +38,8 @@ class GraspBenchConfig:
     surface: str = "dense"
     """What the antipodal generator sees: 'dense' (default: the fused cloud plus every object pixel of the
     dense depth maps it was fused from, ``mg_factor.grasping.scene.dense_surface``) or 'fused' (the fused
-    cloud alone, the paper's matched pixels). Contact-GraspNet always gets the fused cloud."""
+    cloud alone, the paper's matched pixels); either less the points another view sees through
+    (``AntipodalConfig.free_space_tol_m``). Contact-GraspNet always gets the fused cloud as it is."""
     detector: str = "antipodal"
     """Grasp detector: 'antipodal' (``generator``) or 'contact-graspnet' (``contact_graspnet``, extra 'cgn')."""
     contact_graspnet: ContactGraspNetConfig = field(default_factory=ContactGraspNetConfig)

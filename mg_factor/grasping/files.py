@@ -55,7 +55,8 @@ learned Contact-GraspNet (optional extra 'cgn', ``mg_factor.grasping.contact_gra
 
 SURFACES = ("dense", "fused")
 """What the antipodal generator works on (``mg-factor grasps --surface``): the fused cloud plus every object
-pixel of the dense depth maps (default, ``mg_factor.grasping.scene.dense_surface``), or the fused cloud alone."""
+pixel of the dense depth maps (default, ``mg_factor.grasping.scene.dense_surface``), or the fused cloud alone;
+either less the points another view sees through (``mg_factor.grasping.scene.antipodal_surface``)."""
 
 
 def grasps_for_folder(out_dir, config: AntipodalConfig = AntipodalConfig(),

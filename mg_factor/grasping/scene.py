@@ -1,4 +1,5 @@
-"""From a fused cloud and its views to generator inputs: object id per point, camera centres, table plane.
+"""From a fused cloud and its views to generator inputs: the grasp surface (fused cloud plus dense object
+pixels, less what another view sees through), depth obstacles, object id per point, camera centres, table plane.
 
 The fused cloud keeps, per point, the view and pixel of its representative observation; the object id is
 that pixel's instance label (``View.instance_ids``, saved as ``instance_ids`` in ``depth/<view>.npz``).
