@@ -64,7 +64,7 @@ class AntipodalConfig:
     """Every this-many-th row and column of the dense depth maps joins the grasp surface (default 1)."""
     free_space_tol_m: float = 0.005
     """Grasp-surface points and depth obstacles that another view sees through by more than this are dropped
-    (``mg_factor.grasping.scene.seen_through``; default 0.005; 0 = off). Flying pixels, bled edges and
+    (``mg_factor.geometry.seen_through``; default 0.005; 0 = off). Flying pixels, bled edges and
     heavy-tailed depth errors in front of a surface otherwise veto the grasps around them. Measured over
     eight simulator families, seeds 0-2 (docs/grasps.md): AB's AP 79.8 -> 91.4 (mixed 38.0 -> 91.7); 4, 6
     and 10 mm gave 92.4, 90.7, 88.8; a sigma-scaled tolerance lost mixed (70.9), whose sigmas are inflated."""
@@ -386,11 +386,11 @@ def generate_grasps(points: np.ndarray, object_ids: Optional[np.ndarray] = None,
     objects = [o for o in np.unique(ids) if o > 0]
     counts = {o: int(np.count_nonzero(ids == o)) for o in objects}
     total = max(1, sum(counts.values()))
-    n_pairs, tasks, few, n_obj_pairs = 0, [], {}, {}
+    rows, n_pairs = [], 0
     for o in objects:
         sel = np.flatnonzero(ids == o)
         if len(sel) < config.min_object_points:
-            few[o] = len(sel)
+            msgs.append(f"object {o}: {len(sel)} points (need >= {config.min_object_points}): no grasps")
             continue
         Po, No = P[sel], N[sel].copy()
         if camera_centers is not None and view is not None:
@@ -405,22 +405,12 @@ def generate_grasps(points: np.ndarray, object_ids: Optional[np.ndarray] = None,
         pairs = [p for p in _find_pairs(Po, No, seeds, config, smax) if flat[sel][p[1]]]
         pairs = _thin_pairs(Po, pairs, config)
         n_pairs += len(pairs)
-        n_obj_pairs[o] = len(pairs)
-        tasks += [(o, Po[i], Po[j], alpha) for i, j, alpha in pairs]
-
-    # (two threads over the tasks measured 5 % faster on 2 cores, at 1.4x the CPU time: not kept)
-    placed = [_grasps_for_pair(p1, p2, alpha, o, tree_all, P_obs, support_plane, config) for o, p1, p2, alpha in tasks]
-    by_object: dict = {o: [] for o in n_obj_pairs}
-    for task, r in zip(tasks, placed):
-        by_object[task[0]] += r
-    rows = []
-    for o in objects:
-        if o in few:
-            msgs.append(f"object {o}: {few[o]} points (need >= {config.min_object_points}): no grasps")
-            continue
-        if not by_object[o]:
-            msgs.append(f"object {o}: no valid grasp ({n_obj_pairs[o]} antipodal pairs, none collision-free)")
-        rows += by_object[o]
+        obj_rows = []
+        for i, j, alpha in pairs:     # (two threads over the pairs: 5 % faster at 1.4x the CPU, not kept)
+            obj_rows += _grasps_for_pair(Po[i], Po[j], alpha, o, tree_all, P_obs, support_plane, config)
+        if not obj_rows:
+            msgs.append(f"object {o}: no valid grasp ({len(pairs)} antipodal pairs, none collision-free)")
+        rows += obj_rows
     t_pairs = time.perf_counter()
     if not rows:
         if not objects:
