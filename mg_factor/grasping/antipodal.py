@@ -244,8 +244,17 @@ def _orthonormal(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return u, _cross(y, u)
 
 
-def _grasps_for_pair(p1, p2, alpha, obj_id, tree_all: cKDTree, P_all: np.ndarray, plane, config: AntipodalConfig):
-    """Best collision-free depth per approach direction of one antipodal pair -> rows (may be empty)."""
+def _reach(geom: GripperGeometry, width: float) -> float:
+    """Radius around the closing centre that holds every box of a gripper of this width."""
+    return float(np.sqrt((max(geom.depths) + geom.depth_base + geom.finger_width) ** 2
+                         + (width / 2 + geom.finger_width) ** 2 + (geom.height / 2) ** 2))
+
+
+def _grasps_for_pair(p1, p2, alpha, obj_id, P_near: np.ndarray, plane, config: AntipodalConfig):
+    """Best collision-free depth per approach direction of one antipodal pair -> rows (may be empty).
+
+    ``P_near``: the obstacle points, or any subset holding every one within ``_reach`` of the pair's
+    centre (the boxes lie inside that ball, so the counts are the same)."""
     geom = config.gripper
     c = (p1 + p2) / 2
     dist = float(np.linalg.norm(p2 - p1))
@@ -263,16 +272,12 @@ def _grasps_for_pair(p1, p2, alpha, obj_id, tree_all: cKDTree, P_all: np.ndarray
             return []
     Z = _cross(X, np.broadcast_to(y, X.shape))
     R = np.stack([X, np.broadcast_to(y, X.shape), Z], axis=2)                # K x 3 x 3, columns x, y, z
-    dmax = max(geom.depths)
-    reach = np.sqrt((dmax + geom.depth_base + geom.finger_width) ** 2 + (width / 2 + geom.finger_width) ** 2
-                    + (geom.height / 2) ** 2)
-    idx = tree_all.query_ball_point(c, reach + 1e-6)
     fw, db, w2 = geom.finger_width, geom.depth_base, width / 2
     # gripper coordinates with origin c, float32. y is shared by all approaches: every box lies in the band
     # |y| < w/2 + fw, and only (approach, point) pairs inside the boxes' height |z| < h/2 are kept, so the
     # depth tests below run on those pairs alone (with t = c - d x the gripper x coordinate is x' + d, so
     # every box is an interval of x' that depends on d alone).
-    Dp = (P_all[idx] - c).astype(np.float32)
+    Dp = (P_near - c).astype(np.float32)
     yq = Dp @ y.astype(np.float32)
     band = np.abs(yq) < w2 + fw
     Dp, yq = Dp[band], yq[band]
@@ -379,7 +384,6 @@ def generate_grasps(points: np.ndarray, object_ids: Optional[np.ndarray] = None,
         if len(O):
             P_obs = np.concatenate([P, O[voxel_representatives(O, config.voxel_m)]])
     stats["n_obstacle_points"] = len(P_obs)
-    tree_all = cKDTree(P_obs)
     rng = np.random.default_rng(config.seed)
     geom = config.gripper
     smax = geom.max_width - 2 * config.min_clearance_m
@@ -406,8 +410,14 @@ def generate_grasps(points: np.ndarray, object_ids: Optional[np.ndarray] = None,
         pairs = _thin_pairs(Po, pairs, config)
         n_pairs += len(pairs)
         obj_rows = []
+        if pairs:
+            # the obstacles near this object's contacts, once: a box test over them per pair is 1.3-1.8x
+            # faster than a k-d tree ball query and gather per pair (same output)
+            ends = Po[np.array([[i, j] for i, j, _ in pairs]).ravel()]
+            r = _reach(geom, geom.max_width)
+            near = P_obs[np.all((P_obs >= ends.min(axis=0) - r) & (P_obs <= ends.max(axis=0) + r), axis=1)]
         for i, j, alpha in pairs:     # (two threads over the pairs: 5 % faster at 1.4x the CPU, not kept)
-            obj_rows += _grasps_for_pair(Po[i], Po[j], alpha, o, tree_all, P_obs, support_plane, config)
+            obj_rows += _grasps_for_pair(Po[i], Po[j], alpha, o, near, support_plane, config)
         if not obj_rows:
             msgs.append(f"object {o}: no valid grasp ({len(pairs)} antipodal pairs, none collision-free)")
         rows += obj_rows
