@@ -180,6 +180,32 @@ def _contact_sigma(y: np.ndarray, s: np.ndarray, band: float) -> tuple[float, fl
     return out[0], out[1]
 
 
+def patch_angle(q: np.ndarray, band: float) -> float:
+    """The worse finger's contact angle measured on the cloud: per finger, the points within ``band`` of the
+    extreme closing coordinate (gripper coordinates ``q``, y = closing axis), a least-squares plane through
+    them, and the angle between its normal and the closing axis; pi / 2 for a finger with fewer than 4
+    points. NaN for a closing region with fewer than 6 points."""
+    if len(q) < 6:
+        return float("nan")
+    worst = 0.0
+    for m in (q[:, 1] <= q[:, 1].min() + band, q[:, 1] >= q[:, 1].max() - band):
+        p = q[m]
+        if len(p) < 4:
+            worst = np.pi / 2
+            continue
+        c = p - p.mean(axis=0)
+        normal = np.linalg.eigh(c.T @ c)[1][:, 0]
+        worst = max(worst, float(np.arccos(min(1.0, abs(normal[1])))))
+    return worst
+
+
+def contact_patch_angles(grasps: np.ndarray, cloud: FusedCloud, config: GraspFilterConfig = GraspFilterConfig()) -> np.ndarray:
+    """``patch_angle`` of every grasp's closing region (contact band ``config.contact_band_m``), radians."""
+    g = check_grasp_array(grasps, tol=config.rotation_tol, max_width_m=1.0)
+    _check_config(config)
+    return np.array([patch_angle(q, config.contact_band_m) for _, q in _closing_regions(g, cloud, config)], float)
+
+
 def _check_config(config: GraspFilterConfig) -> None:
     # Written so that NaN fails every test (NaN < 0 is False and would pass a plain "< 0" check).
     checks = {"min_points": config.min_points >= 0, "max_contact_sigma_m": 0 < config.max_contact_sigma_m < np.inf,

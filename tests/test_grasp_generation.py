@@ -240,10 +240,11 @@ def test_sigma_ranking_moves_uncertain_contacts_down():
     n_pts = filter_grasps(g, FusedCloud(P, np.full((n, 3), 128), np.zeros(n), np.zeros(n), np.zeros((n, 2))),
                           GraspFilterConfig(min_points=1)).n_points
     assert n_pts.min() > 0
+    support_only = SigmaRankConfig(contact_angle_mu=None)       # the contact-angle factor has its own test
     for s_m in (0.001, 0.006):
         cloud = FusedCloud(P, np.full((n, 3), 128), np.full(n, s_m), np.zeros(n), np.zeros((n, 2)), ("v0",))
         want = g[:, 0] * (1 - np.exp(-n_pts / (1 + (s_m / 0.003) ** 2) / 160))
-        np.testing.assert_allclose(rank_by_sigma(g, cloud)[:, 0], np.sort(want)[::-1])
+        np.testing.assert_allclose(rank_by_sigma(g, cloud, support_only)[:, 0], np.sort(want)[::-1])
     # The y faces badly observed (10 mm): grasps closing on them lose support weight.
     yface = np.abs(P[:, 1]) > CUBE / 2 - 1e-9
     sigma = np.where(yface, 0.01, 0.001)
@@ -260,13 +261,14 @@ def test_sigma_ranking_moves_uncertain_contacts_down():
         j = [int(np.flatnonzero(np.all(np.isclose(ranked[:, 1:], row[1:]), axis=1))[0]) for row in g]
         return ranked[j, 0]
 
-    ranked = rank_by_sigma(g, cloud)
+    ranked = rank_by_sigma(g, cloud, support_only)
     factor = by_input(ranked) / g[:, 0]
     np.testing.assert_allclose(factor, 1 - np.exp(-n_eff / 160))
     uniform = 1 - np.exp(-n_pts / (1 + (1 / 3) ** 2) / 160)      # every point at 1 mm
     assert np.all(factor[along_y] < uniform[along_y] - 0.05) and factor[along_y].mean() < factor[~along_y].mean()
     # The optional contact-sigma discount: 1 / (1 + (10 / 3)^2) more on the uncertain ones.
-    both = by_input(rank_by_sigma(g, cloud, SigmaRankConfig(contact_sigma_ref_m=0.003))) / by_input(ranked)
+    both = by_input(rank_by_sigma(g, cloud, SigmaRankConfig(contact_angle_mu=None, contact_sigma_ref_m=0.003)))
+    both = both / by_input(ranked)
     np.testing.assert_allclose(both[along_y], 1 / (1 + (10 / 3) ** 2))
     np.testing.assert_allclose(both[~along_y], 1 / (1 + (1 / 3) ** 2))
     # The filter's default contact bound (0.1 m) keeps them all; a 5 mm bound removes the y closings.
@@ -274,10 +276,39 @@ def test_sigma_ranking_moves_uncertain_contacts_down():
     assert len(filter_by_sigma(g, cloud, GraspFilterConfig(max_contact_sigma_m=0.005))) == int((~along_y).sum())
     assert rank_by_sigma(np.zeros((0, 17)), cloud).shape == (0, 17)
     for bad in (SigmaRankConfig(sigma_ref_m=0), SigmaRankConfig(support_ref_points=float("nan")),
-                SigmaRankConfig(contact_sigma_ref_m=-1.0)):
+                SigmaRankConfig(contact_sigma_ref_m=-1.0), SigmaRankConfig(contact_angle_mu=0.0)):
         with pytest.raises(Exception, match="SigmaRankConfig"):
             rank_by_sigma(g, cloud, bad)
 
+
+
+def test_ranking_measures_the_contact_angle_on_the_cloud():
+    """Two grasps (approach x, closing y, centre at the origin, 6 cm wide): one closes on two planes normal to
+    y, the other on a plane tilted by 20 degrees about z and a normal one. The patch angle is 0 and 20 degrees,
+    and the ranking multiplies by 1 / (1 + (tan(beta) / 0.5)^2); a closing region with 5 points gets 0."""
+    from mg_factor.grasping.gripper import grasp_rows
+    from mg_factor.grasping.selection import SigmaRankConfig, rank_by_sigma
+    from mg_factor.grasps import contact_patch_angles
+
+    beta = np.deg2rad(20.0)
+    s = np.linspace(-0.018, 0.018, 19)
+    x, z = [m.ravel() for m in np.meshgrid(s, np.linspace(-0.008, 0.008, 9))]
+    straight = np.concatenate([np.stack([x, np.full_like(x, -0.02), z], 1), np.stack([x, np.full_like(x, 0.02), z], 1)])
+    tilted = np.concatenate([np.stack([x, -0.02 - np.tan(beta) * x, z], 1), np.stack([x, np.full_like(x, 0.02), z], 1)])
+    shift = np.array([0.0, 0.0, 0.1])                                  # the second grasp 10 cm above the first
+    P = np.concatenate([straight, tilted + shift])
+    n = len(P)
+    cloud = FusedCloud(P, np.full((n, 3), 128), np.full(n, 0.001), np.zeros(n), np.zeros((n, 2)), ("v0",))
+    R = np.eye(3)
+    g = np.stack([grasp_rows(0.9, 0.06, 0.02, R, -0.02 * R[:, 0], 1)[0],
+                  grasp_rows(0.8, 0.06, 0.02, R, shift - 0.02 * R[:, 0], 1)[0]])
+    np.testing.assert_allclose(contact_patch_angles(g, cloud), [0.0, beta], atol=1e-6)
+    with_angle = rank_by_sigma(g, cloud)
+    support = rank_by_sigma(g, cloud, SigmaRankConfig(contact_angle_mu=None))
+    by_t = lambda r: r[np.argsort(r[:, 15])]                          # input order (the second is higher)
+    np.testing.assert_allclose(by_t(with_angle)[:, 0] / by_t(support)[:, 0], [1.0, 1 / (1 + (np.tan(beta) / 0.5) ** 2)])
+    sparse = FusedCloud(P[:5], np.full((5, 3), 128), np.full(5, 0.001), np.zeros(5), np.zeros((5, 2)), ("v0",))
+    assert np.isnan(contact_patch_angles(g[:1], sparse)[0]) and rank_by_sigma(g[:1], sparse)[0, 0] == 0.0
 
 def test_cli_grasps_rank_by_support_equals_the_library_ranking(tmp_path):
     """``mg-factor grasps --rank-by-support`` writes exactly ``rank_by_sigma`` of the plain grasps (scores

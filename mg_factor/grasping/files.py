@@ -63,9 +63,9 @@ def grasps_for_folder(out_dir, config: AntipodalConfig = AntipodalConfig(),
                       detector: str = "antipodal", rank_by_support: bool = False,
                       surface: str = "dense") -> tuple[GraspSet, Optional[np.ndarray]]:
     """Grasps on an output folder's cloud; returns (GraspSet, support plane or None). ``rank_by_support``:
-    scores multiplied by the sigma-weighted support factor and re-sorted
-    (``mg_factor.grasping.selection.rank_by_sigma``; measured to raise AP on every simulator family,
-    docs/grasps.md). ``surface``: see ``SURFACES`` (the antipodal detector only)."""
+    scores multiplied by the sigma-weighted support factor and by the contact-angle factor measured on the
+    cloud, then re-sorted (``mg_factor.grasping.selection.rank_by_sigma``; measured to raise AP on every
+    simulator family, docs/grasps.md). ``surface``: see ``SURFACES`` (the antipodal detector only)."""
     if detector not in DETECTORS:
         raise InputError(f"grasps: unknown detector '{detector}', choose from {', '.join(DETECTORS)}")
     if surface not in SURFACES:
@@ -119,9 +119,13 @@ def write_grasps(out_dir, gs: GraspSet, plane: Optional[np.ndarray]) -> dict:
     if gs.stats.get("ranking") == "support":
         from mg_factor.grasping.selection import SigmaRankConfig
 
+        rc = SigmaRankConfig()
         conventions = (conventions.replace(" (sigma not included)", "")
-                       + f", multiplied by 1 - exp(-n_eff / {SigmaRankConfig().support_ref_points:g}), n_eff = "
-                       "sigma-weighted cloud points between the fingers (mg_factor.grasping.selection)")
+                       + f", multiplied by 1 - exp(-n_eff / {rc.support_ref_points:g}), n_eff = "
+                       "sigma-weighted cloud points between the fingers"
+                       + (f", and by 1 / (1 + (tan(beta) / {rc.contact_angle_mu:g})^2), beta = the worse finger's "
+                          "contact angle measured on the cloud" if rc.contact_angle_mu is not None else "")
+                       + " (mg_factor.grasping.selection)")
     info = {"n_grasps": int(len(gs.grasps)), "messages": list(gs.messages), "stats": gs.stats,
             "support_plane": None if plane is None else [float(x) for x in plane], "conventions": conventions,
             "files": {"grasps": "grasps.npy"}}

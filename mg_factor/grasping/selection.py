@@ -27,7 +27,7 @@ from typing import Optional
 import numpy as np
 
 from mg_factor.errors import InputError
-from mg_factor.grasps import GraspFilterConfig, closing_region_points, filter_grasps
+from mg_factor.grasps import GraspFilterConfig, closing_region_points, contact_patch_angles, filter_grasps
 
 
 @dataclass(frozen=True)
@@ -40,6 +40,14 @@ class SigmaRankConfig:
     support_ref_points: float = 160.0
     """n_ref: n_eff at which the score keeps 1 - 1/e = 63 % (default 160: graspnetAPI's 10 model points at
     8 mm, i.e. 6.4 cm^2 of surface, on the 2 mm fusion merge voxel)."""
+    contact_angle_mu: Optional[float] = 0.5
+    """Further factor 1 / (1 + (tan(beta) / mu)^2), beta the worse finger's contact angle measured on the
+    cloud points the jaws would touch (``mg_factor.grasps.contact_patch_angles``: a plane through each
+    finger's contact patch), beta capped at 1.5 rad; 0 for a closing region with fewer than 6 points. Default
+    0.5, the generator's friction cone. None: off. Why: ``score`` takes the contact angle from Open3D normals
+    over 15 mm, which blur a noisy or bent surface; the patch measures it where the fingers close. Measured on
+    eight families, seeds 0-4 (docs/grasps.md): mean AP 91.6 plain, 93.6 support alone, 94.2 with it
+    (heavy_tail 86.8 / 89.4 / 92.7, precision@10 87.7 / 91.7 / 98.0); never below plain on a family."""
     contact_sigma_ref_m: Optional[float] = None
     """Optional further discount 1 / (1 + (sigma_c / this)^2), sigma_c the worse finger's contact-patch
     sigma (``filter_grasps``), metres; None (default): off. Measured with 3 mm (seeds 0-2, 5 views): AP
@@ -69,12 +77,18 @@ def rank_by_sigma(grasps: np.ndarray, cloud, config: SigmaRankConfig = SigmaRank
             and np.isfinite(c.support_ref_points)):
         raise InputError(f"SigmaRankConfig: sigma_ref_m ({c.sigma_ref_m!r}) and support_ref_points "
                          f"({c.support_ref_points!r}) must be finite and > 0")
+    if c.contact_angle_mu is not None and not 0 < c.contact_angle_mu < np.inf:
+        raise InputError(f"SigmaRankConfig: contact_angle_mu ({c.contact_angle_mu!r}) must be None or > 0")
     if c.contact_sigma_ref_m is not None and not 0 < c.contact_sigma_ref_m < np.inf:
         raise InputError(f"SigmaRankConfig: contact_sigma_ref_m ({c.contact_sigma_ref_m!r}) must be None or > 0")
     g = np.asarray(grasps, np.float64).reshape(-1, 17).copy()
     if len(g) == 0:
         return g
     g[:, 0] *= 1.0 - np.exp(-effective_support(g, cloud, c) / c.support_ref_points)
+    if c.contact_angle_mu is not None:
+        beta = contact_patch_angles(g, cloud, c.filter)
+        t = np.tan(np.minimum(np.nan_to_num(beta, nan=1.5), 1.5)) / c.contact_angle_mu
+        g[:, 0] *= np.where(np.isnan(beta), 0.0, 1.0 / (1.0 + t ** 2))
     if c.contact_sigma_ref_m is not None:
         cs = filter_grasps(g, cloud, c.filter).contact_sigma_m
         known = ~np.all(np.isnan(cs), axis=1)
