@@ -52,19 +52,19 @@ def measured():
 
 @pytest.mark.slow
 def test_support_ranking_raises_precision_and_never_lowers_ap(measured):
-    """Ranking by sigma-weighted support (the default ``SigmaRankConfig``), measured on the dense grasp
-    surface with the free-space test: AP +1.7 (smooth), +1.0 (flat_descriptors), +1.7 (heavy_tail);
-    precision@10 +0.0, +0.0 (both already 100) and +5.0."""
+    """The default ranking (sigma-weighted support times the contact angle measured on the cloud,
+    ``SigmaRankConfig``), on the dense grasp surface with the free-space test: AP +1.9 (smooth), +1.1
+    (flat_descriptors), +8.4 (heavy_tail); precision@10 +0.0, +0.0 (both already 100) and +18.3."""
     # the README's figures (AP, precision@10)
     np.testing.assert_allclose(measured["smooth"]["plain"], [93.7, 100.0], atol=1.0)
-    np.testing.assert_allclose(measured["smooth"]["ranked"], [95.4, 100.0], atol=1.0)
+    np.testing.assert_allclose(measured["smooth"]["ranked"], [95.6, 100.0], atol=1.0)
     np.testing.assert_allclose(measured["flat_descriptors"]["plain"], [92.9, 100.0], atol=1.0)
-    np.testing.assert_allclose(measured["flat_descriptors"]["ranked"], [93.9, 100.0], atol=1.0)
+    np.testing.assert_allclose(measured["flat_descriptors"]["ranked"], [94.0, 100.0], atol=1.0)
     np.testing.assert_allclose(measured["heavy_tail"]["plain"], [83.9, 80.0], atol=1.0)
-    np.testing.assert_allclose(measured["heavy_tail"]["ranked"], [85.6, 85.0], atol=1.0)
+    np.testing.assert_allclose(measured["heavy_tail"]["ranked"], [92.3, 98.3], atol=1.0)
     d = {f: measured[f]["ranked"] - measured[f]["plain"] for f in FAMILIES}
     assert min(x[0] for x in d.values()) >= -1.0            # issue 12: never lowers AP by more than 1 point
-    assert d["heavy_tail"][1] >= 4.5
+    assert d["heavy_tail"][1] >= 5.0                        # issue 12: precision@10 +5 on at least one family
     assert min(x[1] for x in d.values()) >= 0.0
 
 
