@@ -395,8 +395,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="grasp detector: the weight-free antipodal generator (default) or the learned "
                          "Contact-GraspNet (optional extra 'cgn', see docs/grasps.md)")
     gg.add_argument("--rank-by-support", action="store_true",
-                    help="multiply each score by its sigma-weighted support between the fingers and re-sort "
-                         "(raised AP on every simulator family: docs/grasps.md); default off: score = quality only")
+                    help="multiply each score by its sigma-weighted support between the fingers and by the "
+                         "contact angle measured on the cloud, and re-sort (raised AP on every simulator family: "
+                         "docs/grasps.md); default off: score = quality only")
     gg.add_argument("--surface", default="dense", choices=["dense", "fused"],
                     help="what the antipodal generator works on: the fused cloud plus every object pixel of the "
                          "dense depth maps (default; faces one view alone sees hold the opposite contacts), or "
