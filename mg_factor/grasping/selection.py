@@ -14,6 +14,10 @@ cloud: it needs 10 model points at its 8 mm voxel between the fingers, about 6.4
 (n_eff >> n_ref); grasps whose fingers would close on a few, uncertain points fall back. Nothing is
 removed; the order changes, so the top-k an evaluation (or a robot) takes prefers supported contacts.
 
+By default the score is also multiplied by 1 / (1 + (tan(beta) / 0.5)^2), beta the worse finger's contact
+angle measured on a plane through the cloud points it would touch (``SigmaRankConfig.contact_angle_mu``):
+``score`` takes the angle from normals over 15 mm, which blur noisy surfaces.
+
 Why support and not the contact patch's sigma: the contact patches lie at the objects' silhouettes,
 where the calibrated sigma spans the depth jump while the jaws still close on the surface, so contact
 sigma separates failing from succeeding grasps barely better than chance, and discounting by it
