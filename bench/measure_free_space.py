@@ -24,13 +24,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from measure_grasps import demo_config  # noqa: E402
 
 from mg_factor.demo import run_demo  # noqa: E402
+from mg_factor.frontends.simulator import FAMILIES  # noqa: E402
 from mg_factor.evaluation.cloud_metrics import evaluate_fused, point_errors_along_ray, sigma_calibration  # noqa: E402
 from mg_factor.fuse import fuse  # noqa: E402
 from mg_factor.io.atomic import atomic_write, write_json  # noqa: E402
-
-FAMILIES = ("smooth", "pixel_noise", "flat_descriptors", "heavy_tail", "warp_bias", "edge_bleed", "weak_conf",
-            "mixed")
-
 
 def _metrics(cloud, scene, with_sigma: bool) -> dict:
     m = evaluate_fused(cloud, scene)

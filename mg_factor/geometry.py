@@ -11,8 +11,6 @@ from typing import Sequence
 
 import numpy as np
 
-from mg_factor.errors import InputError
-
 
 def pixel_rays(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Pixels (..., 2) -> camera rays (..., 3) with unit z: K^-1 (u, v, 1), skew included.
@@ -74,6 +72,8 @@ def seen_through(points: np.ndarray, depths: Sequence[np.ndarray], Ks: Sequence[
     silhouettes: a point on a foreground edge projects next to foreground pixels in the other view too."""
     import cv2
 
+    from mg_factor.types import check_intrinsics   # here: types imports this module
+
     P = np.asarray(points, np.float64).reshape(-1, 3)
     n = np.zeros(len(P), np.int32)
     Pt = np.ascontiguousarray(P.T)                            # 3 x N: one BLAS product per view (N x 3: 2x slower)
@@ -83,9 +83,7 @@ def seen_through(points: np.ndarray, depths: Sequence[np.ndarray], Ks: Sequence[
         if window_px > 1:
             # OpenCV's erosion is the window minimum (replicated border), 20x faster than scipy's here
             near = cv2.erode(near, np.ones((window_px, window_px), np.uint8), borderType=cv2.BORDER_REPLICATE)
-        K, T = np.asarray(K, np.float64), np.asarray(T, np.float64)
-        if not np.allclose(K[2], [0.0, 0.0, 1.0]):
-            raise InputError(f"seen_through: intrinsics must have last row (0, 0, 1), got {K[2].tolist()}")
+        K, T = check_intrinsics(K, "seen_through"), np.asarray(T, np.float64)
         M = K @ T[:3, :3].T                                   # world -> (u z, v z, z)
         uvw = M @ Pt - (M @ T[:3, 3])[:, None]
         z = uvw[2]

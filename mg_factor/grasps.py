@@ -199,7 +199,8 @@ def patch_angle(q: np.ndarray, band: float) -> float:
     return worst
 
 
-def contact_patch_angles(grasps: np.ndarray, cloud: FusedCloud, config: GraspFilterConfig = GraspFilterConfig()) -> np.ndarray:
+def contact_patch_angles(grasps: np.ndarray, cloud: FusedCloud,
+                         config: GraspFilterConfig = GraspFilterConfig()) -> np.ndarray:
     """``patch_angle`` of every grasp's closing region (contact band ``config.contact_band_m``), radians."""
     g = check_grasp_array(grasps, tol=config.rotation_tol, max_width_m=1.0)
     _check_config(config)

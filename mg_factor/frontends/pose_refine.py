@@ -1,10 +1,11 @@
 """Refinement of supplied camera poses by feature bundle adjustment, before any dense matching.
 
 Real captures come with poses from a robot's kinematics, a depth-camera tracker or a calibration board. A pose
-that is off by a few millimetres or a fraction of a degree shifts a view's epipolar lines by pixels, and a plane-sweep NCC over 7 x 7 windows, a 1 px round-trip
-consistency check and every triangulation then pay for it. Measured on ``../shared/data/tabletop_box`` (5 sampled
-views at 640 x 480, verified SIFT matches): the supplied poses put those matches a median 0.33-2.51 px from their
-epipolar lines, per pair; the refined poses 0.25-0.43 px (``tests/test_frontend_pose_refine.py``).
+that is off by a few millimetres or a fraction of a degree shifts a view's epipolar lines by pixels, and a
+plane-sweep NCC over 7 x 7 windows, a 1 px round-trip consistency check and every triangulation then pay for it.
+Measured on ``../shared/data/tabletop_box`` (5 sampled views at 640 x 480, verified SIFT matches): the supplied
+poses put those matches a median 0.33-2.51 px from their epipolar lines, per pair; the refined poses 0.25-0.43
+px (``tests/test_frontend_pose_refine.py``).
 
 Steps (:func:`refine_poses`):
 
@@ -12,7 +13,8 @@ Steps (:func:`refine_poses`):
    test, a loose gate on the epipolar distance under the supplied poses (``epipolar_gate_px``), which rejects
    wrong matches without assuming the poses are right to a pixel, then RANSAC on an essential matrix
    (``ransac_px``); a pair left with fewer than ``min_pair_matches`` contributes nothing.
-2. Tracks are the connected components of the pairwise match graph (SciPy); a track that holds two keypoints of one view is dropped.
+2. Tracks are the connected components of the pairwise match graph (SciPy); a track that holds two
+   keypoints of one view is dropped.
    Each track is triangulated (linear, all its views) with the supplied poses; tracks with a point behind a
    camera or a triangulation angle under ``min_track_angle_deg`` are dropped.
 3. A GTSAM factor graph, solved by ``LevenbergMarquardtOptimizer`` (C++ factors, no Python in the loop):

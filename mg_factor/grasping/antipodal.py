@@ -411,8 +411,8 @@ def generate_grasps(points: np.ndarray, object_ids: Optional[np.ndarray] = None,
         n_pairs += len(pairs)
         obj_rows = []
         if pairs:
-            # the obstacles near this object's contacts, once: a box test over them per pair is 1.3-1.8x
-            # faster than a k-d tree ball query and gather per pair (same output)
+            # the obstacles near this object's contacts, once: a box test over them per pair is up to 1.8x
+            # faster than a k-d tree ball query and gather per pair (same output; docs/grasps.md)
             ends = Po[np.array([[i, j] for i, j, _ in pairs]).ravel()]
             r = _reach(geom, geom.max_width)
             near = P_obs[np.all((P_obs >= ends.min(axis=0) - r) & (P_obs <= ends.max(axis=0) + r), axis=1)]

@@ -102,9 +102,9 @@ def dense_surface(depths: Sequence[np.ndarray], Ks: Sequence[np.ndarray], T_worl
     """Every object pixel of the dense depth maps as a cloud (view, pixel and sigma kept), for grasping.
 
     Object pixels: instance > 0 when every view is labelled, else pixels within ``margin_m`` of the fused
-    cloud's bounding box and more than 5 mm above the support plane (all of them without a plane). Where sigma / confidence maps are given, a
-    pixel also needs sigma > 0 (an estimate exists) and C_hat > ``min_conf`` (the fusion's tau_C). Only every
-    ``stride``-th row and column is taken.
+    cloud's bounding box and more than 5 mm above the support plane (all of them without a plane). Where
+    sigma / confidence maps are given, a pixel also needs sigma > 0 (an estimate exists) and C_hat >
+    ``min_conf`` (the fusion's tau_C). Only every ``stride``-th row and column is taken.
 
     Why: the fused cloud keeps only matched pixels (paper eq. 13), so a face that one view alone sees is
     missing, and with it the opposite contact of every grasp across the object. The dense depth has that
