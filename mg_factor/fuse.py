@@ -151,8 +151,17 @@ class FusedCloud:
         return int(self.points.shape[0])
 
     def subset(self, mask: np.ndarray) -> "FusedCloud":
-        return FusedCloud(self.points[mask], self.colors[mask], self.sigma[mask], self.view[mask],
-                          self.pixel[mask], self.view_names)
+        """The points selected by a boolean mask or an index array."""
+        mask = np.asarray(mask)
+        if mask.dtype == bool and mask.shape != (len(self),):
+            raise InputError(f"FusedCloud.subset: mask has shape {mask.shape}, expected ({len(self)},)")
+        idx = np.flatnonzero(mask) if mask.dtype == bool else mask
+        # a subset of a checked cloud is valid: skip __post_init__ (its checks cost ~10 ms per 10^5 points)
+        out = object.__new__(FusedCloud)
+        for name in ("points", "colors", "sigma", "view", "pixel"):
+            object.__setattr__(out, name, getattr(self, name)[idx])
+        object.__setattr__(out, "view_names", self.view_names)
+        return out
 
 
 def _check_config(c: FuseConfig) -> None:

@@ -526,3 +526,107 @@ def test_phantom_sheet_above_the_cube_is_dropped_and_top_grasps_return():
     top = from_above(surf.points)
     assert len(top) >= 2
     assert np.all(SceneGraspEvaluator([cube_mesh()]).evaluate(top)["scores"] > 0)
+
+
+def test_compiled_box_counts_equal_the_gripper_boxes_in_numpy():
+    """``collision.box_counts`` (the generator's compiled loop) counts, per grasp, approach and depth, the same
+    finger + palm and closing-region points as ``gripper.region_masks`` on the gripper-frame points, with
+    inactive approaches left at 0. Points within 1e-9 m of a face are left out here: the two compute the
+    gripper coordinates in a different order, so there the last bit decides (faces: the next test)."""
+    from mg_factor.grasping.antipodal import _cross
+    from mg_factor.grasping.collision import box_counts
+    from mg_factor.grasping.gripper import GripperGeometry
+
+    geom = GripperGeometry()
+    rng = np.random.default_rng(3)
+    depths = np.asarray(geom.depths)
+    n_p, n_k = 4, 6
+    c = rng.normal(0, 0.02, (n_p, 3))
+    y = rng.normal(size=(n_p, 3))
+    y /= np.linalg.norm(y, axis=1, keepdims=True)
+    u = _cross(y, rng.normal(size=(n_p, 3)))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    th = 2 * np.pi * np.arange(n_k) / n_k
+    X = np.cos(th)[None, :, None] * u[:, None] + np.sin(th)[None, :, None] * _cross(y, u)[:, None]
+    Z = _cross(X, np.broadcast_to(y[:, None], X.shape))
+    half_width = rng.uniform(0.01, 0.05, n_p)
+    active = rng.random((n_p, n_k)) < 0.8
+    pts = c[:, None] + rng.uniform(-0.09, 0.09, (n_p, 20000, 3))
+    n_col, n_in = box_counts(pts.reshape(-1, 3), c, y, X, Z, active, half_width, geom.finger_width,
+                             geom.depth_base, geom.height / 2, depths)
+    n_checked = 0
+    for p in range(n_p):
+        for k in range(n_k):
+            R = np.stack([X[p, k], y[p], Z[p, k]], axis=1)
+            for n, d in enumerate(depths):
+                if not active[p, k]:
+                    assert n_col[p, k, n] == 0 and n_in[p, k, n] == 0
+                    continue
+                q = (pts.reshape(-1, 3) - (c[p] - d * R[:, 0])) @ R
+                w2, fw, db = half_width[p], geom.finger_width, geom.depth_base
+                faces = [(q[:, 0], [d, -db, -db - fw]), (np.abs(q[:, 1]), [w2, w2 + fw]),
+                         (np.abs(q[:, 2]), [geom.height / 2])]
+                near_face = np.zeros(len(q), bool)
+                for coord, values in faces:
+                    for f in values:
+                        near_face |= np.abs(coord - f) < 1e-9
+                left, right, palm, inner = region_masks(q, 2 * w2, d, geom)
+                assert n_col[p, k, n] - np.count_nonzero(near_face) <= np.count_nonzero(left | right | palm)
+                assert np.count_nonzero((left | right | palm) & ~near_face) <= n_col[p, k, n]
+                if not near_face.any():
+                    assert n_col[p, k, n] == np.count_nonzero(left | right | palm)
+                    assert n_in[p, k, n] == np.count_nonzero(inner)
+                    n_checked += 1
+    assert n_checked >= 60 and n_col.sum() > 1000 and n_in.sum() > 1000
+
+
+def test_compiled_box_counts_on_the_faces_follow_graspnet_inequalities():
+    """On an axis-aligned gripper about the origin the coordinates are exact: a point on the fingertip plane, on
+    the palm's front face or on a box's outer side or height face is in no box; one on the closing region's
+    side face (|y| = w/2) is inside it (graspnetAPI: -w/2 <= y <= w/2), one just inside a finger collides."""
+    from mg_factor.grasping.collision import box_counts
+    from mg_factor.grasping.gripper import GripperGeometry
+
+    geom = GripperGeometry()
+    d, w2, fw, db, h2 = 0.02, 0.03, geom.finger_width, geom.depth_base, geom.height / 2
+    lo = -(d + db)
+    one = lambda *p: np.array([p], np.float64)
+    args = (np.zeros((1, 3)), one(0, 1, 0), one(1, 0, 0)[None], one(0, 0, 1)[None], np.ones((1, 1), bool),
+            np.array([w2]), fw, db, h2, np.array([d]))
+
+    def counts(p):
+        n_col, n_in = box_counts(np.asarray(p, np.float64).reshape(1, 3), *args)
+        return int(n_col[0, 0, 0]), int(n_in[0, 0, 0])
+
+    assert counts([-0.01, 0.0, 0.0]) == (0, 1)             # inside the closing region
+    assert counts([-0.01, w2, 0.0]) == (0, 1)              # its side face belongs to it
+    assert counts([-0.01, w2 + fw / 2, 0.0]) == (1, 0)     # inside a finger
+    assert counts([lo - fw / 2, 0.0, 0.0]) == (1, 0)       # inside the palm
+    for on_face in ([0.0, 0.0, 0.0], [0.0, w2 + fw / 2, 0.0], [lo, 0.0, 0.0], [lo, w2 + fw / 2, 0.0],
+                    [-0.01, w2 + fw, 0.0], [-0.01, 0.0, h2], [lo - fw, 0.0, 0.0]):
+        assert counts(on_face) == (0, 0), on_face
+
+
+def test_voxel_representatives_keep_the_first_point_of_every_cell():
+    from mg_factor.grasping.antipodal import voxel_representatives
+
+    rng = np.random.default_rng(0)
+    P = np.round(rng.uniform(-0.1, 0.1, (5000, 3)), 3)         # many points share cells and some coincide
+    keep = voxel_representatives(P, 0.01)
+    cells = np.floor((P - P.min(axis=0)) / 0.01).astype(np.int64)
+    first = {}
+    for i, c in enumerate(map(tuple, cells)):
+        first.setdefault(c, i)
+    assert keep.tolist() == sorted(first.values())
+
+
+def test_column_bounds_and_in_box_equal_the_axis_reductions():
+    from mg_factor.geometry import column_bounds, in_box
+
+    rng = np.random.default_rng(1)
+    P = np.round(rng.normal(size=(3000, 3)), 1)                 # ties with the box faces
+    lo, hi = column_bounds(P)
+    assert np.array_equal(lo, P.min(axis=0)) and np.array_equal(hi, P.max(axis=0))
+    a, b = np.array([-0.5, -1.0, 0.0]), np.array([0.5, 1.0, 0.7])
+    assert np.array_equal(in_box(P, a, b), np.all((P > a) & (P < b), axis=1))
+    assert np.array_equal(in_box(P, a, b, closed=True), np.all((P >= a) & (P <= b), axis=1))

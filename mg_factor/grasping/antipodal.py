@@ -34,6 +34,8 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from mg_factor.errors import InputError
+from mg_factor.geometry import column_bounds, in_box
+from mg_factor.grasping.collision import box_counts
 from mg_factor.grasping.gripper import EMPTY, GripperGeometry, box_corners, grasp_rows, nms
 
 
@@ -152,11 +154,21 @@ def _check(config: AntipodalConfig) -> None:
 
 def voxel_representatives(points: np.ndarray, voxel_m: float) -> np.ndarray:
     """Index of one point (the first) per occupied ``voxel_m`` cell, sorted."""
-    key = np.floor((points - points.min(axis=0)) / voxel_m).astype(np.int64)
+    key = (points - column_bounds(points)[0]) / voxel_m
+    key = np.floor(key, out=key).astype(np.int64)
+    dims = column_bounds(key)[1] + 1
     # one int64 per cell: np.unique on rows (axis=0) is ~40x slower on the dense grasp surface's 10^5 points
-    lin = np.ravel_multi_index(key.T, tuple(key.max(axis=0) + 1))
-    _, first = np.unique(lin, return_index=True)         # stable: the first point of each cell
-    return np.sort(first)
+    lin = (key[:, 0] * dims[1] + key[:, 1]) * dims[2] + key[:, 2]
+    n = len(points)
+    if float(np.prod(dims, dtype=np.float64)) * n >= 2.0 ** 62:
+        _, first = np.unique(lin, return_index=True)     # stable: the first point of each cell
+        return np.sort(first)
+    # cell-major, then point index, in one int64: a plain sort (1.4x faster than unique's stable argsort)
+    # puts each cell's first point at the head of its run
+    s = np.sort(lin * n + np.arange(n))
+    cell = s // n
+    head = np.r_[True, cell[1:] != cell[:-1]]
+    return np.sort(s[head] - cell[head] * n)
 
 
 def estimate_normals(points: np.ndarray, radius: float, max_nn: int) -> tuple[np.ndarray, np.ndarray]:
@@ -188,7 +200,7 @@ def _find_pairs(P: np.ndarray, N: np.ndarray, seeds: np.ndarray, config: Antipod
     s = np.arange(config.min_contact_distance_m, smax + 1e-9, step)
     a0 = -N[seeds]                                                            # S x 3 inward
     samples = P[seeds][:, None, :] + s[None, :, None] * a0[:, None, :]        # S x L x 3
-    dist, j = tree.query(samples.reshape(-1, 3), k=1, distance_upper_bound=step, workers=-1)
+    dist, j = tree.query(samples.reshape(-1, 3), k=1, distance_upper_bound=step, workers=1)
     j = j.reshape(len(seeds), len(s))
     found = np.isfinite(dist.reshape(len(seeds), len(s)))
     j = np.where(found, j, 0)
@@ -237,11 +249,12 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
                      a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
 
 
-def _orthonormal(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    ref = np.array([0.0, 0.0, 1.0]) if abs(y[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    u = _cross(y, ref)
-    u /= np.linalg.norm(u)
-    return u, _cross(y, u)
+def _row_norms(a: np.ndarray) -> np.ndarray:
+    return np.array([np.linalg.norm(r) for r in a], np.float64)
+
+
+_FINGERTIPS = np.r_[4:8, 12:16]
+"""Rows of ``box_corners`` whose x is the depth (the fingertips); the others do not depend on it."""
 
 
 def _reach(geom: GripperGeometry, width: float) -> float:
@@ -250,67 +263,56 @@ def _reach(geom: GripperGeometry, width: float) -> float:
                          + (width / 2 + geom.finger_width) ** 2 + (geom.height / 2) ** 2))
 
 
-def _grasps_for_pair(p1, p2, alpha, obj_id, P_near: np.ndarray, plane, config: AntipodalConfig):
-    """Best collision-free depth per approach direction of one antipodal pair -> rows (may be empty).
+def _grasps_for_pairs(p1: np.ndarray, p2: np.ndarray, alpha: np.ndarray, obj_id, P_near: np.ndarray, plane,
+                      config: AntipodalConfig) -> np.ndarray:
+    """GraspGroup rows of antipodal pairs (p1[i], p2[i]) with contact angles alpha[i] (P x 3, P x 3, P): per
+    pair and approach direction around its axis, the smallest collision-free depth (pair-major, then
+    approach; may be 0 rows).
 
-    ``P_near``: the obstacle points, or any subset holding every one within ``_reach`` of the pair's
+    ``P_near``: the obstacle points, or any subset holding every one within ``_reach`` of each pair's
     centre (the boxes lie inside that ball, so the counts are the same)."""
     geom = config.gripper
     c = (p1 + p2) / 2
-    dist = float(np.linalg.norm(p2 - p1))
-    y = (p2 - p1) / dist
-    width = min(geom.max_width, dist + 2 * config.clearance_m)
-    if width < dist + 2 * config.min_clearance_m:
-        return []
-    u, v = _orthonormal(y)
+    # row norms one by one: np.linalg.norm of a vector (a dot product) and of an axis (a sum of squares)
+    # differ in the last bit, and equal scores of mirror-image approaches must stay equal
+    dist = _row_norms(p2 - p1)
+    y = (p2 - p1) / dist[:, None]
+    width = np.minimum(geom.max_width, dist + 2 * config.clearance_m)
+    room = width >= dist + 2 * config.min_clearance_m                   # the opening clears both contacts
+    ref = np.where((np.abs(y[:, 2]) < 0.9)[:, None], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0])
+    u = _cross(y, ref)
+    u /= _row_norms(u)[:, None]
+    v = _cross(y, u)
     th = 2 * np.pi * np.arange(config.n_approach) / config.n_approach
-    X = np.cos(th)[:, None] * u + np.sin(th)[:, None] * v                    # K x 3 approach directions
+    X = np.cos(th)[None, :, None] * u[:, None] + np.sin(th)[None, :, None] * v[:, None]   # P x K x 3 approaches
+    yk = np.broadcast_to(y[:, None], X.shape)
+    Z = _cross(X, yk)
+    R = np.stack([X, yk, Z], axis=3)                                     # P x K x 3 x 3, columns x, y, z
     up = None if plane is None else np.asarray(plane[:3], float)
+    active = np.broadcast_to(room[:, None], X.shape[:2])
     if up is not None:
-        X = X[X @ up < 0.5]                                                   # from below: always in the table
-        if len(X) == 0:
-            return []
-    Z = _cross(X, np.broadcast_to(y, X.shape))
-    R = np.stack([X, np.broadcast_to(y, X.shape), Z], axis=2)                # K x 3 x 3, columns x, y, z
-    fw, db, w2 = geom.finger_width, geom.depth_base, width / 2
-    # gripper coordinates with origin c, float32. y is shared by all approaches: every box lies in the band
-    # |y| < w/2 + fw, and only (approach, point) pairs inside the boxes' height |z| < h/2 are kept, so the
-    # depth tests below run on those pairs alone (with t = c - d x the gripper x coordinate is x' + d, so
-    # every box is an interval of x' that depends on d alone).
-    Dp = (P_near - c).astype(np.float32)
-    yq = Dp @ y.astype(np.float32)
-    band = np.abs(yq) < w2 + fw
-    Dp, yq = Dp[band], yq[band]
-    k_i, l_i = np.nonzero(np.abs(Z.astype(np.float32) @ Dp.T) < geom.height / 2)
-    x = np.einsum("ij,ij->i", Dp[l_i], X.astype(np.float32)[k_i])
-    ya = np.abs(yq[l_i])
-    finger, inner = ya > w2, ya <= w2
-    K = len(X)
+        active = active & (X @ up < 0.5)                                 # from below: always in the table
     depths = np.asarray(sorted(geom.depths))
-    ok = np.zeros((K, len(depths)), bool)
-    for n, d in enumerate(depths):
-        lo = np.float32(-(d + db))
-        in_x = (x > lo) & (x < 0)
-        n_col = (np.bincount(k_i[in_x & finger], minlength=K)
-                 + np.bincount(k_i[(x > lo - np.float32(fw)) & (x < lo)], minlength=K))
-        n_in = np.bincount(k_i[in_x & inner], minlength=K)
-        ok[:, n] = (n_col < config.collision_points) & (n_in >= config.min_points)
+    n_col, n_in = box_counts(np.ascontiguousarray(P_near, np.float64), c, y, X, Z, np.ascontiguousarray(active),
+                             width / 2, geom.finger_width, geom.depth_base, geom.height / 2, depths)
+    ok = (n_col < config.collision_points) & (n_in >= config.min_points) & active[..., None]   # P x K x D
     if up is not None:
-        corners = np.stack([box_corners(width, d, geom) for d in depths])    # D x 24 x 3 (gripper frame)
+        corners = np.repeat(np.stack([box_corners(w, depths[0], geom) for w in width])[:, None], len(depths), 1)
+        corners[:, :, _FINGERTIPS, 0] = depths[:, None]                   # P x D x 24 x 3 (gripper frame)
         # world corner = R (corner) + c - d x  ->  height above the plane = corner . (R^T up) + ...
-        g = np.einsum("kij,i->kj", R, up)
-        h = (np.einsum("dnj,kj->kdn", corners, g) + (c @ up + plane[3])
-             - depths[None, :, None] * g[:, 0][:, None, None])
-        ok &= h.min(axis=2) >= config.plane_clearance_m
-    rows = []
-    base_score = 1.0 - np.tan(alpha) / config.friction_mu
-    for k in np.flatnonzero(ok.any(axis=1)):
-        d = depths[np.argmax(ok[k])]
-        score = base_score
-        if up is not None:
-            score *= 1.0 - config.approach_weight * (1.0 + float(R[k][:, 0] @ up)) / 2
-        rows.append(grasp_rows(score, width, d, R[k], c - d * R[k][:, 0], obj_id, geom.height)[0])
-    return rows
+        g = np.einsum("pkij,i->pkj", R, up)
+        h = (np.einsum("pdnj,pkj->pkdn", corners, g) + (c @ up + plane[3])[:, None, None, None]
+             - depths[None, None, :, None] * g[..., 0][..., None, None])
+        ok &= h.min(axis=3) >= config.plane_clearance_m
+    pk = np.nonzero(ok.any(axis=2))
+    if len(pk[0]) == 0:
+        return EMPTY
+    d = depths[np.argmax(ok[pk], axis=1)]                                # the smallest free depth
+    Rk, pi = R[pk], pk[0]
+    score = 1.0 - np.tan(alpha[pi]) / config.friction_mu
+    if up is not None:
+        score = score * (1.0 - config.approach_weight * (1.0 + Rk[:, :, 0] @ up) / 2)
+    return grasp_rows(score, width[pi], d, Rk, c[pi] - d[:, None] * Rk[:, :, 0], obj_id, geom.height)
 
 
 def check_cloud_inputs(who: str, points, object_ids, support_plane, min_points: int):
@@ -409,25 +411,28 @@ def generate_grasps(points: np.ndarray, object_ids: Optional[np.ndarray] = None,
         pairs = [p for p in _find_pairs(Po, No, seeds, config, smax) if flat[sel][p[1]]]
         pairs = _thin_pairs(Po, pairs, config)
         n_pairs += len(pairs)
-        obj_rows = []
+        obj_rows = EMPTY
         if pairs:
-            # the obstacles near this object's contacts, once: a box test over them per pair is up to 1.8x
-            # faster than a k-d tree ball query and gather per pair (same output; docs/grasps.md)
-            ends = Po[np.array([[i, j] for i, j, _ in pairs]).ravel()]
+            ij = np.array([[i, j] for i, j, _ in pairs])
+            # the obstacles near this object's contacts, once: a box test over them is up to 1.8x faster
+            # than a k-d tree ball query and gather per pair (same output; docs/grasps.md)
+            ends = Po[ij.ravel()]
             r = _reach(geom, geom.max_width)
-            near = P_obs[np.all((P_obs >= ends.min(axis=0) - r) & (P_obs <= ends.max(axis=0) + r), axis=1)]
-        for i, j, alpha in pairs:     # (two threads over the pairs: 5 % faster at 1.4x the CPU, not kept)
-            obj_rows += _grasps_for_pair(Po[i], Po[j], alpha, o, near, support_plane, config)
-        if not obj_rows:
+            lo, hi = column_bounds(ends)
+            near = P_obs[in_box(P_obs, lo - r, hi + r, closed=True)]
+            obj_rows = _grasps_for_pairs(Po[ij[:, 0]], Po[ij[:, 1]], np.array([a for _, _, a in pairs]), o, near,
+                                         support_plane, config)
+        if len(obj_rows):
+            rows.append(obj_rows)
+        else:
             msgs.append(f"object {o}: no valid grasp ({len(pairs)} antipodal pairs, none collision-free)")
-        rows += obj_rows
     t_pairs = time.perf_counter()
     if not rows:
         if not objects:
             msgs.append("no object points (all object ids are 0): no grasps")
         stats.update(n_pairs=n_pairs, n_candidates=0, n_grasps=0, seconds=time.perf_counter() - t0)
         return GraspSet(EMPTY.copy(), tuple(msgs), stats)
-    G = np.stack(rows)
+    G = np.concatenate(rows)
     kept = nms(G, config.nms_translation_m, np.deg2rad(config.nms_rotation_deg))[: config.max_grasps]
     out = G[kept]
     stats.update(n_objects=len(objects), n_pairs=n_pairs, n_candidates=len(G), n_grasps=len(out),

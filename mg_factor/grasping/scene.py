@@ -14,7 +14,7 @@ import open3d as o3d
 
 from mg_factor.errors import InputError
 from mg_factor.fuse import FusedCloud
-from mg_factor.geometry import pixel_rays, seen_through
+from mg_factor.geometry import column_bounds, in_box, pixel_rays, seen_through
 from mg_factor.grasping.antipodal import AntipodalConfig, GraspSet, generate_grasps
 
 
@@ -28,9 +28,12 @@ def cloud_object_ids(view: np.ndarray, pixel: np.ndarray, instance_maps: Sequenc
     if len(view) and (view.min() < 0 or view.max() >= len(instance_maps)):
         raise InputError(f"cloud_object_ids: view index {int(view.max())} beyond {len(instance_maps)} instance maps")
     ids = np.zeros(len(view), np.int64)
+    # one pass over the points sorted by view (a boolean mask per view costs 5x more on 10^5 points)
+    order = np.argsort(view, kind="stable")
+    bounds = np.searchsorted(view[order], np.arange(len(instance_maps) + 1))
     for k, m in enumerate(instance_maps):
-        sel = view == k
-        if sel.any():
+        sel = order[bounds[k]:bounds[k + 1]]
+        if len(sel):
             m = np.asarray(m)
             u, v = pixel[sel, 0], pixel[sel, 1]
             if u.max() >= m.shape[1] or v.max() >= m.shape[0] or u.min() < 0 or v.min() < 0:
@@ -115,7 +118,8 @@ def dense_surface(depths: Sequence[np.ndarray], Ks: Sequence[np.ndarray], T_worl
         return FusedCloud(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros((0, 2)),
                           tuple(view_names))
     have = len(instance_maps) == len(depths) and all(m is not None for m in instance_maps)
-    lo, hi = cloud_points.min(axis=0) - margin_m, cloud_points.max(axis=0) + margin_m
+    lo, hi = column_bounds(cloud_points)
+    lo, hi = lo - margin_m, hi + margin_m
     pts, sig, view, pix = [], [], [], []
     for k, (d, K, T) in enumerate(zip(depths, Ks, T_world_cams)):
         d = np.asarray(d, float)
@@ -136,7 +140,7 @@ def dense_surface(depths: Sequence[np.ndarray], Ks: Sequence[np.ndarray], T_worl
         v, u = np.nonzero(m)
         uv = np.stack([u, v], 1)
         pw = (pixel_rays(uv, K) * d[v, u][:, None]) @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3]
-        keep = np.all((pw > lo) & (pw < hi), axis=1)
+        keep = in_box(pw, lo, hi)
         if not have and support_plane is not None:
             keep &= pw @ support_plane[:3] + support_plane[3] > 0.005
         pts.append(pw[keep])
@@ -171,8 +175,8 @@ def depth_obstacles(depths: Sequence[np.ndarray], Ks: Sequence[np.ndarray], T_wo
     have = len(instance_maps) == len(depths) and all(m is not None for m in instance_maps)
     masks = [np.asarray(m) > 0 for m in instance_maps] if have else [np.asarray(d) > 0 for d in depths]
     O = background_points(depths, Ks, T_world_cams, masks, stride)
-    lo, hi = cloud_points.min(axis=0) - margin_m, cloud_points.max(axis=0) + margin_m
-    O = O[np.all((O > lo) & (O < hi), axis=1)]
+    lo, hi = column_bounds(cloud_points)
+    O = O[in_box(O, lo - margin_m, hi + margin_m)]
     if support_plane is not None and len(O):
         O = O[O @ support_plane[:3] + support_plane[3] > 0.005]
     return O
