@@ -93,9 +93,10 @@ def seen_through(points: np.ndarray, depths: Sequence[np.ndarray], Ks: Sequence[
 
     from mg_factor.types import check_intrinsics   # here: types imports this module
 
-    P = np.asarray(points, np.float64).reshape(-1, 3)
+    from mg_factor.kernels import add_seen_through
+
+    P = np.ascontiguousarray(np.asarray(points, np.float64).reshape(-1, 3))
     n = np.zeros(len(P), np.int32)
-    Pt = np.ascontiguousarray(P.T)                            # 3 x N: one BLAS product per view (N x 3: 2x slower)
     for d, K, T in zip(depths, Ks, T_world_cams):
         d = np.asarray(d, np.float32)
         near = np.where(d > 0, d, np.float32(np.inf))
@@ -104,13 +105,5 @@ def seen_through(points: np.ndarray, depths: Sequence[np.ndarray], Ks: Sequence[
             near = cv2.erode(near, np.ones((window_px, window_px), np.uint8), borderType=cv2.BORDER_REPLICATE)
         K, T = check_intrinsics(K, "seen_through"), np.asarray(T, np.float64)
         M = K @ T[:3, :3].T                                   # world -> (u z, v z, z)
-        uvw = M @ Pt - (M @ T[:3, 3])[:, None]
-        z = uvw[2]
-        front = z > 1e-6
-        zs = np.where(front, z, 1.0)
-        u, v = np.round(uvw[0] / zs).astype(np.int64), np.round(uvw[1] / zs).astype(np.int64)
-        H, W = d.shape
-        idx = np.flatnonzero(front & (u >= 0) & (u < W) & (v >= 0) & (v < H))
-        seen = near.ravel()[v[idx] * W + u[idx]]
-        n[idx[np.isfinite(seen) & (seen > z[idx] + tol_m)]] += 1   # inf: no depth there
+        add_seen_through(P, M, M @ T[:3, 3], np.ascontiguousarray(near), float(tol_m), n)
     return n

@@ -84,6 +84,33 @@ def test_nms_thresholds_match_graspnet():
     assert rotation_angle(rz(20), rz(60)) == pytest.approx(np.deg2rad(40))
 
 
+def test_nms_equals_the_greedy_definition_on_random_clusters():
+    """``nms`` (suppressing pairs found at once, then one greedy pass) keeps exactly what the definition keeps:
+    visit in descending score (ties: input order), keep a grasp unless an already kept one is closer than
+    3 cm and 30 deg; with tied scores, rotations 30 deg apart and a threshold of 0."""
+    rng = np.random.default_rng(5)
+    n = 300
+    axes = rng.normal(size=(n, 3))
+    angles = rng.choice(np.deg2rad([0.0, 10.0, 30.0, 45.0]), n)
+    R = np.stack([o3d.geometry.get_rotation_matrix_from_axis_angle(a / np.linalg.norm(a) * th)
+                  for a, th in zip(axes, angles)])
+    t = rng.choice([-0.02, 0.0, 0.02], (n, 3)) + rng.normal(0, 0.01, (n, 3))
+    G = grasp_rows(np.round(rng.random(n), 1), 0.05, 0.02, R, t, 1)
+
+    def greedy(G, dist_m, rot):
+        kept = []
+        for i in np.argsort(-G[:, 0], kind="stable"):
+            if not any(np.linalg.norm(G[i, 13:16] - G[k, 13:16]) < dist_m
+                       and rotation_angle(G[k, 4:13].reshape(3, 3), G[i, 4:13].reshape(3, 3)) < rot for k in kept):
+                kept.append(i)
+        return kept
+
+    for dist_m, rot in ((0.03, np.deg2rad(30.0)), (0.05, np.deg2rad(50.0)), (0.0, np.deg2rad(30.0))):
+        kept = nms(G, dist_m, rot).tolist()
+        assert kept == greedy(G, dist_m, rot)
+    assert 20 < len(nms(G)) < n
+
+
 def test_cube_grasps_are_antipodal_collision_free_and_succeed(cube_grasps):
     P, gs = cube_grasps
     g = gs.grasps
@@ -468,6 +495,9 @@ def test_seen_through_counts_the_views_that_observe_free_space():
     assert 42 < (P[5, 0] / P[5, 2]) * 50 + 30 < 58
     np.testing.assert_array_equal(seen_through(P, [d], [K], [T]), [1, 0, 0, 0, 0, 0])
     np.testing.assert_array_equal(seen_through(P, [d, d], [K, K], [T, T]), [2, 0, 0, 0, 0, 0])
+    # a non-finite point is no evidence either (it projects nowhere), and the others keep their counts
+    bad = np.array([[np.nan, 0.0, 0.25], [0.0, 0.0, np.inf], [np.inf, 0.0, 0.25]])
+    np.testing.assert_array_equal(seen_through(np.concatenate([P, bad]), [d], [K], [T]), [1, 0, 0, 0, 0, 0, 0, 0, 0])
     # a silhouette: foreground at 0.2 m on columns < 30; a point on the foreground's edge, projecting onto
     # the first background column, is kept by the 3-pixel window's minimum and dropped without it
     s = np.where(np.arange(60)[None, :] < 30, 0.2, 0.3) * np.ones((40, 1))

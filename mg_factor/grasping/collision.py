@@ -51,3 +51,4 @@ def box_counts(points, c, y, X, Z, active, half_width, finger_width, depth_base,
                     elif x < lo and x > lo - finger_width:
                         n_col[p, k, n] += 1
     return n_col, n_in
+

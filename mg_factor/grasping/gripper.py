@@ -165,18 +165,21 @@ def nms(grasps: np.ndarray, translation_m: float = 0.03, rotation_rad: float = n
     order = np.argsort(-grasps[:, 0], kind="stable")
     t = grasps[:, 13:16]
     R = rotations(grasps)
-    tree = cKDTree(t)
-    near = tree.query_ball_point(t, translation_m, workers=-1) if translation_m > 0 else [[] for _ in range(n)]
+    # every suppressing pair at once: the k-d tree's pairs within the distance (both directions: the tests
+    # are symmetric, bit for bit), then one greedy pass; the per-kept-grasp tests took 50 ms on 1,800 grasps
+    pairs = cKDTree(t).query_pairs(translation_m, output_type="ndarray") if translation_m > 0 else np.zeros((0, 2), int)
+    a, b = pairs[:, 0], pairs[:, 1]
+    # strict '<' on both, as nms_grasp compares distances against its thresholds
+    close = (np.linalg.norm(t[b] - t[a], axis=1) < translation_m) & (rotation_angle(R[a], R[b]) < rotation_rad)
+    src, dst = np.r_[a[close], b[close]], np.r_[b[close], a[close]]
+    by_src = np.argsort(src, kind="stable")
+    dst = dst[by_src]
+    ptr = np.r_[0, np.cumsum(np.bincount(src, minlength=n))]
     suppressed = np.zeros(n, bool)
     kept = []
     for i in order:
         if suppressed[i]:
             continue
         kept.append(i)
-        nb = np.asarray([j for j in near[i] if j != i and not suppressed[j]], np.int64)
-        if len(nb):
-            # strict '<' on both, as nms_grasp compares distances against its thresholds
-            dist = np.linalg.norm(t[nb] - t[i], axis=1)
-            ang = rotation_angle(R[i][None], R[nb])
-            suppressed[nb[(dist < translation_m) & (ang < rotation_rad)]] = True
+        suppressed[dst[ptr[i]:ptr[i + 1]]] = True
     return np.asarray(kept, np.int64)
