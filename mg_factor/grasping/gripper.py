@@ -166,7 +166,7 @@ def nms(grasps: np.ndarray, translation_m: float = 0.03, rotation_rad: float = n
     t = grasps[:, 13:16]
     R = rotations(grasps)
     # every suppressing pair at once: the k-d tree's pairs within the distance (both directions: the tests
-    # are symmetric, bit for bit), then one greedy pass; the per-kept-grasp tests took 50 ms on 1,800 grasps
+    # are symmetric, bit for bit), then one greedy pass (NumPy tests per kept grasp: 2-5x slower, docs/grasps.md)
     pairs = cKDTree(t).query_pairs(translation_m, output_type="ndarray") if translation_m > 0 else np.zeros((0, 2), int)
     a, b = pairs[:, 0], pairs[:, 1]
     # strict '<' on both, as nms_grasp compares distances against its thresholds
