@@ -291,7 +291,9 @@ def _grasps_for_pairs(p1: np.ndarray, p2: np.ndarray, alpha: np.ndarray, obj_id,
     up = None if plane is None else np.asarray(plane[:3], float)
     active = np.broadcast_to(room[:, None], X.shape[:2])
     if up is not None:
-        active = active & (X @ up < 0.5)                                 # from below: always in the table
+        # from below: always in the table (one product per pair and per grasp below, as the per-pair code had
+        # it: a stacked product rounds differently, and the output must not depend on the batching)
+        active = active & np.stack([Xp @ up < 0.5 for Xp in X])
     depths = np.asarray(sorted(geom.depths))
     n_col, n_in = box_counts(np.ascontiguousarray(P_near, np.float64), c, y, X, Z, np.ascontiguousarray(active),
                              width / 2, geom.finger_width, geom.depth_base, geom.height / 2, depths)
@@ -311,7 +313,7 @@ def _grasps_for_pairs(p1: np.ndarray, p2: np.ndarray, alpha: np.ndarray, obj_id,
     Rk, pi = R[pk], pk[0]
     score = 1.0 - np.tan(alpha[pi]) / config.friction_mu
     if up is not None:
-        score = score * (1.0 - config.approach_weight * (1.0 + Rk[:, :, 0] @ up) / 2)
+        score = score * (1.0 - config.approach_weight * (1.0 + np.array([float(x @ up) for x in Rk[:, :, 0]])) / 2)
     return grasp_rows(score, width[pi], d, Rk, c[pi] - d[:, None] * Rk[:, :, 0], obj_id, geom.height)
 
 
