@@ -28,6 +28,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from mg_factor.errors import DegenerateError, InputError
+from mg_factor.geometry import cell_keys
 from mg_factor.types import Correspondences, DepthMaps, Scene, backproject, pixel_grid, transform
 
 SEGMENTATION_MODES = ("auto", "objects", "all", "masks", "mobilesam")
@@ -344,7 +345,7 @@ def merge_duplicates(cloud: FusedCloud, voxel_m: float, sigma_merge: str = "boun
     n = len(cloud)
     if voxel_m <= 0 or n == 0:
         return cloud
-    lin = _cell_keys(cloud.points, voxel_m)
+    lin = cell_keys(cloud.points, voxel_m)
     order = np.argsort(lin, kind="stable")
     lin_s = lin[order]
     starts = np.flatnonzero(np.r_[True, lin_s[1:] != lin_s[:-1]])
@@ -378,15 +379,6 @@ def merge_duplicates(cloud: FusedCloud, voxel_m: float, sigma_merge: str = "boun
                       cloud.view_names)
 
 
-def _cell_keys(points: np.ndarray, cell_m: float) -> np.ndarray:
-    """One int64 key per point for the grid cell of edge ``cell_m`` that contains it."""
-    key = np.floor((points - points.min(axis=0)) / cell_m).astype(np.int64)
-    dims = key.max(axis=0) + 1
-    if float(np.prod(dims.astype(float))) < 2.0 ** 62:
-        return (key[:, 0] * dims[1] + key[:, 1]) * dims[2] + key[:, 2]
-    return np.unique(key, axis=0, return_inverse=True)[1].reshape(-1)   # absurd extent (far outliers)
-
-
 def radius_outlier_mask(points: np.ndarray, radius_m: float, n_min: int) -> np.ndarray:
     """True for points with at least ``n_min`` *other* points within ``radius_m`` (paper eq. 15).
 
@@ -401,7 +393,7 @@ def radius_outlier_mask(points: np.ndarray, radius_m: float, n_min: int) -> np.n
     n = len(points)
     if n_min <= 0 or n == 0:
         return np.ones(n, bool)
-    _, inv, cnt = np.unique(_cell_keys(points, radius_m / np.sqrt(3.0)), return_inverse=True, return_counts=True)
+    _, inv, cnt = np.unique(cell_keys(points, radius_m / np.sqrt(3.0)), return_inverse=True, return_counts=True)
     keep = cnt[inv.reshape(-1)] >= n_min + 1
     rest = np.flatnonzero(~keep)
     if len(rest) and n > n_min:

@@ -20,6 +20,18 @@ def column_bounds(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             np.array([P[:, j].max() for j in range(P.shape[1])]))
 
 
+def cell_keys(points: np.ndarray, cell_m: float) -> np.ndarray:
+    """One int64 key per point (N x 3, N >= 1) for the grid cell of edge ``cell_m`` that contains it, in
+    [0, number of keys) up to holes: row-major cell index, or for an absurd extent (far outliers) the rank
+    of the cell among the occupied ones."""
+    key = (points - column_bounds(points)[0]) / cell_m
+    key = np.floor(key, out=key).astype(np.int64)
+    dims = column_bounds(key)[1] + 1
+    if float(np.prod(dims.astype(float))) < 2.0 ** 62:
+        return (key[:, 0] * dims[1] + key[:, 1]) * dims[2] + key[:, 2]
+    return np.unique(key, axis=0, return_inverse=True)[1].reshape(-1)
+
+
 def in_box(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, closed: bool = False) -> np.ndarray:
     """N bool: lo < p < hi in every coordinate (lo <= p <= hi with ``closed``); one column at a time, for
     the reason of ``column_bounds``."""

@@ -648,6 +648,10 @@ def test_voxel_representatives_keep_the_first_point_of_every_cell():
     for i, c in enumerate(map(tuple, cells)):
         first.setdefault(c, i)
     assert keep.tolist() == sorted(first.values())
+    # far outliers: keys too large for the (key, index) sort (100 km away), and a grid too large for
+    # row-major keys (cell ranks instead, 1,000 km away); the rule holds on both paths
+    for far in ([1e5, 1e5, 0.0], [1e6, 1e6, 1e6]):
+        assert voxel_representatives(np.r_[P, [far]], 0.01).tolist() == sorted(first.values()) + [len(P)]
 
 
 def test_column_bounds_and_in_box_equal_the_axis_reductions():

@@ -34,7 +34,7 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from mg_factor.errors import InputError
-from mg_factor.geometry import column_bounds, in_box
+from mg_factor.geometry import cell_keys, column_bounds, in_box
 from mg_factor.grasping.collision import box_counts
 from mg_factor.grasping.gripper import EMPTY, GripperGeometry, box_corners, grasp_rows, nms
 
@@ -154,13 +154,9 @@ def _check(config: AntipodalConfig) -> None:
 
 def voxel_representatives(points: np.ndarray, voxel_m: float) -> np.ndarray:
     """Index of one point (the first) per occupied ``voxel_m`` cell, sorted."""
-    key = (points - column_bounds(points)[0]) / voxel_m
-    key = np.floor(key, out=key).astype(np.int64)
-    dims = column_bounds(key)[1] + 1
-    # one int64 per cell: np.unique on rows (axis=0) is ~40x slower on the dense grasp surface's 10^5 points
-    lin = (key[:, 0] * dims[1] + key[:, 1]) * dims[2] + key[:, 2]
+    lin = cell_keys(points, voxel_m)
     n = len(points)
-    if float(np.prod(dims, dtype=np.float64)) * n >= 2.0 ** 62:
+    if (float(lin.max()) + 1.0) * n >= 2.0 ** 62:
         _, first = np.unique(lin, return_index=True)     # stable: the first point of each cell
         return np.sort(first)
     # cell-major, then point index, in one int64: a plain sort (1.4x faster than unique's stable argsort)
