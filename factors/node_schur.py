@@ -49,69 +49,30 @@ class CoupledSystem:
     f: float
 
 
-def _pairs(var: np.ndarray):
-    """Hessian entries of one term's rows, in (a, b, row) order, the order of :func:`_gram`'s output:
-    (row index of H, column index of H, mask over the (nt, nt, n) products) for the variables ``var``
-    (n, nt), -1 = none."""
-    vt = var.T
-    R = np.broadcast_to(vt[:, None, :], (vt.shape[0],) + vt.shape)
-    Cc = np.broadcast_to(vt[None, :, :], R.shape)
-    ok = (R >= 0) & (Cc >= 0)
-    return R[ok], Cc[ok], ok
-
-
-def _gram(J: np.ndarray) -> np.ndarray:
-    """Per-row Gram matrices J_n^T J_n of ``J`` (n, m, nt), laid out (nt, nt, n). One contiguous product
-    per entry pair and residual row (the symmetric half computed once): a batched einsum over these tiny
-    dimensions took 3-5x longer (measured 52 vs 11 ms for 70k 3x2 Jacobians)."""
-    n, m, nt = J.shape
-    Jm = np.ascontiguousarray(np.transpose(J, (2, 1, 0)))     # (nt, m, n)
-    H = np.empty((nt, nt, n))
-    for a in range(nt):
-        for b in range(a, nt):
-            h = Jm[a, 0] * Jm[b, 0]
-            for k in range(1, m):
-                h += Jm[a, k] * Jm[b, k]
-            H[a, b] = h
-            if b != a:
-                H[b, a] = h
-    return H
-
-
 class SystemPattern:
     """Sparsity structure of :func:`accumulate`'s Hessian for one set of term variables (reused by every LM
     iteration: the structure depends only on which variables the terms touch). Summing duplicate entries
-    becomes a ``bincount`` into fixed positions, instead of a COO -> CSR conversion per iteration.
+    becomes an addition into fixed positions, instead of a COO -> CSR conversion per iteration.
 
     Positions: the pixel rows' entries (``A`` and ``B``) in CSR order, then the dense node block ``C``
-    row-major. The node rows' pixel columns (``B^T``) are never summed."""
+    row-major. The node rows' pixel columns (``B^T``) are never summed. Built and applied by compiled loops
+    (``mg_factor.kernels``): their NumPy forms (broadcast pairs, masks, ``np.unique``, ``bincount``) took
+    0.3 s per pattern and 60 ms per system on the demo scene's 96k variables."""
 
     def __init__(self, terms: Sequence, n_pix: int, n_nodes: int):
-        n = n_pix + n_nodes
+        from mg_factor.kernels import emit_products, product_positions
         self.n_pix, self.n_nodes = n_pix, n_nodes
-        self.vars = [t.var.copy() for t in terms if len(t.weight)]
-        self.masks = []
-        keys, node_keys, is_node = [], [], []
+        self.vars = [np.ascontiguousarray(t.var, np.int64) for t in terms if len(t.weight)]
+        total = sum(v.size * v.shape[1] for v in self.vars)
+        rows, cols = np.empty(total, np.int64), np.empty(total, np.int64)
+        self.starts = []                                   # first product index of each term
+        k = 0
         for v in self.vars:
-            r, c, ok = _pairs(v)
-            bt = (r >= n_pix) & (c < n_pix)
-            if bt.any():
-                ok[ok] = ~bt
-                r, c = r[~bt], c[~bt]
-            self.masks.append(None if ok.all() else ok)     # None: every product is an entry (no gather)
-            nn = r >= n_pix
-            is_node.append(nn)
-            keys.append(r[~nn].astype(np.int64) * n + c[~nn])
-            node_keys.append((r[nn] - n_pix).astype(np.int64) * n_nodes + (c[nn] - n_pix))
-        cat = lambda xs, dt: np.concatenate(xs) if xs else np.zeros(0, dt)
-        key, is_node = cat(keys, np.int64), cat(is_node, bool)
-        uniq, inv = np.unique(key, return_inverse=True)      # sorted: row-major = CSR order
-        self.nnz_pix = len(uniq)
+            self.starts.append(k)
+            k = emit_products(v, n_pix, rows, cols, k)
+        self.pos, r, c = product_positions(rows[:k], cols[:k], n_pix, n_nodes)
+        self.nnz_pix = len(r)
         self.nnz = self.nnz_pix + n_nodes * n_nodes
-        self.pos = np.empty(len(is_node), np.int64)
-        self.pos[~is_node] = inv
-        self.pos[is_node] = self.nnz_pix + cat(node_keys, np.int64)
-        r, c = uniq // n, uniq % n
         self.sel_A = np.flatnonzero(c < n_pix)
         self.sel_B = np.flatnonzero(c >= n_pix)
         ptr = lambda rr: np.r_[0, np.cumsum(np.bincount(rr, minlength=n_pix))]
@@ -128,13 +89,14 @@ def accumulate(terms: Sequence, n_pix: int, n_nodes: int, pattern: "SystemPatter
     """Sum J^T W J and J^T W r of ``terms`` (``linear.ResidualTerm``; var indices into [d, c], -1 = none).
 
     ``pattern``: the :class:`SystemPattern` of these terms' variables (built here when None)."""
+    from mg_factor.kernels import add_products
     n = n_pix + n_nodes
     if pattern is None:
         pattern = SystemPattern(terms, n_pix, n_nodes)
-    vals = []
     grad = np.zeros(n)
+    h = np.zeros(pattern.nnz)
     f = 0.0
-    for t, ok in zip((t for t in terms if len(t.weight)), pattern.masks):
+    for t, var, start in zip((t for t in terms if len(t.weight)), pattern.vars, pattern.starts):
         sw = np.sqrt(t.weight)
         Jt = t.lin.J_theta * sw[:, None, None]
         rw = t.lin.r * sw[:, None]
@@ -142,9 +104,7 @@ def accumulate(terms: Sequence, n_pix: int, n_nodes: int, pattern: "SystemPatter
         g = np.einsum("nma,nm->na", Jt, rw)
         has = t.var >= 0
         grad += np.bincount(t.var[has], g[has], minlength=n)
-        H = _gram(Jt)
-        vals.append(H.ravel() if ok is None else H[ok])
-    h = np.bincount(pattern.pos, np.concatenate(vals) if vals else np.zeros(0), minlength=pattern.nnz)
+        add_products(np.ascontiguousarray(Jt, np.float64), var, n_pix, pattern.pos, start, h)
     A = sp.csr_matrix((h[pattern.sel_A], *pattern.A_struct), shape=(n_pix, n_pix))
     B = sp.csr_matrix((h[pattern.sel_B], *pattern.B_struct), shape=(n_pix, n_nodes))
     C = h[pattern.nnz_pix:].reshape(n_nodes, n_nodes)

@@ -27,3 +27,94 @@ def add_seen_through(points, M, m, near, tol_m, counts):
         s = near[int(v), int(u)]
         if s != np.inf and s > z + tol_m:
             counts[i] += 1
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Normal equations of the coupled graph (``factors.node_schur.SystemPattern`` / ``accumulate``). A term's
+# products J_a^T J_b are visited in (a, b, row) order -- the order of the NumPy code these loops replaced, so
+# every entry is summed in the same order and the system is the same bit for bit. Products of a node row
+# with a pixel column (the B^T half) are skipped: they are never summed.
+
+@njit(cache=True, nogil=True)
+def emit_products(var, n_pix, out_r, out_c, start):
+    """Write the (row, column) of every summed product of one term (variables ``var`` (n, nt), -1 = none)
+    to out_r / out_c from ``start``; returns the next free index."""
+    n, nt = var.shape
+    k = start
+    for a in range(nt):
+        for b in range(nt):
+            for i in range(n):
+                r, c = var[i, a], var[i, b]
+                if r < 0 or c < 0 or (r >= n_pix and c < n_pix):
+                    continue
+                out_r[k] = r
+                out_c[k] = c
+                k += 1
+    return k
+
+
+@njit(cache=True, nogil=True)
+def product_positions(rows, cols, n_pix, n_nodes):
+    """Positions of the products (rows, cols) in the summed system: the pixel rows' distinct entries in CSR
+    order (row, then column ascending), then the dense node block row-major. Returns (position of each
+    product, row and column of each distinct pixel-row entry)."""
+    m = rows.shape[0]
+    cnt = np.zeros(n_pix + 1, np.int64)
+    for k in range(m):
+        if rows[k] < n_pix:
+            cnt[rows[k] + 1] += 1
+    for r in range(n_pix):
+        cnt[r + 1] += cnt[r]
+    fill = cnt[:-1].copy()
+    order = np.empty(cnt[n_pix], np.int64)
+    for k in range(m):
+        r = rows[k]
+        if r < n_pix:
+            order[fill[r]] = k
+            fill[r] += 1
+    pos = np.empty(m, np.int64)
+    uniq_r = np.empty(cnt[n_pix], np.int64)
+    uniq_c = np.empty(cnt[n_pix], np.int64)
+    nu = 0
+    for r in range(n_pix):
+        a0, a1 = cnt[r], cnt[r + 1]
+        for i in range(a0 + 1, a1):                  # insertion sort of the row's products by column
+            k = order[i]
+            j = i - 1
+            while j >= a0 and cols[order[j]] > cols[k]:
+                order[j + 1] = order[j]
+                j -= 1
+            order[j + 1] = k
+        last = -1
+        for i in range(a0, a1):
+            k = order[i]
+            if cols[k] != last:
+                last = cols[k]
+                uniq_r[nu] = r
+                uniq_c[nu] = last
+                nu += 1
+            pos[k] = nu - 1
+    for k in range(m):
+        if rows[k] >= n_pix:
+            pos[k] = nu + (rows[k] - n_pix) * n_nodes + (cols[k] - n_pix)
+    return pos, uniq_r[:nu], uniq_c[:nu]
+
+
+@njit(cache=True, nogil=True)
+def add_products(Jw, var, n_pix, pos, start, h):
+    """h[pos[k]] += (J_a^T J_b) of row i for every summed product k of one term (``Jw`` (n, m, nt): the
+    weighted Jacobians), in the order of ``emit_products``; returns the next product index."""
+    n, m, nt = Jw.shape
+    k = start
+    for a in range(nt):
+        for b in range(nt):
+            for i in range(n):
+                r, c = var[i, a], var[i, b]
+                if r < 0 or c < 0 or (r >= n_pix and c < n_pix):
+                    continue
+                p = Jw[i, 0, a] * Jw[i, 0, b]
+                for q in range(1, m):
+                    p += Jw[i, q, a] * Jw[i, q, b]
+                h[pos[k]] += p
+                k += 1
+    return k
