@@ -442,11 +442,12 @@ def _unit_variances(graph, theta, poses) -> tuple[float, float]:
     return max(s1, 1e-16), max(s2, 1e-12)
 
 
-def _reproj_stats(graph, theta, poses) -> dict:
+def _reproj_stats(graph, theta, poses) -> tuple[dict, np.ndarray, np.ndarray]:
+    """(summary, reprojection error per Stage II half (px), 3D distance per correspondence (m)) at theta."""
     _, _, e2 = graph.stage2(theta, poses, jac=False)
     _, _, e3 = graph.stage1(theta, poses, jac=False)
-    return {"reproj_median_px": float(np.median(e2)), "reproj_mean_px": float(np.mean(np.minimum(e2, 1e3))),
-            "dist3d_median_mm": float(np.median(e3) * 1e3)}
+    return ({"reproj_median_px": float(np.median(e2)), "reproj_mean_px": float(np.mean(np.minimum(e2, 1e3))),
+             "dist3d_median_mm": float(np.median(e3) * 1e3)}, e2, e3)
 
 
 def build_graph(scene: Scene, depth: DepthMaps, matches: Sequence[Correspondences], config: RefineConfig,
@@ -517,7 +518,7 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
     settings1 = fsolver.LMSettings(config.n_3d, config.rel_cost_tol, config.rel_step_tol, config.lambda_initial)
     n_2d = config.n_2d if (config.n_2d > 0 or config.pose_sigma is None) else 100
     settings2 = fsolver.LMSettings(n_2d, config.rel_cost_tol, config.rel_step_tol, config.lambda_initial)
-    stats["before"] = _reproj_stats(graph, theta, poses)
+    stats["before"] = _reproj_stats(graph, theta, poses)[0]
     # Stage I always holds the poses fixed: with free poses a 3D-distance objective is minimised by
     # shrinking the rig (a scale bias); poses are refined in Stage II, whose reprojection error is a BA.
     graph1 = graph if not graph.free_poses else fsolver.RefinementGraph(
@@ -569,7 +570,7 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
             rep1.iterations += rep1b.iterations
             rep1.cost_final, rep1.seconds = rep1b.cost_final, rep1.seconds + rep1b.seconds
             rep1.seconds_linear_solve += rep1b.seconds_linear_solve
-    stats["after_stage1"] = _reproj_stats(graph, theta1, poses1)
+    stats["after_stage1"], e2_stage1, _ = _reproj_stats(graph, theta1, poses1)
     progress.log(f"refine stage I: {rep1.iterations} iterations, cost {rep1.cost_initial:.4g} -> {rep1.cost_final:.4g}")
     theta2, poses2, rep2 = fsolver.levenberg_marquardt(graph, 2, theta1, poses1, settings2,
                                                        np.arange(V.n_vars), config.solver)
@@ -585,7 +586,9 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
             theta2 = np.where(seen, theta2, V.theta0)
             reverted = ~seen
     if config.mode == "pixel" and (config.revert_inconsistent or config.propagate_px > 0):
-        _, _, e2 = graph.stage2(theta2, poses2, jac=False)
+        same = np.array_equal(theta2, theta1) and all(np.array_equal(a, b) for a, b in zip(poses2, poses1))
+        # Stage II off (the default): its errors are those computed for the Stage I summary
+        e2 = e2_stage1 if same else graph.stage2(theta2, poses2, jac=False)[2]
         worst = np.zeros(V.n_vars)
         np.maximum.at(worst, np.r_[V.var_a, V.var_b], e2)
     if config.mode == "pixel" and config.revert_inconsistent:
@@ -601,9 +604,8 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
         theta2[:V.n_vars] = np.where(bad, back, theta2[:V.n_vars])
         n_reverted = int(bad.sum())
         reverted = bad
-    stats["after_stage2"] = _reproj_stats(graph, theta2, poses2)
+    stats["after_stage2"], _, e3 = _reproj_stats(graph, theta2, poses2)
     # matches the 3D kernel treats as outliers at the estimate: 3D distance beyond its threshold
-    _, _, e3 = graph.stage1(theta2, poses2, jac=False)
     stats["outlier_share_3d"] = float(np.mean(e3 > config.delta_3d_m)) if len(e3) else 0.0
     stats["kernel_3d"] = config.kernel_3d
     stats["n_reverted_inconsistent"] = n_reverted
