@@ -199,3 +199,35 @@ def test_patterns_reused_across_iterations_give_the_fresh_systems_and_steps():
         b = node_schur.solve(fresh, comp, lam, 0.1, dim=3)
         assert np.allclose(np.r_[a], np.r_[b], rtol=1e-12, atol=1e-14)
     assert cache.system is pat and cache.block is not None
+
+
+def test_compiled_pattern_equals_unique_and_sums_in_the_order_of_bincount():
+    """The compiled loops of SystemPattern / accumulate (mg_factor.kernels) against their NumPy definitions:
+    products visited in (a, b, row) order without the B^T half, distinct pixel-row entries numbered in CSR
+    order as np.unique numbers them, and every entry summed in that order (bit for bit what np.bincount
+    gives)."""
+    from mg_factor.kernels import add_products, emit_products, product_positions
+    n_pix, n_nodes = 40, 7
+    var = np.c_[RNG.integers(-1, n_pix, (300, 2)), RNG.integers(n_pix, n_pix + n_nodes, (300, 3))]
+    var[RNG.uniform(size=var.shape) < 0.1] = -1
+    J = RNG.normal(size=(300, 2, 5))
+    rows, cols = np.empty(var.size * 5, np.int64), np.empty(var.size * 5, np.int64)
+    k = emit_products(var, n_pix, rows, cols, 0)
+    ref_r, ref_c, ref_p = [], [], []
+    for a in range(5):
+        for b in range(5):
+            for i in range(300):
+                r, c = var[i, a], var[i, b]
+                if r >= 0 and c >= 0 and not (r >= n_pix and c < n_pix):
+                    ref_r.append(r), ref_c.append(c), ref_p.append(J[i, 0, a] * J[i, 0, b] + J[i, 1, a] * J[i, 1, b])
+    assert k == len(ref_r) and np.array_equal(rows[:k], ref_r) and np.array_equal(cols[:k], ref_c)
+    pos, ur, uc = product_positions(rows[:k], cols[:k], n_pix, n_nodes)
+    pix = rows[:k] < n_pix
+    n = n_pix + n_nodes
+    uniq, inv = np.unique(rows[:k][pix] * n + cols[:k][pix], return_inverse=True)
+    assert np.array_equal(pos[pix], inv) and np.array_equal(ur * n + uc, uniq)
+    node = ~pix
+    assert np.array_equal(pos[node], len(uniq) + (rows[:k][node] - n_pix) * n_nodes + cols[:k][node] - n_pix)
+    h = np.zeros(len(uniq) + n_nodes * n_nodes)
+    assert add_products(J, var, n_pix, pos, 0, h) == k
+    assert np.array_equal(h, np.bincount(pos, np.array(ref_p), minlength=len(h)))
