@@ -130,35 +130,26 @@ class BlockPattern:
         n = len(indptr) - 1
         self.n = n
         self.indices, self.indptr = indices, indptr
+        self.indices64, self.indptr64 = indices.astype(np.int64), indptr.astype(np.int64)
         starts, sizes = _runs(component)
-        self.starts = starts
+        self.starts, self.sizes = starts.astype(np.int64), sizes.astype(np.int64)
         self.big = [(int(a), int(b)) for a, b in zip(starts, sizes) if b > MAX_DENSE_COMPONENT]
-        block_of = np.repeat(np.arange(len(starts)), sizes)
-        local = np.arange(n) - starts[block_of]
+        small = self.sizes <= MAX_DENSE_COMPONENT
+        sq = np.where(small, self.sizes ** 2, 0)
+        self.out_off = np.r_[0, np.cumsum(sq)[:-1]].astype(np.int64) if len(sq) else np.zeros(0, np.int64)
+        self.n_out = int(sq.sum())
+        # blocks above SMALL_BLOCK go to LAPACK in batches of one size
+        self.lapack_groups = [(int(sz), np.flatnonzero(self.sizes == sz))
+                              for sz in np.unique(self.sizes[small & (self.sizes > SMALL_BLOCK)])]
+        # small_inv in CSR: each small block's rows are its dense rows, i.e. the blocks' row-major inverses
+        # concatenated in order are the data array
+        e = np.arange(self.n_out)
+        blk = np.repeat(np.arange(len(sq)), sq)
+        self.inv_indices = starts[blk] + (e - self.out_off[blk]) % np.maximum(sizes[blk], 1)
+        self.inv_indptr = np.r_[0, np.cumsum(np.repeat(np.where(small, sizes, 0), sizes))]
         row = np.repeat(np.arange(n), np.diff(indptr))
-        col = indices
-        if np.any(block_of[row] != block_of[col]):
-            raise ValueError("PixelBlock: A couples variables of different components")
-        diag = np.flatnonzero(row == col)
+        diag = np.flatnonzero(row == indices)
         self.diag_pos = diag if len(diag) == n else None
-        self.groups = []            # (size, blocks, positions in A.data, flat positions in the batch)
-        out_r, out_c = [], []
-        for sz in np.unique(sizes[sizes <= MAX_DENSE_COMPONENT]):
-            bs = np.flatnonzero(sizes == sz)
-            pos = np.full(len(starts), -1)
-            pos[bs] = np.arange(len(bs))
-            sel = np.flatnonzero(pos[block_of[row]] >= 0)
-            dest = (pos[block_of[row[sel]]] * sz + local[row[sel]]) * sz + local[col[sel]]
-            self.groups.append((int(sz), bs, sel, dest))
-            r0 = starts[bs][:, None, None] + np.arange(sz)[None, :, None]
-            c0 = starts[bs][:, None, None] + np.arange(sz)[None, None, :]
-            out_r.append(np.broadcast_to(r0, (len(bs), sz, sz)).ravel())
-            out_c.append(np.broadcast_to(c0, (len(bs), sz, sz)).ravel())
-        cat = lambda xs: np.concatenate(xs) if xs else np.zeros(0, np.int64)
-        r, c = cat(out_r), cat(out_c)
-        self.inv_perm = np.lexsort((c, r))                      # batch order -> CSR order
-        self.inv_indices = c[self.inv_perm]
-        self.inv_indptr = np.r_[0, np.cumsum(np.bincount(r, minlength=n))]
 
     def matches(self, A: sp.csr_matrix) -> bool:
         return (A.shape[0] == self.n and len(A.indices) == len(self.indices)
@@ -166,53 +157,35 @@ class BlockPattern:
 
 
 SMALL_BLOCK = 8
-"""Blocks up to this size are inverted entry by entry, vectorised over the batch; larger ones by LAPACK,
-whose batched calls cost about a microsecond per matrix (measured on 10k 2 x 2 blocks: Cholesky, inverse
-and product 15 ms by LAPACK, 2 ms here; crossover at 8 x 8)."""
+"""Blocks up to this size are inverted entry by entry by a compiled loop; larger ones by LAPACK, whose
+batched calls cost about a microsecond per matrix (measured on 10k 2 x 2 blocks: Cholesky, inverse and
+product 15 ms by LAPACK, 2 ms entry by entry; crossover at 8 x 8)."""
 
 
 def spd_inverse_batch(M: np.ndarray):
-    """Inverses of a batch of symmetric positive definite matrices ``M`` (b, s, s) by Cholesky:
+    """Inverses of a batch of symmetric positive definite matrices ``M`` (b, s, s) by LAPACK's Cholesky:
     (M^-1 (b, s, s), index of the first block that is not positive definite, or None)."""
-    b, s, _ = M.shape
-    if s > SMALL_BLOCK:
-        try:
-            Li = np.linalg.inv(np.linalg.cholesky(M))
-        except np.linalg.LinAlgError:
-            return None, next(i for i in range(b) if np.any(np.linalg.eigvalsh(M[i]) <= 0))
-        return np.swapaxes(Li, 1, 2) @ Li, None
-    Mt = np.transpose(M, (1, 2, 0))                      # (s, s, b): each entry a contiguous batch vector
-    L = np.zeros((s, s, b))
-    for j in range(s):
-        d = Mt[j, j] - sum(L[j, k] * L[j, k] for k in range(j))
-        if not np.all(d > 0):
-            return None, int(np.flatnonzero(~(d > 0))[0])
-        L[j, j] = np.sqrt(d)
-        for i in range(j + 1, s):
-            L[i, j] = (Mt[i, j] - sum(L[i, k] * L[j, k] for k in range(j))) / L[j, j]
-    Li = np.zeros((s, s, b))                             # L^-1, lower triangular, by forward substitution
-    for i in range(s):
-        Li[i, i] = 1.0 / L[i, i]
-        for j in range(i):
-            Li[i, j] = -sum(L[i, k] * Li[k, j] for k in range(j, i)) / L[i, i]
-    out = np.empty((s, s, b))                            # M^-1 = L^-T L^-1
-    for i in range(s):
-        for j in range(i + 1):
-            out[i, j] = sum(Li[k, i] * Li[k, j] for k in range(i, s))
-            out[j, i] = out[i, j]
-    return np.transpose(out, (2, 0, 1)), None
+    b = M.shape[0]
+    try:
+        Li = np.linalg.inv(np.linalg.cholesky(M))
+    except np.linalg.LinAlgError:
+        return None, next(i for i in range(b) if np.any(np.linalg.eigvalsh(M[i]) <= 0))
+    return np.swapaxes(Li, 1, 2) @ Li, None
 
 
 class PixelBlock:
     """Solves with the block-diagonal pixel block ``A`` (blocks: contiguous runs of ``component``).
 
-    Small blocks: batched dense Cholesky inverses, kept as one sparse matrix ``small_inv`` (zero on the rows
-    of large blocks). Large blocks: sparse LU each. A block that is not positive definite is a
-    ``DegenerateError`` naming a variable. ``pattern``: a :class:`BlockPattern` of ``A``'s structure (built
-    here when None or when it does not match).
+    Small blocks: dense Cholesky inverses (up to ``SMALL_BLOCK`` variables by a compiled loop,
+    ``mg_factor.kernels.small_block_inverses``, which took 60 ms per step as NumPy batches on the demo scene;
+    larger ones by LAPACK batches), kept as one sparse matrix ``small_inv`` (zero on the rows of large blocks).
+    Large blocks: sparse LU each. A block that is not positive definite is a ``DegenerateError`` naming a
+    variable. ``pattern``: a :class:`BlockPattern` of ``A``'s structure (built here when None or when it does
+    not match).
     """
 
     def __init__(self, A: sp.csr_matrix, component: np.ndarray, describe=None, pattern: "BlockPattern | None" = None):
+        from mg_factor.kernels import small_block_inverses
         A = A.tocsr()
         if not A.has_sorted_indices:
             A.sort_indices()
@@ -222,17 +195,21 @@ class PixelBlock:
         n = A.shape[0]
         self.n = n
         self.big = pattern.big
-        vals = []
-        for sz, bs, sel, dest in pattern.groups:
-            M = np.zeros(len(bs) * sz * sz)
-            M[dest] = A.data[sel]
-            M = M.reshape(len(bs), sz, sz)
-            Minv, bad = spd_inverse_batch(M)
+        out = np.empty(pattern.n_out)
+        status, var = small_block_inverses(pattern.indptr64, pattern.indices64, np.ascontiguousarray(A.data, np.float64),
+                                           pattern.starts, pattern.sizes, SMALL_BLOCK, MAX_DENSE_COMPONENT, out,
+                                           pattern.out_off)
+        if status == 2:
+            raise ValueError(f"PixelBlock: A couples variables of different components (row {var})")
+        if status == 1:
+            self._singular(int(var), describe)
+        for sz, bs in pattern.lapack_groups:
+            at = pattern.out_off[bs][:, None] + np.arange(sz * sz)[None, :]
+            Minv, bad = spd_inverse_batch(out[at].reshape(len(bs), sz, sz))
             if bad is not None:
                 self._singular(int(pattern.starts[bs[bad]]), describe)
-            vals.append(Minv.ravel())
-        data = np.concatenate(vals)[pattern.inv_perm] if vals else np.zeros(0)
-        self.small_inv = sp.csr_matrix((data, pattern.inv_indices, pattern.inv_indptr), shape=(n, n))
+            out[at] = Minv.reshape(len(bs), sz * sz)
+        self.small_inv = sp.csr_matrix((out, pattern.inv_indices, pattern.inv_indptr), shape=(n, n))
         self.lu = []
         for a, s in self.big:
             blk = A[a:a + s, a:a + s].tocsc()

@@ -118,3 +118,67 @@ def add_products(Jw, var, n_pix, pos, start, h):
                 h[pos[k]] += p
                 k += 1
     return k
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Inverses of the small diagonal blocks of the coupled graph's pixel block (``factors.node_schur.PixelBlock``).
+
+@njit(cache=True, nogil=True)
+def small_block_inverses(indptr, indices, data, starts, sizes, max_entrywise, max_size, out, out_off):
+    """Dense diagonal blocks of the CSR matrix (indptr, indices, data) up to ``max_size`` variables, written
+    row-major to out[out_off[b]:]. Blocks up to ``max_entrywise`` are replaced by their inverse (Cholesky,
+    then L^-T L^-1, each entry summed in the order of ``node_schur.spd_inverse_batch``'s entrywise path, so the
+    values are the same bit for bit); larger ones are left as the block for the caller's LAPACK batch.
+
+    Returns (status, variable): (0, -1) done; (1, start of the block) a block that is not positive definite;
+    (2, row) an entry outside its row's block."""
+    for b in range(starts.shape[0]):
+        a0, s = starts[b], sizes[b]
+        if s > max_size:
+            for r in range(a0, a0 + s):
+                for p in range(indptr[r], indptr[r + 1]):
+                    if indices[p] < a0 or indices[p] >= a0 + s:
+                        return 2, r
+            continue
+        o = out_off[b]
+        for q in range(s * s):
+            out[o + q] = 0.0
+        for i in range(s):
+            r = a0 + i
+            for p in range(indptr[r], indptr[r + 1]):
+                c = indices[p] - a0
+                if c < 0 or c >= s:
+                    return 2, r
+                out[o + i * s + c] = data[p]
+        if s > max_entrywise:
+            continue
+        L = np.zeros((s, s))
+        for j in range(s):
+            acc = 0.0
+            for k in range(j):
+                acc += L[j, k] * L[j, k]
+            d = out[o + j * s + j] - acc
+            if not d > 0.0:
+                return 1, a0
+            L[j, j] = np.sqrt(d)
+            for i in range(j + 1, s):
+                acc = 0.0
+                for k in range(j):
+                    acc += L[i, k] * L[j, k]
+                L[i, j] = (out[o + i * s + j] - acc) / L[j, j]
+        Li = np.zeros((s, s))
+        for i in range(s):
+            Li[i, i] = 1.0 / L[i, i]
+            for j in range(i):
+                acc = 0.0
+                for k in range(j, i):
+                    acc += L[i, k] * Li[k, j]
+                Li[i, j] = -acc / L[i, i]
+        for i in range(s):
+            for j in range(i + 1):
+                acc = 0.0
+                for k in range(i, s):
+                    acc += Li[k, i] * Li[k, j]
+                out[o + i * s + j] = acc
+                out[o + j * s + i] = acc
+    return 0, -1

@@ -4,9 +4,11 @@ derivatives, and the reduced solve / marginals against a dense solve of the full
 from __future__ import annotations
 
 import gtsam
+import pytest
 import numpy as np
 import scipy.sparse as sp
 
+from mg_factor.errors import DegenerateError
 from mg_factor.factors import node_schur
 from mg_factor.factors.consistency import Linearized
 from mg_factor.factors.coupling import (CorrectionGrid, CoupledLogDepthPrior, GridShape, bilinear,
@@ -166,16 +168,36 @@ def test_node_schur_accumulate_sums_multi_row_terms_and_missing_variables():
     assert np.isclose(sysm.f, np.sum(wd * rd ** 2))
 
 
-def test_spd_inverse_batch_matches_lapack_and_names_the_first_indefinite_block():
-    """Both paths of the batched SPD inverse (entrywise up to SMALL_BLOCK, LAPACK above) equal
-    np.linalg.inv; a block that is not positive definite is reported by its index."""
-    for s in (1, 2, 3, 5, node_schur.SMALL_BLOCK, node_schur.SMALL_BLOCK + 3):
-        X = RNG.normal(size=(50, s, s + 1))
-        M = X @ np.swapaxes(X, 1, 2) + 0.05 * np.eye(s)
-        Mi, bad = node_schur.spd_inverse_batch(M)
-        assert bad is None and np.allclose(Mi, np.linalg.inv(M), rtol=1e-9, atol=1e-11)
-        M[[17, 31]] = -M[[17, 31]]
-        assert node_schur.spd_inverse_batch(M)[1] == 17
+def test_pixel_block_inverts_every_block_size_and_names_the_failing_block():
+    """The small-block inverses (entrywise compiled loop up to SMALL_BLOCK, LAPACK batches up to
+    MAX_DENSE_COMPONENT) and the sparse LU of a larger block solve as the dense inverse does; a block that is
+    not positive definite is named by its first variable, on both paths; an entry linking two components is
+    refused."""
+    sizes = [1, 2, 3, 5, node_schur.SMALL_BLOCK, node_schur.SMALL_BLOCK + 3, node_schur.MAX_DENSE_COMPONENT,
+             node_schur.MAX_DENSE_COMPONENT + 6, 2, node_schur.SMALL_BLOCK + 3, 4]
+    comp = np.repeat(np.arange(len(sizes)), sizes)
+    n = len(comp)
+    A = np.zeros((n, n))
+    starts = np.r_[0, np.cumsum(sizes)[:-1]]
+    for a0, s in zip(starts, sizes):
+        X = RNG.normal(size=(s, s + 1))
+        A[a0:a0 + s, a0:a0 + s] = X @ X.T + 0.05 * np.eye(s)
+    blk = node_schur.PixelBlock(sp.csr_matrix(A), comp)
+    g = RNG.normal(size=n)
+    assert np.allclose(blk.solve(g), np.linalg.solve(A, g), rtol=1e-9, atol=1e-11)
+    small = np.repeat(np.array(sizes) <= node_schur.MAX_DENSE_COMPONENT, sizes)
+    Ai = np.linalg.inv(A)
+    assert np.allclose(blk.small_inv.toarray(), np.where(small[:, None] & small[None, :], Ai, 0), rtol=1e-9, atol=1e-11)
+    for k in (2, 5):                                   # entrywise path (3 x 3 block), LAPACK path (11 x 11)
+        bad = A.copy()
+        v = starts[k] + 1
+        bad[v, v] = -1.0
+        with pytest.raises(DegenerateError, match=f"variable {starts[k]}"):
+            node_schur.PixelBlock(sp.csr_matrix(bad), comp)
+    linked = A.copy()
+    linked[0, 1] = linked[1, 0] = 0.1
+    with pytest.raises(ValueError, match="different components"):
+        node_schur.PixelBlock(sp.csr_matrix(linked), comp)
 
 
 def test_patterns_reused_across_iterations_give_the_fresh_systems_and_steps():
