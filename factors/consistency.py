@@ -87,14 +87,20 @@ class Linearized:
     J_pose: Optional[np.ndarray] = None
 
 
+def stage1_residual(z_a, d_a, T_a, z_b, d_b, T_b) -> np.ndarray:
+    """Stage I residual ``T_a (z_a d_a) - T_b (z_b d_b)`` (n, 3) for one view pair (T_a, T_b 4x4 arrays)."""
+    pa, pb = d_a * z_a[:, None], d_b * z_b[:, None]
+    return (pa @ T_a[:3, :3].T + T_a[:3, 3]) - (pb @ T_b[:3, :3].T + T_b[:3, 3])
+
+
 def stage1_linearize(z_a, dz_a, d_a, T_a, z_b, dz_b, d_b, T_b, with_pose: bool = False) -> Linearized:
     """Stage I residual ``T_a (z_a d_a) - T_b (z_b d_b)`` for one view pair (T_a, T_b fixed 4x4 arrays).
 
     ``dz_*`` are d z / d theta of the parameterisation. Returns r (n, 3), J_theta (n, 3, 2), J_pose (n, 3, 2, 6).
     """
-    Ra, ta, Rb, tb = T_a[:3, :3], T_a[:3, 3], T_b[:3, :3], T_b[:3, 3]
+    Ra, Rb = T_a[:3, :3], T_b[:3, :3]
     pa, pb = d_a * z_a[:, None], d_b * z_b[:, None]
-    r = (pa @ Ra.T + ta) - (pb @ Rb.T + tb)
+    r = stage1_residual(z_a, d_a, T_a, z_b, d_b, T_b)
     Jt = np.empty((len(r), 3, 2))
     Jt[:, :, 0] = (d_a @ Ra.T) * dz_a[:, None]
     Jt[:, :, 1] = -(d_b @ Rb.T) * dz_b[:, None]

@@ -34,7 +34,7 @@ import gtsam
 import numpy as np
 
 from mg_factor.factors import linear, node_schur
-from mg_factor.factors.consistency import Linearized, stage1_linearize, stage2_linearize
+from mg_factor.factors.consistency import Linearized, stage1_linearize, stage1_residual, stage2_linearize
 from mg_factor.factors.linear import KeyLayout, ResidualTerm
 from mg_factor.factors.robust import KERNELS, huber_loss, huber_weight
 
@@ -90,6 +90,8 @@ class RefinementGraph:
         self.depth_prior = None
         """Per-pixel mode: ``factors.prior.LogDepthPrior`` or, with coupling, ``factors.coupling.CoupledLogDepthPrior``
         (set by :meth:`with_depth_prior` / :meth:`with_coupling`), else None."""
+        self._jac_cache: dict = {}
+        """Stage I Jacobians per view pair (``_stage1_jacobian``), shared by the graphs derived from this one."""
         self.coupling = None
         """Per-pixel mode with coupling within a view: ``factors.coupling.CorrectionGrid`` (its nodes follow the
         per-pixel variables in the state vector), else None."""
@@ -115,13 +117,39 @@ class RefinementGraph:
         return za, dza, zb, dzb
 
     def _pair_rows(self, rows):
-        """Per view pair: (i, j, row indices into obs) restricted to the boolean mask ``rows`` (M,)."""
+        """Per view pair k: (k, i, j, rows of obs) restricted to the boolean mask ``rows`` (M,): the pair's
+        slice when every row of it is kept (the gathers are then views), else an index array."""
         out = []
-        for i, j, sl in self.obs.pairs:
-            idx = np.arange(sl.start, sl.stop) if rows is None else sl.start + np.flatnonzero(rows[sl])
+        for k, (i, j, sl) in enumerate(self.obs.pairs):
+            if rows is None or rows[sl].all():
+                if sl.stop > sl.start:
+                    out.append((k, i, j, sl))
+                continue
+            idx = sl.start + np.flatnonzero(rows[sl])
             if len(idx):
-                out.append((i, j, idx))
+                out.append((k, i, j, idx))
         return out
+
+    @staticmethod
+    def _row_index(parts) -> np.ndarray:
+        if not parts:
+            return np.zeros(0, np.int64)
+        return np.concatenate([np.arange(p[3].start, p[3].stop) if isinstance(p[3], slice) else p[3] for p in parts])
+
+    def _stage1_jacobian(self, k: int, i: int, j: int, ix, poses) -> np.ndarray:
+        """d r / d theta of pair k's Stage I rows ``ix``. With fixed poses and per-pixel variables it does not
+        depend on theta (the residual is linear in the depths), so it is computed once per pair, with
+        ``stage1_linearize``'s expression, and reused by every iteration while the poses are the same."""
+        o = self.obs
+        sl = o.pairs[k][2]
+        hit = self._jac_cache.get(k)
+        if hit is None or not (np.array_equal(hit[0], poses[i]) and np.array_equal(hit[1], poses[j])):
+            _, dza, _, dzb = self._z(np.zeros(self.vars.n_vars), sl, sl)
+            Jt = np.empty((sl.stop - sl.start, 3, 2))
+            Jt[:, :, 0] = (o.ray_a[sl] @ poses[i][:3, :3].T) * dza[:, None]
+            Jt[:, :, 1] = -(o.ray_b[sl] @ poses[j][:3, :3].T) * dzb[:, None]
+            hit = self._jac_cache[k] = (np.array(poses[i]), np.array(poses[j]), Jt)
+        return hit[2] if isinstance(ix, slice) else hit[2][ix - sl.start]
 
     # ------------------------------------------------------------------ Stage I
     def stage1(self, theta, poses, jac: bool = True, rows: Optional[np.ndarray] = None):
@@ -129,21 +157,28 @@ class RefinementGraph:
         (ResidualTerm, cost per row, 3D distance per row in metres)."""
         o, V = self.obs, self.vars
         parts = self._pair_rows(rows)
-        idx = np.concatenate([p[2] for p in parts]) if parts else np.zeros(0, np.int64)
+        idx = self._row_index(parts)
         n = len(idx)
         r = np.empty((n, 3)); Jt = np.empty((n, 3, 2))
         Jp = np.empty((n, 3, 2, 6)) if (jac and self.free_poses) else None
+        reuse = not self.free_poses and not V.log_scale     # the Jacobian is constant (``_stage1_jacobian``)
         za_all = np.empty(n); zb_all = np.empty(n)
         k = 0
-        for i, j, ix in parts:
+        for kp, i, j, ix in parts:
             za, dza, zb, dzb = self._z(theta, ix, ix)
-            lin = stage1_linearize(za, dza, o.ray_a[ix], poses[i], zb, dzb, o.ray_b[ix], poses[j],
-                                   with_pose=Jp is not None)
-            s = slice(k, k + len(ix))
-            r[s], Jt[s], za_all[s], zb_all[s] = lin.r, lin.J_theta, za, zb
-            if Jp is not None:
-                Jp[s] = lin.J_pose
-            k += len(ix)
+            s = slice(k, k + len(za))
+            if reuse:
+                r[s] = stage1_residual(za, o.ray_a[ix], poses[i], zb, o.ray_b[ix], poses[j])
+                if jac:
+                    Jt[s] = self._stage1_jacobian(kp, i, j, ix, poses)
+            else:
+                lin = stage1_linearize(za, dza, o.ray_a[ix], poses[i], zb, dzb, o.ray_b[ix], poses[j],
+                                       with_pose=Jp is not None)
+                r[s], Jt[s] = lin.r, lin.J_theta
+                if Jp is not None:
+                    Jp[s] = lin.J_pose
+            za_all[s], zb_all[s] = za, zb
+            k += len(za)
         e = np.linalg.norm(r, axis=1)
         q = o.q[idx]
         bad = (za_all <= 0) | (zb_all <= 0)
@@ -166,9 +201,9 @@ class RefinementGraph:
         rb = None if rows is None else rows[M:]
         chunks = []
         for direction, rr in ((0, ra), (1, rb)):
-            for i, j, ix in self._pair_rows(rr):
+            for _, i, j, ix in self._pair_rows(rr):
                 chunks.append((direction, i, j, ix))
-        n = sum(len(c[3]) for c in chunks)
+        n = sum((c[3].stop - c[3].start) if isinstance(c[3], slice) else len(c[3]) for c in chunks)
         r = np.empty((n, 2)); Jt = np.empty((n, 2, 1)) if jac else None; zt = np.empty(n); zs = np.empty(n)
         Jp = np.empty((n, 2, 2, 6)) if (jac and self.free_poses) else None
         var = np.empty(n, np.int64); q = np.empty(n); pose = np.empty((n, 2), np.int64)
@@ -181,14 +216,14 @@ class RefinementGraph:
                 s_, t_, z, dz, d, x, vv = j, i, zb, dzb, o.ray_b[ix], o.uv_a[ix], V.var_b[ix]
             lin, zt_ = stage2_linearize(z, dz, d, poses[s_], self.K[t_], poses[t_], x, with_pose=Jp is not None,
                                         jac=jac)
-            sl = slice(k, k + len(ix))
+            sl = slice(k, k + len(z))
             r[sl], zt[sl], zs[sl], var[sl], q[sl] = lin.r, zt_, z, vv, o.q[ix]
             if jac:
                 Jt[sl] = lin.J_theta
             pose[sl] = (s_, t_)
             if Jp is not None:
                 Jp[sl] = lin.J_pose
-            k += len(ix)
+            k += len(z)
         e = np.linalg.norm(r, axis=1)
         bad = (zt <= 1e-6) | (zs <= 0)
         e[bad] = BEHIND_CAMERA_PX
@@ -214,7 +249,7 @@ class RefinementGraph:
         """The same graph with the per-pixel log-depth prior ``prior`` (``factors.prior.LogDepthPrior``)."""
         g = RefinementGraph(self.scene, self.obs, self.vars, self.delta_3d, self.delta_2d, self.pose_sigma,
                             self.prior_sigma, self.layout.dim, self.kernel_3d)
-        g.depth_prior = prior
+        g.depth_prior, g._jac_cache = prior, self._jac_cache
         return g
 
     def with_coupling(self, grid, prior) -> "RefinementGraph":
@@ -224,7 +259,7 @@ class RefinementGraph:
             raise ValueError("with_coupling: the correction field is for fixed poses")
         g = RefinementGraph(self.scene, self.obs, self.vars, self.delta_3d, self.delta_2d, None,
                             self.prior_sigma, self.layout.dim, self.kernel_3d)
-        g.depth_prior, g.coupling = prior, grid
+        g.depth_prior, g.coupling, g._jac_cache = prior, grid, self._jac_cache
         g.layout = KeyLayout(self.vars.n_vars + grid.n_nodes, self.layout.dim, 0, colamd=True)
         return g
 
@@ -305,7 +340,7 @@ class RefinementGraph:
         """The same correspondences and variables with the poses held (no pose keys, no priors)."""
         g = RefinementGraph(self.scene, self.obs, self.vars, self.delta_3d, self.delta_2d, None,
                             self.prior_sigma, self.layout.dim, self.kernel_3d)
-        g.depth_prior = self.depth_prior
+        g.depth_prior, g._jac_cache = self.depth_prior, self._jac_cache
         return g
 
     def _prior_residuals(self, poses, views) -> np.ndarray:

@@ -292,3 +292,43 @@ def test_redescending_kernels_on_gross_outliers():
     assert err["cauchy"] < 0.7 * err["huber"] and err["geman_mcclure"] < 0.7 * err["huber"]
     with pytest.raises(Exception, match="kernel_3d"):
         RefineConfig(kernel_3d="tukey")
+
+
+def test_reused_stage1_jacobians_equal_a_fresh_linearisation():
+    """With fixed poses the Stage I Jacobian is computed once per view pair and reused: on all rows, on a
+    subset of rows and after the poses change, it equals stage1_linearize at the current values."""
+    from mg_factor.factors.consistency import stage1_linearize
+    from mg_factor.refine import build_graph
+    scene = fx.make_plane_scene(3, H=20, W=28, seed=7)
+    Z = fx.perturb_depth(scene, smooth_rel=0.02, pixel_rel=0.003, seed=8)
+    m = fx.exact_correspondences(scene, stride=4, noise_px=0.3, outlier_share=0.08, seed=9)
+    graph, _ = build_graph(scene, DepthMaps(tuple(Z), tuple(np.ones_like(z) for z in Z)), m,
+                           RefineConfig(log_depth_prior=False))
+    V, o = graph.vars, graph.obs
+    rng = np.random.default_rng(4)
+    theta = V.theta0 * (1 + rng.normal(0, 0.01, V.n_vars))
+    poses = [T.copy() for T in graph.poses0]
+
+    def fresh(rows_idx, P):
+        r, J = [], []
+        for i, j, sl in o.pairs:
+            ix = np.arange(sl.start, sl.stop)
+            ix = ix[np.isin(ix, rows_idx)]
+            za, dza, zb, dzb = graph._z(theta, ix, ix)
+            lin = stage1_linearize(za, dza, o.ray_a[ix], P[i], zb, dzb, o.ray_b[ix], P[j])
+            r.append(lin.r), J.append(lin.J_theta)
+        return np.concatenate(r), np.concatenate(J)
+
+    everything = np.arange(len(o))
+    subset = np.sort(rng.choice(len(o), len(o) // 3, replace=False))
+    mask = np.zeros(len(o), bool)
+    mask[subset] = True
+    c, s_ = np.cos(0.01), np.sin(0.01)
+    turn = np.array([[c, -s_, 0, 0.002], [s_, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])   # the Jacobian rotates
+    for P in (poses, [poses[0], poses[1] @ turn, poses[2]]):
+        for rows, idx in ((None, everything), (mask, subset)):
+            term, _, _ = graph.stage1(theta, P, rows=rows)
+            r, J = fresh(idx, P)
+            assert np.array_equal(term.lin.r, r) and np.allclose(term.lin.J_theta, J, rtol=1e-14, atol=0)
+    derived = graph.with_depth_prior(None)
+    assert derived._jac_cache is graph._jac_cache
