@@ -8,7 +8,8 @@ number of views; its front end (simulated predictions and the dense matcher) run
 the backend stages are timed on those same inputs:
 * backend: ``run_pipeline`` per view count, median over --reps runs (fewer for counts without a goal) of
   each stage of ``report.json`` ``timings_s`` and of their sum (scale recovery + refinement + uncertainty
-  + fusion), with issue 11's goals (5 views <= 0.6 s, 9 views <= 2.0 s) and whether they are met;
+  + fusion), with issue 11's goals (5 views <= 0.6 s, 9 views <= 2.0 s) and whether they are met; one
+  untimed run first (``first_run_s``: it also loads the compiled loops);
 * refine_s_median / modes: refinement wall time of the 5-view scene (per-pixel default, superpixel);
 * ratio_vs_scipy: the same refinement with SciPy as the linear solver (``RefineConfig.solver='scipy'``:
   SuperLU for the uncoupled systems, SciPy's dense Cholesky for the coupled graph's node system; the same
@@ -160,6 +161,10 @@ def main(argv=None):
         t = time.perf_counter()
         inp = _frontend(a.seed, n)
         print(f"{n} views: front end {time.perf_counter() - t:.1f} s (not timed below)", file=sys.stderr)
+        if n == views[0]:
+            # the first backend run of a process loads the compiled loops from Numba's cache (about 0.5 s, once
+            # per process; a few seconds to compile after installing): reported, not counted in the medians
+            report["first_run_s"] = backend_timing(inp, 1)[0]["backend_s_median"]
         backend[str(n)], res = backend_timing(inp, reps if n in BACKEND_GOALS_S else max(1, reps // 2))
         print(f"{n} views: backend {backend[str(n)]['backend_s_median']:.2f} s", file=sys.stderr)
         if n == 5:

@@ -234,19 +234,20 @@ class PixelBlock:
         return x
 
     def big_columns(self, B: sp.csr_matrix):
-        """Per large block: (row slice, touched node columns, A_c^-1 B_c dense (s x k))."""
+        """Per large block: (row slice, touched node columns, B_c on them (sparse s x k), A_c^-1 B_c dense)."""
         for (a, s), lu in zip(self.big, self.lu):
             Bc = B[a:a + s]
             cols = np.unique(Bc.indices)
-            yield slice(a, a + s), cols, lu.solve(Bc[:, cols].toarray())
+            Bc = Bc[:, cols]
+            yield slice(a, a + s), cols, Bc, lu.solve(Bc.toarray())
 
 
 def _reduced(system: CoupledSystem, blk: PixelBlock, C: np.ndarray):
     """Schur complement S = C - B^T A^-1 B and the sparse A^-1 B of the small blocks."""
     X = (blk.small_inv @ system.B).tocsr()
     S = C - (system.B.T @ X).toarray()
-    for sl, cols, Xc in blk.big_columns(system.B):
-        S[np.ix_(cols, cols)] -= system.B[sl][:, cols].T @ Xc
+    for _, cols, Bc, Xc in blk.big_columns(system.B):
+        S[np.ix_(cols, cols)] -= Bc.T @ Xc
     return 0.5 * (S + S.T), X
 
 
@@ -392,6 +393,6 @@ def marginals(system: CoupledSystem, component: np.ndarray, diag_Ainv: np.ndarra
     Sig = Sig[:m, :m]
     var_d = np.asarray(diag_Ainv, np.float64).copy()
     var_d += _row_quadratic_forms(X, Sig)
-    for sl, cols, Xc in blk.big_columns(system.B):
+    for sl, cols, _, Xc in blk.big_columns(system.B):
         var_d[sl] += np.einsum("ik,ik->i", Xc @ Sig[np.ix_(cols, cols)], Xc)
     return var_d, Sig
