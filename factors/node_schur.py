@@ -56,8 +56,9 @@ class SystemPattern:
 
     Positions: the pixel rows' entries (``A`` and ``B``) in CSR order, then the dense node block ``C``
     row-major. The node rows' pixel columns (``B^T``) are never summed. Built and applied by compiled loops
-    (``mg_factor.kernels``): their NumPy forms (broadcast pairs, masks, ``np.unique``, ``bincount``) took
-    0.3 s per pattern and 60 ms per system on the demo scene's 96k variables."""
+    (``mg_factor.kernels``): on the demo scene's 96k variables their NumPy forms (broadcast pairs, masks,
+    ``np.unique``, ``bincount``) took 0.25-0.3 s per pattern and 45 ms per system, the loops 50-90 ms and
+    25 ms."""
 
     def __init__(self, terms: Sequence, n_pix: int, n_nodes: int):
         from mg_factor.kernels import emit_products, product_positions
@@ -177,8 +178,9 @@ class PixelBlock:
     """Solves with the block-diagonal pixel block ``A`` (blocks: contiguous runs of ``component``).
 
     Small blocks: dense Cholesky inverses (up to ``SMALL_BLOCK`` variables by a compiled loop,
-    ``mg_factor.kernels.small_block_inverses``, which took 60 ms per step as NumPy batches on the demo scene;
-    larger ones by LAPACK batches), kept as one sparse matrix ``small_inv`` (zero on the rows of large blocks).
+    ``mg_factor.kernels.small_block_inverses``: 10 ms per step on the demo scene, against 30 ms for the NumPy
+    batches it replaced; larger ones by LAPACK batches), kept as one sparse matrix ``small_inv`` (zero on the
+    rows of large blocks).
     Large blocks: sparse LU each. A block that is not positive definite is a ``DegenerateError`` naming a
     variable. ``pattern``: a :class:`BlockPattern` of ``A``'s structure (built here when None or when it does
     not match).
@@ -196,9 +198,9 @@ class PixelBlock:
         self.n = n
         self.big = pattern.big
         out = np.empty(pattern.n_out)
-        status, var = small_block_inverses(pattern.indptr64, pattern.indices64, np.ascontiguousarray(A.data, np.float64),
-                                           pattern.starts, pattern.sizes, SMALL_BLOCK, MAX_DENSE_COMPONENT, out,
-                                           pattern.out_off)
+        status, var = small_block_inverses(pattern.indptr64, pattern.indices64,
+                                           np.ascontiguousarray(A.data, np.float64), pattern.starts, pattern.sizes,
+                                           SMALL_BLOCK, MAX_DENSE_COMPONENT, out, pattern.out_off)
         if status == 2:
             raise ValueError(f"PixelBlock: A couples variables of different components (row {var})")
         if status == 1:

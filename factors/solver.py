@@ -144,7 +144,7 @@ class RefinementGraph:
         sl = o.pairs[k][2]
         hit = self._jac_cache.get(k)
         if hit is None or not (np.array_equal(hit[0], poses[i]) and np.array_equal(hit[1], poses[j])):
-            _, dza, _, dzb = self._z(np.zeros(self.vars.n_vars), sl, sl)
+            _, dza, _, dzb = self._z(self.vars.theta0, sl, sl)         # d z / d theta: theta-free
             Jt = np.empty((sl.stop - sl.start, 3, 2))
             Jt[:, :, 0] = (o.ray_a[sl] @ poses[i][:3, :3].T) * dza[:, None]
             Jt[:, :, 1] = -(o.ray_b[sl] @ poses[j][:3, :3].T) * dzb[:, None]

@@ -127,8 +127,9 @@ def add_products(Jw, var, n_pix, pos, start, h):
 def small_block_inverses(indptr, indices, data, starts, sizes, max_entrywise, max_size, out, out_off):
     """Dense diagonal blocks of the CSR matrix (indptr, indices, data) up to ``max_size`` variables, written
     row-major to out[out_off[b]:]. Blocks up to ``max_entrywise`` are replaced by their inverse (Cholesky,
-    then L^-T L^-1, each entry summed in the order of ``node_schur.spd_inverse_batch``'s entrywise path, so the
-    values are the same bit for bit); larger ones are left as the block for the caller's LAPACK batch.
+    L^-1 by forward substitution, then L^-T L^-1, every sum in the order of the vectorised NumPy batches this
+    loop replaced, which gave the same inverses bit for bit); larger ones are left as the block for the
+    caller's LAPACK batch.
 
     Returns (status, variable): (0, -1) done; (1, start of the block) a block that is not positive definite;
     (2, row) an entry outside its row's block."""
