@@ -139,7 +139,9 @@ class RefinementGraph:
     def _stage1_jacobian(self, k: int, i: int, j: int, ix, poses) -> np.ndarray:
         """d r / d theta of pair k's Stage I rows ``ix``. With fixed poses and per-pixel variables it does not
         depend on theta (the residual is linear in the depths), so it is computed once per pair, with
-        ``stage1_linearize``'s expression, and reused by every iteration while the poses are the same."""
+        ``stage1_linearize``'s expression, and reused by every iteration while the poses are the same. A row
+        of the whole pair's product can differ from the same row of a product over a subset of rows in the
+        last bit (measured: 289 of 86,585 estimates 1 ulp apart on the mixed family, seed 0)."""
         o = self.obs
         sl = o.pairs[k][2]
         hit = self._jac_cache.get(k)

@@ -35,6 +35,13 @@ def add_seen_through(points, M, m, near, tol_m, counts):
 # every entry is summed in the same order and the system is the same bit for bit. Products of a node row
 # with a pixel column (the B^T half) are skipped: they are never summed.
 
+@njit(cache=True, nogil=True, inline="always")
+def _summed(r, c, n_pix):
+    """Whether the product of entries (r, c) is summed: both variables present, and not the B^T half. The one
+    test of ``emit_products`` and ``add_products``, whose product indices must agree."""
+    return r >= 0 and c >= 0 and not (r >= n_pix and c < n_pix)
+
+
 @njit(cache=True, nogil=True)
 def emit_products(var, n_pix, out_r, out_c, start):
     """Write the (row, column) of every summed product of one term (variables ``var`` (n, nt), -1 = none)
@@ -45,7 +52,7 @@ def emit_products(var, n_pix, out_r, out_c, start):
         for b in range(nt):
             for i in range(n):
                 r, c = var[i, a], var[i, b]
-                if r < 0 or c < 0 or (r >= n_pix and c < n_pix):
+                if not _summed(r, c, n_pix):
                     continue
                 out_r[k] = r
                 out_c[k] = c
@@ -110,7 +117,7 @@ def add_products(Jw, var, n_pix, pos, start, h):
         for b in range(nt):
             for i in range(n):
                 r, c = var[i, a], var[i, b]
-                if r < 0 or c < 0 or (r >= n_pix and c < n_pix):
+                if not _summed(r, c, n_pix):
                     continue
                 p = Jw[i, 0, a] * Jw[i, 0, b]
                 for q in range(1, m):
