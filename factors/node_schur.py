@@ -228,6 +228,13 @@ class PixelBlock:
         what = describe(var) if describe else f"variable {var}"
         raise DegenerateError(f"refinement: the linear system is singular (a variable is unconstrained: {what})")
 
+    def inverse_diagonal(self) -> np.ndarray:
+        """diag(A^-1) (n,): the small blocks' inverses hold it; a large block's columns come from its LU."""
+        d = self.small_inv.diagonal()
+        for (a, s), lu in zip(self.big, self.lu):
+            d[a:a + s] = np.diagonal(lu.solve(np.eye(s)))
+        return d
+
     def solve(self, b: np.ndarray) -> np.ndarray:
         """A^-1 b for a vector b (n,)."""
         x = self.small_inv @ b
@@ -369,11 +376,12 @@ def _row_quadratic_forms(X: sp.csr_matrix, Sig: np.ndarray, chunk_entries: int =
     return out
 
 
-def marginals(system: CoupledSystem, component: np.ndarray, diag_Ainv: np.ndarray, dim: int = NODE_KEY_DIM,
-              min_diag: float = 1e-12):
+def marginals(system: CoupledSystem, component: np.ndarray, dim: int = NODE_KEY_DIM, min_diag: float = 1e-12):
     """Marginal variances of the depths (n_pix,) and the node covariance Sigma_cc (n_nodes, n_nodes) of the
-    undamped system (unit variance factor). ``diag_Ainv``: diagonal of A^-1 (from GTSAM's selected inversion
-    of the pixel block, ``mg_factor.uncertainty``)."""
+    undamped system (unit variance factor). Sigma_cc comes from GTSAM's Bayes net of the node system; diag(A^-1)
+    from the pixel block's closed-form inverses, the same the steps use (``PixelBlock.inverse_diagonal``; GTSAM's
+    elimination and selected inversion of the pixel block gave the same diagonal to rounding, 250 ms later on the
+    demo scene)."""
     from mg_factor.uncertainty import _selected_inverse
     from mg_factor.factors.linear import KeyLayout
     A = system.A.copy()
@@ -393,7 +401,7 @@ def marginals(system: CoupledSystem, component: np.ndarray, diag_Ainv: np.ndarra
             Sig[a * dim:(a + 1) * dim, b * dim:(b + 1) * dim] = blk_
             Sig[b * dim:(b + 1) * dim, a * dim:(a + 1) * dim] = blk_.T
     Sig = Sig[:m, :m]
-    var_d = np.asarray(diag_Ainv, np.float64).copy()
+    var_d = blk.inverse_diagonal()
     var_d += _row_quadratic_forms(X, Sig)
     for sl, cols, _, Xc in blk.big_columns(system.B):
         var_d[sl] += np.einsum("ik,ik->i", Xc @ Sig[np.ix_(cols, cols)], Xc)

@@ -190,3 +190,40 @@ def small_block_inverses(indptr, indices, data, starts, sizes, max_entrywise, ma
                 out[o + i * s + j] = acc
                 out[o + j * s + i] = acc
     return 0, -1
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Edge-aware propagation onto pixels without a variable (``mg_factor.refine.neighbour_average``).
+
+@njit(cache=True, nogil=True)
+def edge_aware_exponents(Lp, src, off, spatial, a_edge, out):
+    """out[i * n_off + o] = spatial[o] - (Lp[src[i] + off[o]] - Lp[src[i]])^2 a_edge: the log weight of source i
+    at disc offset o. ``Lp`` (the padded image's log depth) and ``a_edge`` are float32, so the edge term is
+    float32 as in the NumPy expression this replaced; NumPy's exp then gives the same weights bit for bit."""
+    n = off.shape[0]
+    for i in range(src.shape[0]):
+        s = src[i]
+        ls = Lp[s]
+        for o in range(n):
+            d = Lp[s + off[o]] - ls
+            out[i * n + o] = spatial[o] - d * d * a_edge
+
+
+@njit(cache=True, nogil=True)
+def edge_aware_scatter(src, off, w, values, wsum, w2, num):
+    """For every source i and offset o, in that order (the order of the ``bincount`` calls this replaced, so the
+    sums are the same bit for bit): t = src[i] + off[o], wsum[t] += w, w2[t] += w^2, num[t, :] += w values[i],
+    with w = w[i * n_off + o]. (Computing the exp inside this loop was 3x slower than NumPy's exp beside it.)"""
+    n = off.shape[0]
+    k = values.shape[1]
+    for i in range(src.shape[0]):
+        s = src[i]
+        for o in range(n):
+            x = w[i * n + o]
+            if x == 0.0:        # adds nothing (+-0 leaves every sum as it is); common across depth edges
+                continue
+            t = s + off[o]
+            wsum[t] += x
+            w2[t] += x * x
+            for c in range(k):
+                num[t, c] += x * values[i, c]

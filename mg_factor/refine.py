@@ -50,7 +50,7 @@ Documented behaviour on degenerate input:
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Optional, Sequence
 
 import numpy as np
@@ -175,6 +175,11 @@ class RefineConfig:
     prior_refits: int = 1
     """With coupling: times the prior's sigma(C_hat) is refitted to the data-only residuals around the
     estimated field and Stage I re-solved (variance-component iteration; default 1)."""
+    refit_pass_iterations: int = 1
+    """With coupling and ``prior_refits`` > 0: LM iterations of each coupled pass that only provides the field
+    for the next refit (default 1); the last pass runs to convergence (``n_3d``). The refit needs the field,
+    not its last digits, and the problem is nearly quadratic around the data-only solution, so one
+    Gauss-Newton step gets it (see the README's backend speed paragraph for the measurement)."""
     key_dim: int = 16
     """Per-pixel mode: scalar depth variables packed per GTSAM key (default 16, measured fastest)."""
     solver: str = "gtsam"
@@ -208,6 +213,8 @@ class RefineConfig:
                 raise InputError(f"RefineConfig: field '{name}' must be > 0, got {getattr(self, name)}")
         if self.prior_refits < 0:
             raise InputError("RefineConfig: field 'prior_refits' must be >= 0")
+        if self.refit_pass_iterations < 1:
+            raise InputError("RefineConfig: field 'refit_pass_iterations' must be >= 1")
         if self.solver not in ("gtsam", "scipy"):
             raise InputError(f"RefineConfig: field 'solver' is {self.solver!r}, expected 'gtsam' or 'scipy'")
 
@@ -295,9 +302,11 @@ def neighbour_average(V, values: np.ndarray, keep: np.ndarray, radius_px: int, s
     Every kept per-pixel variable spreads to the pixels of its view within ``radius_px + 0.5`` (disc)
     with weight ``exp(-|offset|^2 / (2 sigma_px^2) - (log Z_tilde(pixel) - log Z_tilde(var))^2 / (2 edge_rel^2))``.
     Returns per view (sum of weights (H*W,), weighted mean of each value (H*W, k), sum of squared weights
-    (H*W,)); the means are 0 where no weight arrives. Scatter over variables x offsets in a padded image
-    (no bounds tests), one ``np.bincount`` per output.
+    (H*W,)); the means are 0 where no weight arrives. Compiled loops over variables x offsets in a padded image
+    (no bounds tests; ``mg_factor.kernels.edge_aware_exponents`` / ``edge_aware_scatter``): the same weights and
+    sums bit for bit as the NumPy gathers and ``bincount``s they replaced, 2-3x faster.
     """
+    from mg_factor.kernels import edge_aware_exponents, edge_aware_scatter
     H, W = V.hw
     R = int(radius_px)
     Hp, Wp = H + 2 * R, W + 2 * R
@@ -306,9 +315,9 @@ def neighbour_average(V, values: np.ndarray, keep: np.ndarray, radius_px: int, s
     dy, dx = np.mgrid[-R:R + 1, -R:R + 1]
     disc = (dx * dx + dy * dy) <= (R + 0.5) ** 2
     dy, dx = dy[disc], dx[disc]
-    off = dy * Wp + dx
+    off = (dy * Wp + dx).astype(np.int64)
     spatial = -(dx * dx + dy * dy) / (2.0 * sigma_px ** 2)
-    a_edge = 1.0 / (2.0 * edge_rel ** 2)
+    a_edge = np.float32(1.0 / (2.0 * edge_rel ** 2))
     out = []
     for v, Z in enumerate(V.init_depth):
         Lp = np.zeros((Hp, Wp), np.float32)
@@ -316,16 +325,15 @@ def neighbour_average(V, values: np.ndarray, keep: np.ndarray, radius_px: int, s
         Lp = Lp.reshape(-1)
         s = np.flatnonzero((V.view_of_var == v) & keep)
         px = V.pix_of_var[s]
-        src = (px // W + R) * Wp + px % W + R
-        t = (src[:, None] + off[None, :])                              # (n, offsets)
-        w = np.exp(spatial[None, :] - (Lp[t] - Lp[src][:, None]) ** 2 * a_edge).ravel()
-        t = t.ravel()
-        wsum = np.bincount(t, w, minlength=Hp * Wp)
-        w2 = np.bincount(t, w * w, minlength=Hp * Wp)
+        src = ((px // W + R) * Wp + px % W + R).astype(np.int64)
+        w = np.empty(len(src) * len(off))
+        edge_aware_exponents(Lp, src, off, spatial, a_edge, w)
+        wsum, w2, num = np.zeros(Hp * Wp), np.zeros(Hp * Wp), np.zeros((Hp * Wp, k))
+        np.exp(w, out=w)
+        edge_aware_scatter(src, off, w, np.ascontiguousarray(values[s]), wsum, w2, num)
         means = np.zeros((Hp * Wp, k))
         nz = wsum > 0
-        for c in range(k):
-            means[nz, c] = np.bincount(t, w * np.repeat(values[s, c], len(off)), minlength=Hp * Wp)[nz] / wsum[nz]
+        means[nz] = num[nz] / wsum[nz, None]
         crop = lambda a: a.reshape(Hp, Wp, *a.shape[1:])[R:R + H, R:R + W].reshape(H * W, *a.shape[1:])
         out.append((crop(wsum), crop(means), crop(w2)))
     return out
@@ -550,7 +558,10 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
                                                     grid.field(theta1, V.view_of_var, V.pix_of_var))
                     cprior = cprior.with_sigma(prior.sigma)
                 graph1 = graph1.with_coupling(grid, cprior.scaled(s1))
-                passes.append(fsolver.levenberg_marquardt(graph1, 1, theta1, poses1, settings1, None, config.solver,
+                last = refit == config.prior_refits
+                settings = settings1 if last else replace(settings1, max_iterations=min(
+                    settings1.max_iterations, config.refit_pass_iterations))
+                passes.append(fsolver.levenberg_marquardt(graph1, 1, theta1, poses1, settings, None, config.solver,
                                                           patterns=patterns))
                 theta1, poses1 = passes[-1][0], passes[-1][1]
             graph = graph.with_coupling(grid, cprior.scaled(s2))

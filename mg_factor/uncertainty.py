@@ -56,7 +56,7 @@ holds for pixels within the propagation radius that received no correction (they
 
 **Coupled graph** (``RefineResult.field``, the default): the depths are eliminated onto the correction-field
 nodes in closed form (``factors.node_schur``): ``Var(d_i) = [A^-1]_ii + x_i^T Sigma_cc x_i`` with ``[A^-1]_ii``
-from GTSAM's elimination and selected inversion of the per-pixel block and ``Sigma_cc`` from GTSAM's Bayes net
+from the per-pixel block's closed-form inverses (those of the steps) and ``Sigma_cc`` from GTSAM's Bayes net
 of the node system, then the sandwich / variance factors as below. Every pixel without a variable gets the
 predictive sigma ``Z sqrt(s0^2 Var(c_v(p)) + (k sigma(C_hat(p)))^2)``, with k calibrated by leave-one-out on
 the variables' data-only residuals (``predictive_scale``; for a propagated pixel k grows with the
@@ -187,23 +187,6 @@ def _information_graph(graph, theta, poses, min_information, terms=None):
     dof = m - n
     s02 = float(np.sum(q2[ok] * r2[ok]) / dof) if dof > 0 and ok.any() else 1.0
     return linear.to_graph(system, layout, priors), layout, slot, s02, dof
-
-
-def _pixel_block_inverse_diag(graph, terms, config) -> np.ndarray:
-    """Coupled graph: diagonal of A^-1, A the per-pixel block of the information (the field nodes held), by
-    GTSAM elimination and selected inversion of the per-pixel system (packed by track, as uncoupled)."""
-    V = graph.vars
-    n = V.n_vars
-    pix_terms = [linear.ResidualTerm(t.lin, t.weight, np.where(t.var < n, t.var, -1), t.pose) for t in terms]
-    D = graph.layout.dim
-    slot, n_slots = linear.pack(V.component, D)
-    layout = KeyLayout(n_slots, D, 0, bool(n and np.bincount(V.component).max() > D))
-    system = linear.accumulate(_remap(pix_terms, slot), layout, slot,
-                               lambda sl: graph.describe_var(int(np.flatnonzero(slot == sl)[0])))
-    system = linear.damped(system, layout, np.zeros(n_slots), 0.0, min_diag=config.min_information)
-    bn = linear.eliminate(linear.to_graph(system, layout), layout, graph.describe_key)
-    diag, _, _ = _selected_inverse(bn, layout)
-    return np.einsum("kii->ki", diag).reshape(-1)[slot]
 
 
 def _batched_inverse_upper(R: np.ndarray) -> np.ndarray:
@@ -662,8 +645,7 @@ def depth_sigmas(result, config: UncertaintyConfig = UncertaintyConfig()) -> Dep
         # coupled graph: depths eliminated onto the field nodes in closed form, GTSAM the node system
         from mg_factor.factors import node_schur
         var_h, Sig_cc = node_schur.marginals(node_schur.accumulate(terms, V.n_vars, graph.coupling.n_nodes),
-                                             V.component, _pixel_block_inverse_diag(graph, terms, config),
-                                             min_diag=config.min_information)
+                                             V.component, min_diag=config.min_information)
     else:
         gfg, layout, slot, _, _ = _information_graph(graph, theta, poses, config.min_information, terms)
         bn = linear.eliminate(gfg, layout, graph.describe_key)

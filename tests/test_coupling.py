@@ -118,8 +118,8 @@ def test_node_schur_marginals_equal_the_dense_inverse():
     sysm, comp, H, _ = _random_coupled_system()
     n = len(comp)
     Hi = np.linalg.inv(H)
-    A_inv_diag = np.diag(np.linalg.inv(H[:n, :n]))
-    var_d, Sig = node_schur.marginals(sysm, comp, A_inv_diag, dim=5, min_diag=0.0)
+    assert any(s > node_schur.MAX_DENSE_COMPONENT for s in np.bincount(comp))   # diag(A^-1) from the LU too
+    var_d, Sig = node_schur.marginals(sysm, comp, dim=5, min_diag=0.0)
     assert np.allclose(var_d, np.diag(Hi)[:n], rtol=1e-8)
     assert np.allclose(Sig, Hi[n:, n:], rtol=1e-8, atol=1e-12)
 

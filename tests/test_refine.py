@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mg_factor.errors import DegenerateError
+from mg_factor.errors import DegenerateError, InputError
 from mg_factor.evaluation.metrics import depth_metrics, match_masks
 from mg_factor.factors import fixtures as fx
+from mg_factor.factors.variables import PixelVariables, build_observations
 from mg_factor.refine import RefineConfig, refine_depths
 from mg_factor.types import Correspondences, DepthMaps, Scene, View
 
@@ -332,3 +333,70 @@ def test_reused_stage1_jacobians_equal_a_fresh_linearisation():
             assert np.array_equal(term.lin.r, r) and np.allclose(term.lin.J_theta, J, rtol=1e-14, atol=0)
     derived = graph.with_depth_prior(None)
     assert derived._jac_cache is graph._jac_cache
+
+
+def test_one_step_refit_pass_gives_the_converged_passes_result(case):
+    """The coupled pass before the refit only feeds sigma(C_hat) its field: one LM iteration there
+    (``refit_pass_iterations``, default 1) gives the same final depths as running that pass to convergence,
+    to well below the error against the truth (measured on this fixture: the median change is 0.4 % of the
+    median error; leaving the refit out, ``prior_refits=0``, changes it by 59 %)."""
+    scene, dz, m = case
+    masks = match_masks(m, len(scene), scene.hw)
+    a = refine_depths(scene, dz, m, RefineConfig())
+    b = refine_depths(scene, dz, m, RefineConfig(refit_pass_iterations=100))
+    assert a.stats["iterations"]["stage1"] < b.stats["iterations"]["stage1"]
+    ok = masks[0] & (a.depth_refined.depth[0] > 0)
+    diff = np.abs(a.depth_refined.depth[0][ok] - b.depth_refined.depth[0][ok])
+    err = np.abs(b.depth_refined.depth[0][ok] - scene.views[0].depth[ok])
+    assert np.median(diff) < 0.02 * np.median(err)
+    with pytest.raises(InputError, match="refit_pass_iterations"):
+        RefineConfig(refit_pass_iterations=0)
+
+
+def _neighbour_average_numpy(V, values, keep, R, sigma_px, edge_rel):
+    """Reference: the NumPy gathers and bincounts the compiled loops replaced."""
+    H, W = V.hw
+    Hp, Wp = H + 2 * R, W + 2 * R
+    values = np.asarray(values, np.float64).reshape(V.n_vars, -1)
+    dy, dx = np.mgrid[-R:R + 1, -R:R + 1]
+    disc = (dx * dx + dy * dy) <= (R + 0.5) ** 2
+    dy, dx = dy[disc], dx[disc]
+    off = dy * Wp + dx
+    spatial = -(dx * dx + dy * dy) / (2.0 * sigma_px ** 2)
+    out = []
+    for v, Z in enumerate(V.init_depth):
+        Lp = np.zeros((Hp, Wp), np.float32)
+        Lp[R:R + H, R:R + W] = np.log(np.maximum(Z, 1e-12))
+        Lp = Lp.reshape(-1)
+        s = np.flatnonzero((V.view_of_var == v) & keep)
+        px = V.pix_of_var[s]
+        src = (px // W + R) * Wp + px % W + R
+        t = src[:, None] + off[None, :]
+        w = np.exp(spatial[None, :] - (Lp[t] - Lp[src][:, None]) ** 2 * (1.0 / (2.0 * edge_rel ** 2))).ravel()
+        t = t.ravel()
+        wsum = np.bincount(t, w, minlength=Hp * Wp)
+        means = np.zeros((Hp * Wp, values.shape[1]))
+        nz = wsum > 0
+        for c in range(values.shape[1]):
+            means[nz, c] = np.bincount(t, w * np.repeat(values[s, c], len(off)), minlength=Hp * Wp)[nz] / wsum[nz]
+        crop = lambda a: a.reshape(Hp, Wp, *a.shape[1:])[R:R + H, R:R + W].reshape(H * W, *a.shape[1:])
+        out.append((crop(wsum), crop(means), crop(np.bincount(t, w * w, minlength=Hp * Wp))))
+    return out
+
+
+def test_compiled_neighbour_average_equals_the_numpy_scatter(case):
+    """Same weights and sums bit for bit (same float32 edge term, NumPy's exp, the same summation order), on
+    depth maps with an edge (a 20 % step, whose weights underflow to 0) and two value columns."""
+    from mg_factor.refine import neighbour_average
+    scene, dz, m = case
+    stepped = tuple(np.where(np.arange(z.shape[1])[None, :] < z.shape[1] // 2, z, 1.2 * z) for z in dz.depth)
+    V = PixelVariables(scene, stepped, build_observations(scene, stepped, m)[0])
+    rng = np.random.default_rng(5)
+    values = rng.normal(size=(V.n_vars, 2))
+    keep = rng.random(V.n_vars) < 0.8
+    got = neighbour_average(V, values, keep, 4, 3.0, 0.01)
+    ref = _neighbour_average_numpy(V, values, keep, 4, 3.0, 0.01)
+    for g, r in zip(got, ref):
+        for a, b in zip(g, r):
+            assert np.array_equal(a, b)
+    assert any(np.any((g[0] > 0) & (g[0] < 1e-3)) for g in got)      # the edge's tiny weights are in there
