@@ -550,7 +550,10 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
     pack_comp = graph.pack_components()
     # block ownership: a block belongs to the group of its first variable (Stage I: both are in one group)
     owner_blocks = V.var_a if stage == 1 else np.r_[V.var_a, V.var_b]
-    _, cost, owner = _terms_and_costs(graph, stage, theta, poses, jac=False)
+    # Coupled graph: one group, so the rows never change and the evaluation at an accepted point is the next
+    # iteration's linearisation (the same call on the same values); it is kept instead of computed again.
+    keep_terms = graph.coupling is not None
+    terms_here, cost, owner = _terms_and_costs(graph, stage, theta, poses, jac=keep_terms)
     priors, pcost = graph.pose_priors(poses)
     gcost = np.bincount(groups[owner], cost, minlength=G)
     gcost[0] += pcost
@@ -564,7 +567,7 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
         act_var = active[groups]
         rows = active[groups[owner_blocks]]
         prior_rows = act_var[:V.n_vars] if graph.has_prior else None
-        terms, _, own = _terms_and_costs(graph, stage, theta, poses, True, rows, prior_rows)
+        terms = terms_here if keep_terms else _terms_and_costs(graph, stage, theta, poses, True, rows, prior_rows)[0]
         if graph.coupling is not None:
             # Coupled graph: the per-pixel depths eliminate onto the field nodes in closed form, GTSAM
             # eliminates the node system (factors.node_schur)
@@ -588,7 +591,7 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
             dx, dp = _block_step(graph, terms, act_var, pack_comp, lam, groups, priors, solver, rep)
         new_theta = theta + dx
         new_poses = graph.retract_poses(poses, dp)
-        _, ncost, nown = _terms_and_costs(graph, stage, new_theta, new_poses, False, rows, prior_rows)
+        nterms, ncost, nown = _terms_and_costs(graph, stage, new_theta, new_poses, keep_terms, rows, prior_rows)
         npriors, npcost = graph.pose_priors(new_poses)
         ngcost = np.bincount(groups[nown], ncost, minlength=G)
         ngcost[0] += npcost
@@ -603,6 +606,8 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
             step[0] = max(step[0], float(np.abs(dp).max()))
         acc_v = accept[groups]
         theta[acc_v] = new_theta[acc_v]
+        if keep_terms and accept[0]:
+            terms_here = nterms
         if graph.free_poses and accept[0]:
             poses, priors = new_poses, npriors
             theta, poses, pc_new = graph.align_gauge(theta, poses, stage)

@@ -106,9 +106,13 @@ class RefineConfig:
     depth and the pair's 3D link is lost. Its factors still give the noise model of the marginals
     (``mg_factor.uncertainty``). With free poses (``pose_sigma``) Stage II is the bundle adjustment that
     refines them, so there 0 means 100."""
-    rel_cost_tol: float = 1e-4
-    """Convergence: relative cost decrease of a variable group below this (unitless, default 1e-4; measured
-    on the coupled graph: the same depth errors as 1e-5 to 0.01 mm in half the iterations)."""
+    rel_cost_tol: float = 1e-3
+    """Convergence: relative cost decrease of a variable group below this (unitless, default 1e-3). Measured on
+    every simulator family (seed 0, 5 views, ``mg-factor demo --family F``) against 1e-4: matched-pixel medians
+    within 0.0007 mm of each other (1e-3 lower on 7 of 8), fused Chamfer within 0.001 mm, 2-sigma coverage
+    within 0.0002, with 17 instead of 60 Stage I iterations on the demo scene (most of them the slow tail of
+    a few data-only tracks); 1e-2 changed the same figures by at most 0.0013 mm. Earlier, 1e-4 had given the
+    same depth errors as 1e-5 to 0.01 mm in half the iterations."""
     rel_step_tol: float = 1e-5
     """Convergence: largest step of a group below this, relative depth (default 1e-5)."""
     lambda_initial: float = 1e-4
