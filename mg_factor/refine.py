@@ -75,8 +75,8 @@ class RefineConfig:
 
     mode: str = "pixel"
     """'pixel': one depth variable per matched pixel (paper); 'superpixel': one log-scale per region of Z_tilde.
-    Default 'pixel': the only mode that meets the accuracy bars on both simulator presets, and it also meets
-    the speed bar (bench/bench_refine.py)."""
+    Default 'pixel': the only mode that meets the accuracy bars on both simulator presets; superpixel is about
+    2x faster (``bench/bench_refine.py``: 1.03 s against 1.98 s on the 5-view demo scene)."""
     delta_3d_m: float = 0.01
     """Stage I Huber threshold on the 3D distance, metres (default 0.01). The paper's 0.3 is in MASt3R's
     normalised pointmap units; our depths are metric, and 1 cm is about 2-3x the typical inlier
