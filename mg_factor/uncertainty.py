@@ -503,13 +503,21 @@ COVERAGE_LEVEL = 0.9545
 class PropagationScale:
     """Scale factor k of sigma(C_hat) for propagated pixels as a function of their concentration
     ``c = sum w^2 / (sum w)^2`` (``refine.Propagation.concentration``: 1 / the effective number of sources
-    the pixel's residual is predicted from). Piecewise linear through ``(centres, k)``, constant outside."""
+    the pixel's residual is predicted from). Piecewise linear through ``(centres, k)``, constant below the first
+    centre; above the last one k^2 grows by ``slope`` per unit of c, as the variance of a weighted mean does
+    (c is the variance share of the weights: Var = a + c b for sources of equal variance b)."""
 
     centres: np.ndarray
     k: np.ndarray
+    slope: float = 0.0
 
     def __call__(self, concentration) -> np.ndarray:
-        return np.interp(np.asarray(concentration, np.float64), self.centres, self.k)
+        c = np.asarray(concentration, np.float64)
+        k = np.interp(c, self.centres, self.k)
+        beyond = c > self.centres[-1]
+        if self.slope > 0 and np.any(beyond):
+            k[beyond] = np.sqrt(self.k[-1] ** 2 + self.slope * (c[beyond] - self.centres[-1]))
+        return k
 
 
 PROPAGATION_BINS = 8
@@ -535,7 +543,9 @@ def predictive_scale(V, theta, grid, prop, prior_sigma_var: np.ndarray, data_res
     k_prop depends on the concentration c of the weights that predict the pixel (1 / effective number of
     sources), binned at quantiles of the held-out sources' own leave-one-out concentration and made
     non-decreasing in c: a pixel at the fringe of the matched region is predicted from one or two sources
-    and errs more. One scale for all propagated pixels (the previous model) covered 0.98 of the
+    and errs more. Above the last bin (a fifth to a quarter of the propagated pixels on the demo families
+    have a higher c than any held-out source) k^2 grows linearly in c (``PropagationScale.slope``): on
+    weak_conf seed 4 those pixels were covered at 0.845 with k held at the last bin's value, 0.882 now. One scale for all propagated pixels (the previous model) covered 0.98 of the
     well-supported ones and 0.85 of those with c > 0.2 (weak_conf, seed 0, fused points). (1, 1) with
     fewer than 50 sources."""
     from mg_factor.refine import neighbour_average
@@ -569,7 +579,10 @@ def predictive_scale(V, theta, grid, prop, prior_sigma_var: np.ndarray, data_res
     bins = np.array_split(order, n_bins)                    # equal-count bins in concentration
     centres = np.array([np.median(c[b]) for b in bins])
     k = np.maximum.accumulate([np.quantile(d[b], COVERAGE_LEVEL) / 2 for b in bins])
-    return PropagationScale(centres, k), k_field
+    # Fringe pixels are predicted from fewer sources than any held-out source (c up to 1, the sources' up to
+    # ~0.25): extrapolate k^2 linearly in c, with the least-squares slope of the bins' k^2 (never negative).
+    slope = float(np.polyfit(centres, k ** 2, 1)[0]) if len(centres) >= 3 and np.ptp(centres) > 0 else 0.0
+    return PropagationScale(centres, k, max(slope, 0.0)), k_field
 
 
 def _coupled_sigma(result, V, sd, reverted, s02, Sig_cc) -> list:

@@ -37,7 +37,7 @@ BOUNDS = {
         "median_abs_mm_refined_max": 0.396, "refined_depth_better_seeds_min": 5,
         "fused_median_abs_mm_refined_max": 0.767, "gt_covered_share_min": 0.083,
         "chamfer_mm_refined_max": 1.76, "chamfer_better_seeds_min": 5, "fscore_refined_min": 0.957,
-        "coverage_min_min": 0.91, "coverage_max_max": 0.975, "spearman_min_min": 0.41,
+        "coverage_min_min": 0.918, "coverage_max_max": 0.979, "spearman_min_min": 0.4,
         "variance_factor_min_min": 0.173, "variance_factor_max_max": 0.604, "within_2px_worst_min": 0.963,
     },
     "pixel_noise": {
@@ -46,8 +46,8 @@ BOUNDS = {
         "consistency_ratio_worst_max": 0.176, "abs_rel_ratio_worst_max": 0.203,
         "median_abs_mm_refined_max": 0.459, "refined_depth_better_seeds_min": 5,
         "fused_median_abs_mm_refined_max": 1.94, "gt_covered_share_min": 0.083, "chamfer_mm_refined_max": 2.49,
-        "chamfer_better_seeds_min": 5, "fscore_refined_min": 0.926, "coverage_min_min": 0.899,
-        "coverage_max_max": 0.969, "spearman_min_min": 0.45, "variance_factor_min_min": 0.176,
+        "chamfer_better_seeds_min": 5, "fscore_refined_min": 0.926, "coverage_min_min": 0.903,
+        "coverage_max_max": 0.975, "spearman_min_min": 0.46, "variance_factor_min_min": 0.176,
         "variance_factor_max_max": 0.609, "within_2px_worst_min": 0.964,
     },
     "flat_descriptors": {
@@ -57,7 +57,7 @@ BOUNDS = {
         "median_abs_mm_refined_max": 1.42, "refined_depth_better_seeds_min": 5,
         "fused_median_abs_mm_refined_max": 1.47, "gt_covered_share_min": 0.083, "chamfer_mm_refined_max": 1.77,
         "chamfer_better_seeds_min": 5, "fscore_refined_min": 0.961, "coverage_min_min": 0.964,
-        "coverage_max_max": 1.0, "spearman_min_min": 0.13, "variance_factor_min_min": 4.16,
+        "coverage_max_max": 1.0, "spearman_min_min": 0.14, "variance_factor_min_min": 4.16,
         "variance_factor_max_max": 11.2, "within_2px_worst_min": 0.218,
     },
     "heavy_tail": {
@@ -66,8 +66,8 @@ BOUNDS = {
         "consistency_ratio_worst_max": 0.183, "abs_rel_ratio_worst_max": 0.193,
         "median_abs_mm_refined_max": 0.46, "refined_depth_better_seeds_min": 5,
         "fused_median_abs_mm_refined_max": 1.5, "gt_covered_share_min": 0.083, "chamfer_mm_refined_max": 2.43,
-        "chamfer_better_seeds_min": 5, "fscore_refined_min": 0.928, "coverage_min_min": 0.894,
-        "coverage_max_max": 0.968, "spearman_min_min": 0.44, "variance_factor_min_min": 0.178,
+        "chamfer_better_seeds_min": 5, "fscore_refined_min": 0.928, "coverage_min_min": 0.897,
+        "coverage_max_max": 0.972, "spearman_min_min": 0.44, "variance_factor_min_min": 0.178,
         "variance_factor_max_max": 0.629, "within_2px_worst_min": 0.96,
     },
     "warp_bias": {
@@ -77,7 +77,7 @@ BOUNDS = {
         "median_abs_mm_refined_max": 0.412, "refined_depth_better_seeds_min": 5,
         "fused_median_abs_mm_refined_max": 0.824, "gt_covered_share_min": 0.083,
         "chamfer_mm_refined_max": 1.73, "chamfer_better_seeds_min": 5, "fscore_refined_min": 0.956,
-        "coverage_min_min": 0.904, "coverage_max_max": 0.976, "spearman_min_min": 0.34,
+        "coverage_min_min": 0.91, "coverage_max_max": 0.981, "spearman_min_min": 0.34,
         "variance_factor_min_min": 0.177, "variance_factor_max_max": 0.647, "within_2px_worst_min": 0.961,
     },
     "edge_bleed": {
@@ -87,7 +87,7 @@ BOUNDS = {
         "median_abs_mm_refined_max": 0.4, "refined_depth_better_seeds_min": 5,
         "fused_median_abs_mm_refined_max": 0.798, "gt_covered_share_min": 0.085,
         "chamfer_mm_refined_max": 1.77, "chamfer_better_seeds_min": 5, "fscore_refined_min": 0.951,
-        "coverage_min_min": 0.888, "coverage_max_max": 0.955, "spearman_min_min": 0.42,
+        "coverage_min_min": 0.894, "coverage_max_max": 0.956, "spearman_min_min": 0.42,
         "variance_factor_min_min": 0.175, "variance_factor_max_max": 0.629, "within_2px_worst_min": 0.958,
     },
     "weak_conf": {
@@ -96,8 +96,8 @@ BOUNDS = {
         "consistency_ratio_worst_max": 0.198, "abs_rel_ratio_worst_max": 0.226,
         "median_abs_mm_refined_max": 0.469, "refined_depth_better_seeds_min": 5,
         "fused_median_abs_mm_refined_max": 1.36, "gt_covered_share_min": 0.096, "chamfer_mm_refined_max": 2.17,
-        "chamfer_better_seeds_min": 5, "fscore_refined_min": 0.944, "coverage_min_min": 0.861,
-        "coverage_max_max": 0.957, "spearman_min_min": 0.42, "variance_factor_min_min": 0.259,
+        "chamfer_better_seeds_min": 5, "fscore_refined_min": 0.944, "coverage_min_min": 0.872,
+        "coverage_max_max": 0.964, "spearman_min_min": 0.41, "variance_factor_min_min": 0.259,
         "variance_factor_max_max": 0.923, "within_2px_worst_min": 0.957,
     },
     "mixed": {
@@ -106,8 +106,8 @@ BOUNDS = {
         "consistency_ratio_worst_max": 0.641, "abs_rel_ratio_worst_max": 0.785,
         "median_abs_mm_refined_max": 1.86, "refined_depth_better_seeds_min": 5,
         "fused_median_abs_mm_refined_max": 3.48, "gt_covered_share_min": 0.096, "chamfer_mm_refined_max": 3.28,
-        "chamfer_better_seeds_min": 5, "fscore_refined_min": 0.874, "coverage_min_min": 0.902,
-        "coverage_max_max": 0.966, "spearman_min_min": 0.39, "variance_factor_min_min": 3.4,
+        "chamfer_better_seeds_min": 5, "fscore_refined_min": 0.874, "coverage_min_min": 0.909,
+        "coverage_max_max": 0.969, "spearman_min_min": 0.39, "variance_factor_min_min": 3.4,
         "variance_factor_max_max": 16.9, "within_2px_worst_min": 0.328,
     },
 }
@@ -122,8 +122,8 @@ FAST_BOUNDS = {
         "consistency_ratio_worst_max": 0.23, "abs_rel_ratio_worst_max": 0.226,
         "median_abs_mm_refined_max": 0.602, "refined_depth_better_seeds_min": 1,
         "fused_median_abs_mm_refined_max": 0.982, "gt_covered_share_min": 0.207, "chamfer_mm_refined_max": 4.3,
-        "chamfer_better_seeds_min": 1, "fscore_refined_min": 0.852, "coverage_min_min": 0.933,
-        "coverage_max_max": 0.983, "spearman_min_min": 0.33, "variance_factor_min_min": 0.179,
+        "chamfer_better_seeds_min": 1, "fscore_refined_min": 0.852, "coverage_min_min": 0.935,
+        "coverage_max_max": 0.985, "spearman_min_min": 0.32, "variance_factor_min_min": 0.179,
         "variance_factor_max_max": 0.402, "within_2px_worst_min": 0.967,
     },
     "mixed": {
@@ -132,8 +132,8 @@ FAST_BOUNDS = {
         "consistency_ratio_worst_max": 0.349, "abs_rel_ratio_worst_max": 0.389,
         "median_abs_mm_refined_max": 1.87, "refined_depth_better_seeds_min": 1,
         "fused_median_abs_mm_refined_max": 3.33, "gt_covered_share_min": 0.266, "chamfer_mm_refined_max": 5.0,
-        "chamfer_better_seeds_min": 1, "fscore_refined_min": 0.812, "coverage_min_min": 0.89,
-        "coverage_max_max": 0.94, "spearman_min_min": 0.38, "variance_factor_min_min": 1.98,
+        "chamfer_better_seeds_min": 1, "fscore_refined_min": 0.812, "coverage_min_min": 0.891,
+        "coverage_max_max": 0.941, "spearman_min_min": 0.38, "variance_factor_min_min": 1.98,
         "variance_factor_max_max": 4.45, "within_2px_worst_min": 0.856,
     },
 }

@@ -197,15 +197,27 @@ def test_config_validation():
         UncertaintyConfig(reverted_window_px=0)
 
 
-def test_propagated_pixels_are_covered_at_every_support_level():
-    """Propagated pixels predicted from few sources (high concentration of the weights, the fringe of the
-    matched region) err more; the leave-one-out scale binned by concentration covers every quartile. One
-    scale for all (the previous model) covered 0.85 of the top quartile and 0.99 of the bottom one here."""
+def _propagated_pixel_errors(flat_beyond_sources: bool = False):
+    """weak_conf, 3 views, 256x144: (error, sigma, concentration) of the fused propagated pixels, and the largest
+    concentration centre of the leave-one-out bins; ``flat_beyond_sources``: the scale held constant above it
+    (the previous model) instead of extrapolated."""
     from dataclasses import replace
 
+    import mg_factor.uncertainty as unc
     from mg_factor.demo import DemoConfig, run_demo
+    fit, last = unc.predictive_scale, []
+
+    def scale(*a, **k):
+        ps, kf = fit(*a, **k)
+        last.append(float(ps.centres[-1]))
+        return (unc.PropagationScale(ps.centres, ps.k, 0.0) if flat_beyond_sources else ps), kf
+
     cfg = DemoConfig(family="weak_conf", n_views=3)
-    res = run_demo(replace(cfg, scene=replace(cfg.scene, width=256, height=144)))
+    try:
+        unc.predictive_scale = scale
+        res = run_demo(replace(cfg, scene=replace(cfg.scene, width=256, height=144)))
+    finally:
+        unc.predictive_scale = fit
     prop = res.refine_result.propagation
     e, s, c = [], [], []
     for k, v in enumerate(res.scene.views):
@@ -214,7 +226,29 @@ def test_propagated_pixels_are_covered_at_every_support_level():
         pg = depth_to_world(v.depth, v.K, v.T_world_cam)[m]
         e.append(np.linalg.norm(pe - pg, axis=1)); s.append(res.uncertainty.sigma_ray[k][m])
         c.append(np.asarray(prop.concentration[k])[m])
-    e, s, c = map(np.concatenate, (e, s, c))
+    return (*map(np.concatenate, (e, s, c)), last[0])
+
+
+def test_propagated_pixels_are_covered_at_every_support_level():
+    """Propagated pixels predicted from few sources (high concentration of the weights, the fringe of the
+    matched region) err more; the leave-one-out scale binned by concentration covers every quartile. One
+    scale for all (the previous model) covered 0.85 of the top quartile and 0.99 of the bottom one here."""
+    e, s, c, _ = _propagated_pixel_errors()
     q = np.quantile(c, [0, 0.25, 0.5, 0.75, 1])
     cov = [np.mean(e[(c >= a) & (c <= b)] <= 2 * s[(c >= a) & (c <= b)]) for a, b in zip(q[:-1], q[1:])]
     assert min(cov) >= 0.9 and max(cov) <= 0.99, cov
+
+
+def test_scale_beyond_the_held_out_sources_grows_like_a_weighted_means_variance():
+    """A fifth of the propagated pixels here are predicted from fewer sources than any held-out source (their
+    concentration is above the last bin's). Extrapolating k^2 linearly in c covers them better than holding
+    k constant (measured: 0.933 -> 0.943 here; on weak_conf seed 4, 5 views, 0.845 -> 0.882, which lifted the
+    fused cloud's coverage from 0.891 to 0.902), at the same errors."""
+    e, s, c, last = _propagated_pixel_errors()
+    e0, s0, c0, last0 = _propagated_pixel_errors(flat_beyond_sources=True)
+    assert last == last0 and np.array_equal(e, e0)
+    beyond = c > last
+    assert 0.1 < beyond.mean() < 0.4
+    assert np.all(s[beyond] >= s0[beyond]) and np.array_equal(s[~beyond], s0[~beyond])
+    cov, cov0 = np.mean(e[beyond] <= 2 * s[beyond]), np.mean(e0[beyond] <= 2 * s0[beyond])
+    assert cov >= cov0 + 0.005 and cov >= 0.93, (cov0, cov)
