@@ -380,8 +380,8 @@ def marginals(system: CoupledSystem, component: np.ndarray, dim: int = NODE_KEY_
     """Marginal variances of the depths (n_pix,) and the node covariance Sigma_cc (n_nodes, n_nodes) of the
     undamped system (unit variance factor). Sigma_cc comes from GTSAM's Bayes net of the node system; diag(A^-1)
     from the pixel block's closed-form inverses, the same the steps use (``PixelBlock.inverse_diagonal``; GTSAM's
-    elimination and selected inversion of the pixel block gave the same diagonal to rounding, 250 ms later on the
-    demo scene)."""
+    elimination and selected inversion of the pixel block gave the same diagonal bit for bit on the demo scene, in
+    175-210 ms against 25 ms)."""
     from mg_factor.uncertainty import _selected_inverse
     from mg_factor.factors.linear import KeyLayout
     A = system.A.copy()

@@ -109,10 +109,10 @@ class RefineConfig:
     rel_cost_tol: float = 1e-3
     """Convergence: relative cost decrease of a variable group below this (unitless, default 1e-3). Measured on
     every simulator family (seed 0, 5 views, ``mg-factor demo --family F``) against 1e-4: matched-pixel medians
-    within 0.0007 mm of each other (1e-3 lower on 7 of 8), fused Chamfer within 0.001 mm, 2-sigma coverage
-    within 0.0002, with 17 instead of 60 Stage I iterations on the demo scene (most of them the slow tail of
-    a few data-only tracks); 1e-2 changed the same figures by at most 0.0013 mm. Earlier, 1e-4 had given the
-    same depth errors as 1e-5 to 0.01 mm in half the iterations."""
+    within 0.0004 mm of each other, fused Chamfer within 0.001 mm, 2-sigma coverage within 0.0002, with 17
+    instead of 60 Stage I iterations on the demo scene (most of them the slow tail of a few data-only
+    tracks); 1e-2 moved the medians by up to 0.0013 mm and Chamfer by up to 0.003 mm. Earlier, 1e-4 had given
+    the same depth errors as 1e-5 to 0.01 mm in half the iterations."""
     rel_step_tol: float = 1e-5
     """Convergence: largest step of a group below this, relative depth (default 1e-5)."""
     lambda_initial: float = 1e-4

@@ -513,11 +513,8 @@ class PropagationScale:
 
     def __call__(self, concentration) -> np.ndarray:
         c = np.asarray(concentration, np.float64)
-        k = np.interp(c, self.centres, self.k)
-        beyond = c > self.centres[-1]
-        if self.slope > 0 and np.any(beyond):
-            k[beyond] = np.sqrt(self.k[-1] ** 2 + self.slope * (c[beyond] - self.centres[-1]))
-        return k
+        above = np.maximum(c - self.centres[-1], 0.0)
+        return np.where(above > 0, np.sqrt(self.k[-1] ** 2 + self.slope * above), np.interp(c, self.centres, self.k))
 
 
 PROPAGATION_BINS = 8
@@ -545,9 +542,9 @@ def predictive_scale(V, theta, grid, prop, prior_sigma_var: np.ndarray, data_res
     non-decreasing in c: a pixel at the fringe of the matched region is predicted from one or two sources
     and errs more. Above the last bin (a fifth to a quarter of the propagated pixels on the demo families
     have a higher c than any held-out source) k^2 grows linearly in c (``PropagationScale.slope``): on
-    weak_conf seed 4 those pixels were covered at 0.845 with k held at the last bin's value, 0.882 now. One scale for all propagated pixels (the previous model) covered 0.98 of the
-    well-supported ones and 0.85 of those with c > 0.2 (weak_conf, seed 0, fused points). (1, 1) with
-    fewer than 50 sources."""
+    weak_conf seed 4 those pixels were covered at 0.845 with k held at the last bin's value, 0.882 now.
+    One scale for all propagated pixels (the model before the bins) covered 0.98 of the well-supported ones
+    and 0.85 of those with c > 0.2 (weak_conf, seed 0, fused points). (1, 1) with fewer than 50 sources."""
     from mg_factor.refine import neighbour_average
     resid = np.log(np.maximum(theta[:V.n_vars], 1e-12) / V.theta0) - grid.field(theta, V.view_of_var, V.pix_of_var)
     e_d = resid if data_residual is None else np.asarray(data_residual, np.float64)
