@@ -386,6 +386,11 @@ def marginals(system: CoupledSystem, component: np.ndarray, dim: int = NODE_KEY_
     from mg_factor.factors.linear import KeyLayout
     A = system.A.copy()
     A.setdiag(A.diagonal() + min_diag)
+    n = A.shape[0]
+    if A.nnz == n and np.array_equal(A.indptr, np.arange(n + 1)) and np.array_equal(A.indices, np.arange(n)):
+        # Stage II's halves and the prior are unary in the depths, so A is diagonal: every variable is its own
+        # block (the track components would put 2,500 variables in one sparse LU at 9 views)
+        component = np.arange(n)
     blk = PixelBlock(A, component)
     C = system.C + min_diag * np.eye(len(system.C))
     S, X = _reduced(system, blk, C)

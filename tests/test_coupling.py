@@ -124,6 +124,28 @@ def test_node_schur_marginals_equal_the_dense_inverse():
     assert np.allclose(Sig, Hi[n:, n:], rtol=1e-8, atol=1e-12)
 
 
+def test_node_schur_marginals_of_a_diagonal_pixel_block_ignore_the_track_components(monkeypatch):
+    """Stage II's halves and the prior are unary in the depths, so the marginals' pixel block is diagonal; each
+    variable is then its own block whatever the track labels say (no sparse LU of a long track: at 9 views
+    that took the uncertainty from 1.7 to 2.6 s): the same variances as the dense inverse, and bit for bit
+    those of labels that are one block per variable."""
+    def no_lu(*a, **k):
+        raise AssertionError("a diagonal pixel block needs no sparse LU")
+    monkeypatch.setattr(node_schur.spla, "splu", no_lu)
+    sysm, comp, H, _ = _random_coupled_system()
+    n = len(comp)
+    H[:n, :n] = np.diag(np.diag(H[:n, :n]))
+    H[n:, n:] += sysm.B.T @ sysm.B        # keep H positive definite with the weaker pixel block
+    sysd = node_schur.CoupledSystem(sp.csr_matrix(np.diag(np.diag(H[:n, :n]))), sysm.B, H[n:, n:].copy(),
+                                    sysm.g_d, sysm.g_c, 0.0)
+    assert any(s > node_schur.MAX_DENSE_COMPONENT for s in np.bincount(comp))
+    var_d, Sig = node_schur.marginals(sysd, comp, dim=5, min_diag=0.0)
+    Hi = np.linalg.inv(H)
+    assert np.allclose(var_d, np.diag(Hi)[:n], rtol=1e-8) and np.allclose(Sig, Hi[n:, n:], rtol=1e-8, atol=1e-12)
+    var_1, Sig_1 = node_schur.marginals(sysd, np.arange(n), dim=5, min_diag=0.0)
+    assert np.array_equal(var_d, var_1) and np.array_equal(Sig, Sig_1)
+
+
 def test_node_schur_accumulate_matches_dense_normal_equations():
     n_pix, n_nodes = 7, 4
     r = RNG.normal(size=(5, 1))
