@@ -56,7 +56,7 @@ holds for pixels within the propagation radius that received no correction (they
 
 **Coupled graph** (``RefineResult.field``, the default): the depths are eliminated onto the correction-field
 nodes in closed form (``factors.node_schur``): ``Var(d_i) = [A^-1]_ii + x_i^T Sigma_cc x_i`` with ``[A^-1]_ii``
-from the per-pixel block's closed-form inverses (those of the steps) and ``Sigma_cc`` from GTSAM's Bayes net
+from the per-pixel block's closed-form inverse (diagonal: unary terms) and ``Sigma_cc`` from GTSAM's Bayes net
 of the node system, then the sandwich / variance factors as below. Every pixel without a variable gets the
 predictive sigma ``Z sqrt(s0^2 Var(c_v(p)) + (k sigma(C_hat(p)))^2)``, with k calibrated by leave-one-out on
 the variables' data-only residuals (``predictive_scale``; for a propagated pixel k grows with the
