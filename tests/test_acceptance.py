@@ -260,3 +260,18 @@ def test_every_readme_row_has_a_test_and_every_column_its_bounds():
             want = {f"{field}_{d}" for checks in ROWS.values() for field, d in checks}
             assert set(b) == want, (family, sorted(want ^ set(b)))
     assert set(BOUNDS) == set(mf.FAMILY_COLUMNS), "every preset and family has a README column and bounds"
+
+
+# Issue 11's coverage must-hold, which the README says seven families meet: 2-sigma coverage of the fused points in
+# [0.90, 0.98] and Spearman(sigma, error) >= 0.4 on every seed. The row bounds above carry a noise margin, so they
+# cannot tell whether the must-hold is met; this asserts it as stated. flat_descriptors misses it (0.99-1.00 /
+# 0.24; README).
+COVERAGE_MUST_HOLD = [f for f in mf.FAMILY_COLUMNS if f != "flat_descriptors"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("family", COVERAGE_MUST_HOLD)
+def test_coverage_must_hold(family):
+    s = _summary(family, SEEDS, N_VIEWS, HW)
+    assert 0.90 <= s["coverage_min"] and s["coverage_max"] <= 0.98, (s["coverage_min"], s["coverage_max"])
+    assert s["spearman_min"] >= 0.4, s["spearman_min"]
