@@ -28,7 +28,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from mg_factor.errors import DegenerateError, InputError
-from mg_factor.geometry import cell_keys
+from mg_factor.geometry import cell_keys, column_bounds
 from mg_factor.types import Correspondences, DepthMaps, Scene, backproject, pixel_grid, transform
 
 SEGMENTATION_MODES = ("auto", "objects", "all", "masks", "mobilesam")
@@ -371,10 +371,15 @@ def merge_duplicates(cloud: FusedCloud, voxel_m: float, sigma_merge: str = "boun
     # Unknown sigma anywhere in a voxel makes the merged sigma unknown (0) rather than falsely small.
     sigma = np.where(all_known, sigma, 0.0)
 
-    # Representative observation: largest weight in the group (sort by group, then by -weight).
-    rep_order = np.lexsort((-w, group))
-    first = np.flatnonzero(np.r_[True, group[rep_order][1:] != group[rep_order][:-1]])
-    rep = rep_order[first]
+    # Representative observation: largest weight in the group, ties to the lowest index (``order`` lists each
+    # group's points by index: a stable sort), as a segment maximum instead of a lexsort (4x faster)
+    w_s = w[order]
+    at_max = w_s == np.maximum.reduceat(w_s, starts)[group[order]]
+    pos = np.flatnonzero(at_max)
+    rep = order[pos[np.r_[True, group[order][pos[1:]] != group[order][pos[:-1]]]]]
+    if len(rep) != G:                              # NaN weights: no maximum to match
+        rep_order = np.lexsort((-w, group))
+        rep = rep_order[np.flatnonzero(np.r_[True, group[rep_order][1:] != group[rep_order][:-1]])]
     return FusedCloud(points, np.rint(colors).astype(np.uint8), sigma, cloud.view[rep], cloud.pixel[rep],
                       cloud.view_names)
 
@@ -385,11 +390,10 @@ def radius_outlier_mask(points: np.ndarray, radius_m: float, n_min: int) -> np.n
     Same result as Open3D's ``remove_radius_outlier(nb_points=n_min, radius=radius_m)`` (which counts the
     point itself and keeps counts > nb_points), but fast on dense clouds, where Open3D enumerates every
     neighbour (~700 per point at 2 mm spacing: ~3 s for 30k points on 2 cores): points whose grid cell of
-    edge r / sqrt(3) (diagonal r) holds more than n_min points pass at once; the rest query their
-    (n_min + 1)-th nearest neighbour in a scipy cKDTree bounded by r.
+    edge r / sqrt(3) (diagonal r) holds more than n_min points pass at once; the rest scan the 27 cells of
+    edge r around them until n_min + 1 are found (``_has_neighbours``; on the demo scene 4.5k of 196k points,
+    where a cKDTree over the cloud took 130 ms).
     """
-    from scipy.spatial import cKDTree
-
     n = len(points)
     if n_min <= 0 or n == 0:
         return np.ones(n, bool)
@@ -397,9 +401,30 @@ def radius_outlier_mask(points: np.ndarray, radius_m: float, n_min: int) -> np.n
     keep = cnt[inv.reshape(-1)] >= n_min + 1
     rest = np.flatnonzero(~keep)
     if len(rest) and n > n_min:
-        d, _ = cKDTree(points).query(points[rest], k=[n_min + 1], distance_upper_bound=radius_m, workers=-1)
-        keep[rest] = np.isfinite(d[:, 0])
+        keep[rest] = _has_neighbours(points, rest, radius_m, n_min + 1)
     return keep
+
+
+def _has_neighbours(points: np.ndarray, idx: np.ndarray, radius_m: float, need: int) -> np.ndarray:
+    """Whether at least ``need`` points (itself included) lie within ``radius_m`` of each ``points[idx]``: a
+    compiled scan of the 27 grid cells of edge ``radius_m`` around it (``kernels.has_neighbours``), or the
+    (``need``)-th nearest neighbour in a cKDTree when the grid's keys would overflow (absurd extents)."""
+    P = np.ascontiguousarray(points, np.float64)
+    origin = column_bounds(P)[0]
+    ijk = np.floor((P - origin) / radius_m).astype(np.int64)
+    dims = column_bounds(ijk)[1] + 1
+    if float(np.prod(dims.astype(float))) >= 2.0 ** 62:
+        from scipy.spatial import cKDTree
+        d, _ = cKDTree(P).query(P[idx], k=[need], distance_upper_bound=radius_m, workers=-1)
+        return np.isfinite(d[:, 0])
+    from mg_factor.kernels import _NEAR_FIRST, has_neighbours
+    key = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+    order = np.argsort(key, kind="stable")
+    out = np.zeros(len(idx), bool)
+    has_neighbours(np.ascontiguousarray(P[order]), np.ascontiguousarray(P[idx]), np.ascontiguousarray(ijk[idx]),
+                   np.asarray(origin, np.float64), dims.astype(np.int64), key[order], float(radius_m), int(need),
+                   _NEAR_FIRST, out)
+    return out
 
 
 def radius_filter(cloud: FusedCloud, radius_m: float, n_min: int) -> FusedCloud:

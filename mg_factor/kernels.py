@@ -227,3 +227,55 @@ def edge_aware_scatter(src, off, w, values, wsum, w2, num):
             w2[t] += x * x
             for c in range(k):
                 num[t, c] += x * values[i, c]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Radius outlier filter (``mg_factor.fuse.radius_outlier_mask``)
+
+_NEAR_FIRST = np.array(sorted(((i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)),
+                              key=lambda o: o[0] * o[0] + o[1] * o[1] + o[2] * o[2]), np.int64)
+"""The 27 cell offsets, the query's own cell first, then faces, edges, corners (most neighbours come first)."""
+
+
+@njit(cache=True, nogil=True)
+def has_neighbours(points_sorted, query_xyz, query_ijk, origin, dims, keys_sorted, radius, need, offsets, out):
+    """out[q] = whether at least ``need`` points (the query point itself included) lie strictly within
+    ``radius`` of ``query_xyz[q]`` (integer cell ``query_ijk[q]`` of the grid of edge ``radius`` at ``origin``).
+    ``keys_sorted``: the points' row-major cell keys in ascending order, ``points_sorted`` the points in that
+    order. Visits the 27 cells around the query in ``offsets`` order (``_NEAR_FIRST``), skips those farther
+    than ``radius`` from it, and stops as soon as ``need`` are found (a k-d tree's k-nearest query finds all
+    ``need`` nearest, which in a dense cloud are a small share of the thousands inside the radius)."""
+    r2 = radius * radius
+    for q in range(query_xyz.shape[0]):
+        n = 0
+        for t in range(offsets.shape[0]):
+            gap2 = 0.0
+            inside = True
+            for ax in range(3):
+                c = query_ijk[q, ax] + offsets[t, ax]
+                if c < 0 or c >= dims[ax]:
+                    inside = False
+                    break
+                lo = origin[ax] + c * radius
+                g = lo - query_xyz[q, ax] if offsets[t, ax] > 0 else (query_xyz[q, ax] - (lo + radius)
+                                                                      if offsets[t, ax] < 0 else 0.0)
+                g -= 1e-9 * radius          # slack for the rounding of the cell bounds: prune only surely far cells
+                if g > 0.0:
+                    gap2 += g * g
+            if not inside or gap2 >= r2:
+                continue
+            key = ((query_ijk[q, 0] + offsets[t, 0]) * dims[1] + query_ijk[q, 1] + offsets[t, 1]) * dims[2] \
+                + query_ijk[q, 2] + offsets[t, 2]
+            a = np.searchsorted(keys_sorted, key)
+            while a < keys_sorted.shape[0] and keys_sorted[a] == key:
+                dx = points_sorted[a, 0] - query_xyz[q, 0]
+                dy = points_sorted[a, 1] - query_xyz[q, 1]
+                dz = points_sorted[a, 2] - query_xyz[q, 2]
+                if dx * dx + dy * dy + dz * dz < r2:
+                    n += 1
+                    if n >= need:
+                        break
+                a += 1
+            if n >= need:
+                break
+        out[q] = n >= need

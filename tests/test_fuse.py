@@ -422,3 +422,34 @@ def test_free_space_test_drops_a_dense_phantom_that_the_radius_filter_keeps(scen
     assert len(fuse(scene, exact, matches, FuseConfig(free_space_tol_m=0.005))) == len(fuse(scene, exact, matches))
     with pytest.raises(InputError, match="free_space_tol_m"):
         fuse(scene, exact, matches, FuseConfig(free_space_tol_m=-1.0))
+
+
+def test_compiled_neighbour_scan_equals_the_kd_tree():
+    from scipy.spatial import cKDTree
+
+    from mg_factor.fuse import _has_neighbours
+    rng = np.random.default_rng(7)
+    # clusters of very different density, a sparse background and exact duplicates
+    pts = np.concatenate([rng.normal(c, sd, (n, 3)) for c, sd, n in
+                          (((0, 0, 0), 0.004, 3000), ((0.05, 0.02, 0), 0.02, 2000), ((0.3, 0.3, 0.3), 0.001, 40))]
+                         + [rng.uniform(-0.2, 0.5, (500, 3))])
+    pts = np.concatenate([pts, pts[:30]])
+    idx = np.arange(len(pts))
+    for r, need in ((0.01, 5), (0.03, 61), (0.002, 2)):
+        d, _ = cKDTree(pts).query(pts, k=[need], distance_upper_bound=r)
+        expect = np.isfinite(d[:, 0])
+        assert 0 < expect.sum() < len(pts)
+        assert np.array_equal(_has_neighbours(pts, idx, r, need), expect)
+    # an absurd extent (cell keys would overflow) falls back to the tree
+    far = np.concatenate([pts, [[1e15, -1e15, 1e15]]])
+    d, _ = cKDTree(far).query(far, k=[5], distance_upper_bound=0.01)
+    assert np.array_equal(_has_neighbours(far, np.arange(len(far)), 0.01, 5), np.isfinite(d[:, 0]))
+
+
+def test_merge_picks_the_first_of_equal_weights_as_representative():
+    pts = np.array([[0.5, 0.5, 0.5], [0.0002, 0.0001, 0.0001], [0.0003, 0.0002, 0.0001], [0.0001, 0.0003, 0.0002]])
+    cloud = FusedCloud(pts, np.zeros((4, 3)), np.array([0.004, 0.002, 0.001, 0.001]), np.array([0, 1, 2, 3]),
+                       np.arange(8).reshape(4, 2))
+    m = merge_duplicates(cloud, 0.001)
+    # voxel of points 1-3: the two largest weights (sigma 0.001) tie, the lower index (2) represents it
+    assert len(m) == 2 and sorted(m.view.tolist()) == [0, 2]
