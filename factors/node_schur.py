@@ -251,10 +251,19 @@ class PixelBlock:
             yield slice(a, a + s), cols, Bc, lu.solve(Bc.toarray())
 
 
-def _reduced(system: CoupledSystem, blk: PixelBlock, C: np.ndarray):
-    """Schur complement S = C - B^T A^-1 B and the sparse A^-1 B of the small blocks."""
-    X = (blk.small_inv @ system.B).tocsr()
-    S = C - (system.B.T @ X).toarray()
+def _reduced(system: CoupledSystem, blk: PixelBlock, C: np.ndarray, with_X: bool = True):
+    """Schur complement S = C - B^T A^-1 B and the sparse A^-1 B of the small blocks (None unless ``with_X``:
+    the steps need only S, which a compiled loop sums from the non-zeros directly, 79 -> ~10 ms per step on
+    the demo scene; it equals SciPy's products to rounding, not bit for bit)."""
+    if with_X:
+        X = (blk.small_inv @ system.B).tocsr()
+        S = C - (system.B.T @ X).toarray()
+    else:
+        from mg_factor.kernels import subtract_bt_ainv_b
+        X, B, M = None, system.B.tocsr(), blk.small_inv
+        S = np.array(C, np.float64, order="C", copy=True)
+        subtract_bt_ainv_b(M.indptr, M.indices, np.ascontiguousarray(M.data, np.float64), B.indptr, B.indices,
+                           np.ascontiguousarray(B.data, np.float64), S)
     for _, cols, Bc, Xc in blk.big_columns(system.B):
         S[np.ix_(cols, cols)] -= Bc.T @ Xc
     return 0.5 * (S + S.T), X
@@ -346,7 +355,7 @@ def solve(system: CoupledSystem, component: np.ndarray, lam_d, lam_c, dim: int =
     C = system.C.copy()
     dC = np.diag(C).copy()
     C[np.diag_indices_from(C)] = dC + lam_c * (dC + min_diag) + min_diag
-    S, _ = _reduced(system, blk, C)
+    S, _ = _reduced(system, blk, C, with_X=False)
     y = blk.solve(system.g_d)                                   # A^-1 g_d
     rhs = system.g_c - system.B.T @ y
     if solver == "scipy":

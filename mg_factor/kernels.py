@@ -279,3 +279,36 @@ def has_neighbours(points_sorted, query_xyz, query_ijk, origin, dims, keys_sorte
             if n >= need:
                 break
         out[q] = n >= need
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Schur complement of the coupled system (``factors.node_schur._reduced``)
+
+@njit(cache=True, nogil=True)
+def subtract_bt_ainv_b(inv_indptr, inv_indices, inv_data, b_indptr, b_indices, b_data, S):
+    """S -= B^T M B for the sparse M (CSR, the pixel block's small-block inverses) and B (CSR, pixel rows x
+    node columns), S dense. Row by row: x_i = M_i B (a sparse accumulator over the nodes), then
+    S[p, :] -= B_ip x_i for the non-zeros p of B_i -- SciPy's M B and B^T (M B) without forming either."""
+    n_nodes = S.shape[0]
+    x = np.zeros(n_nodes)
+    mark = np.full(n_nodes, -1, np.int64)
+    touched = np.empty(n_nodes, np.int64)
+    for i in range(inv_indptr.shape[0] - 1):
+        nt = 0
+        for e in range(inv_indptr[i], inv_indptr[i + 1]):
+            j = inv_indices[e]
+            m = inv_data[e]
+            for b in range(b_indptr[j], b_indptr[j + 1]):
+                q = b_indices[b]
+                if mark[q] != i:
+                    mark[q] = i
+                    x[q] = 0.0
+                    touched[nt] = q
+                    nt += 1
+                x[q] += m * b_data[b]
+        for a in range(b_indptr[i], b_indptr[i + 1]):
+            p = b_indices[a]
+            bp = b_data[a]
+            for t in range(nt):
+                q = touched[t]
+                S[p, q] -= bp * x[q]

@@ -114,6 +114,19 @@ def test_node_schur_step_equals_the_dense_solve():
     assert np.allclose(np.r_[dd, dc], x, rtol=1e-8, atol=1e-10)
 
 
+def test_compiled_schur_complement_equals_scipys_products_and_the_dense_one():
+    sysm, comp, H, g = _random_coupled_system()
+    n = len(comp)
+    blk = node_schur.PixelBlock(sysm.A, comp)
+    S_kernel, X = node_schur._reduced(sysm, blk, sysm.C, with_X=False)
+    S_scipy, X2 = node_schur._reduced(sysm, blk, sysm.C, with_X=True)
+    assert X is None and X2 is not None
+    np.testing.assert_allclose(S_kernel, S_scipy, rtol=1e-13, atol=1e-13)
+    # and the Schur complement itself (the large block through its LU in both)
+    S_dense = H[n:, n:] - H[n:, :n] @ np.linalg.solve(H[:n, :n], H[:n, n:])
+    np.testing.assert_allclose(S_kernel, S_dense, rtol=1e-9, atol=1e-10)
+
+
 def test_node_schur_marginals_equal_the_dense_inverse():
     sysm, comp, H, _ = _random_coupled_system()
     n = len(comp)
