@@ -159,6 +159,19 @@ def test_node_schur_marginals_of_a_diagonal_pixel_block_ignore_the_track_compone
     assert np.array_equal(var_d, var_1) and np.array_equal(Sig, Sig_1)
 
 
+def test_diagonal_block_inverts_bit_for_bit_like_one_variable_blocks_and_names_a_zero():
+    d = np.abs(RNG.normal(size=500)) + 1e-3
+    A = sp.csr_matrix(sp.diags(d))
+    fast, general = node_schur.DiagonalBlock(A.data), node_schur.PixelBlock(A, np.arange(len(d)))
+    assert np.array_equal(fast.small_inv.toarray(), general.small_inv.toarray())
+    assert np.array_equal(fast.inverse_diagonal(), general.inverse_diagonal())
+    b = RNG.normal(size=len(d))
+    assert np.array_equal(fast.solve(b), general.solve(b))
+    d[17] = 0.0
+    with pytest.raises(DegenerateError, match="variable 17"):
+        node_schur.DiagonalBlock(d)
+
+
 def test_node_schur_accumulate_matches_dense_normal_equations():
     n_pix, n_nodes = 7, 4
     r = RNG.normal(size=(5, 1))
