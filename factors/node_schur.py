@@ -384,20 +384,14 @@ def solve(system: CoupledSystem, component: np.ndarray, lam_d, lam_c, dim: int =
     return dd, dc
 
 
-def _row_quadratic_forms(X: sp.csr_matrix, Sig: np.ndarray, chunk_entries: int = 1 << 22) -> np.ndarray:
-    """x_i^T Sig x_i for every row x_i of the sparse X: per row only over its non-zeros (a few dozen nodes,
-    against the full node count of a dense ``X @ Sig``), rows of equal length batched, in bounded chunks."""
+def _row_quadratic_forms(X: sp.csr_matrix, Sig: np.ndarray) -> np.ndarray:
+    """x_i^T Sig x_i for every row x_i of the sparse X, over its non-zeros only (a few nodes per row, against
+    the full node count of a dense ``X @ Sig``): a compiled loop (``kernels.row_quadratic_forms``)."""
+    from mg_factor.kernels import row_quadratic_forms
     X = X.tocsr()
     out = np.zeros(X.shape[0])
-    nnz = np.diff(X.indptr)
-    for m in np.unique(nnz[nnz > 0]):
-        rows = np.flatnonzero(nnz == m)
-        step = max(1, chunk_entries // (m * m))
-        for r0 in range(0, len(rows), step):
-            r = rows[r0:r0 + step]
-            at = X.indptr[r][:, None] + np.arange(m)[None, :]
-            idx, val = X.indices[at], X.data[at]
-            out[r] = np.einsum("rk,rkl,rl->r", val, Sig[idx[:, :, None], idx[:, None, :]], val)
+    row_quadratic_forms(X.indptr, X.indices, np.ascontiguousarray(X.data, np.float64),
+                        np.ascontiguousarray(Sig, np.float64), out)
     return out
 
 

@@ -312,3 +312,18 @@ def subtract_bt_ainv_b(inv_indptr, inv_indices, inv_data, b_indptr, b_indices, b
             for t in range(nt):
                 q = touched[t]
                 S[p, q] -= bp * x[q]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Marginal variances of the coupled graph (``factors.node_schur.marginals``, ``mg_factor.uncertainty``)
+
+@njit(cache=True, nogil=True)
+def row_quadratic_forms(indptr, indices, data, Sig, out):
+    """out[i] = x_i^T Sig x_i for every row x_i of the CSR matrix (indptr, indices, data), Sig dense."""
+    for i in range(indptr.shape[0] - 1):
+        acc = 0.0
+        for a in range(indptr[i], indptr[i + 1]):
+            p, xa = indices[a], data[a]
+            for b in range(indptr[i], indptr[i + 1]):
+                acc += xa * Sig[p, indices[b]] * data[b]
+        out[i] = acc
