@@ -251,6 +251,39 @@ class PixelBlock:
             yield slice(a, a + s), cols, Bc, lu.solve(Bc.toarray())
 
 
+class TrackSolver:
+    """Solves with a block-diagonal pixel block when no inverse is needed (no node system: the data-only and
+    uncoupled steps): tracks of up to ``SMALL_BLOCK`` variables by the compiled Cholesky inverses of
+    :class:`PixelBlock`, all longer tracks together by one sparse LU of their block-diagonal submatrix (at 9
+    views the per-track LAPACK inverses and LUs took 0.6-0.8 s per step, one LU of the long tracks 0.25 s)."""
+
+    def __init__(self, A: sp.csr_matrix, component: np.ndarray, describe=None):
+        A = A.tocsr()
+        starts, sizes = _runs(np.asarray(component))
+        small = np.repeat(sizes <= SMALL_BLOCK, sizes)
+        self.i_small, self.i_big = np.flatnonzero(small), np.flatnonzero(~small)
+        self.small = self.lu = None
+        if len(self.i_small):
+            sub = A[self.i_small][:, self.i_small]
+            self.small = PixelBlock(sub, np.asarray(component)[self.i_small],
+                                    None if describe is None else (lambda k: describe(int(self.i_small[k]))))
+        if len(self.i_big):
+            try:
+                self.lu = spla.splu(A[self.i_big][:, self.i_big].tocsc())
+            except RuntimeError:
+                PixelBlock._singular(int(self.i_big[0]), describe)
+            if np.any(self.lu.U.diagonal() == 0):
+                PixelBlock._singular(int(self.i_big[0]), describe)
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        x = np.empty(len(b))
+        if self.small is not None:
+            x[self.i_small] = self.small.solve(b[self.i_small])
+        if self.lu is not None:
+            x[self.i_big] = self.lu.solve(np.ascontiguousarray(b[self.i_big]))
+        return x
+
+
 class DiagonalBlock(PixelBlock):
     """A diagonal pixel block (every variable its own block): the inverse is elementwise, ``(1 / sqrt(a))^2``
     as the compiled Cholesky of a 1 x 1 block computes it, so the same bit for bit as :class:`PixelBlock`

@@ -32,7 +32,9 @@ from typing import Optional
 
 import gtsam
 import numpy as np
+import scipy.sparse as sp
 
+from mg_factor.errors import DegenerateError
 from mg_factor.factors import linear, node_schur
 from mg_factor.factors.consistency import Linearized, stage1_linearize, stage1_residual, stage2_linearize
 from mg_factor.factors.linear import KeyLayout, ResidualTerm
@@ -493,10 +495,49 @@ def _remap(terms, slot_of_var):
     return out
 
 
+def _track_step(graph, terms, avars, n, lam, groups, rep):
+    """LM step of the active per-pixel variables when the system is the pixel block alone (fixed poses, no
+    field): its blocks are independent tracks (``node_schur.TrackSolver``: short tracks by the coupled steps'
+    compiled Cholesky, the long ones by one sparse LU). At 9 views GTSAM's factor construction and
+    elimination of these blocks took 1.5 of the 2.2 s of the data-only pass."""
+    V = graph.vars
+    local = np.full(n, -1, np.int64)
+    local[avars] = np.arange(len(avars))
+    system = node_schur.accumulate(_remap(terms, local), len(avars), 0)
+    dA = system.A.diagonal()
+    g = system.g_d
+    empty = ~(dA > 0)
+    if empty.any():
+        if graph.has_prior:
+            i = int(avars[np.flatnonzero(empty)[0]])
+            raise DegenerateError(f"refinement: {int(empty.sum())} variable(s) without information (no factor with "
+                                  f"a non-zero weight sees them), e.g. {graph.describe_var(i)}")
+        # the data-only graph's documented skip: no half with non-zero weight sees it, so it is held
+        rep.held_without_information = max(rep.held_without_information, int(empty.sum()))
+        dA = np.where(empty, 1.0, dA)
+        g = np.where(empty, 0.0, g)
+    lam_v = lam[groups[avars]]
+    new_diag = dA + lam_v * (dA + 1e-12) + 1e-12          # linear.damped's rule
+    A = (system.A + sp.diags(new_diag - system.A.diagonal())).tocsr()
+    ts = time.perf_counter()
+    describe = lambda k: graph.describe_var(int(avars[k]))      # noqa: E731
+    if system.A.nnz == len(avars):                              # unary terms only (Stage II): diagonal
+        blk = node_schur.DiagonalBlock(new_diag, describe)
+    else:
+        blk = node_schur.TrackSolver(A, V.component[avars], describe)
+    dxs = blk.solve(g)
+    rep.seconds_linear_solve += time.perf_counter() - ts
+    dx = np.zeros(n)
+    dx[avars] = dxs
+    return dx, np.zeros((0, 6))
+
+
 def _block_step(graph, terms, act_var, pack_comp, lam, groups, priors, solver, rep):
     """LM step of the active variables through the block-sparse system (GTSAM elimination or SciPy)."""
     n = len(act_var)
     avars = np.flatnonzero(act_var)
+    if solver == "gtsam" and not graph.free_poses and graph.coupling is None and not graph.vars.log_scale:
+        return _track_step(graph, terms, avars, n, lam, groups, rep)
     slot_local, n_slots, n_last = graph.pack(avars)
     slot_of_var = np.full(n, -1, np.int64)
     slot_of_var[avars] = slot_local

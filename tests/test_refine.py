@@ -400,3 +400,34 @@ def test_compiled_neighbour_average_equals_the_numpy_scatter(case):
         for a, b in zip(g, r):
             assert np.array_equal(a, b)
     assert any(np.any((g[0] > 0) & (g[0] < 1e-3)) for g in got)      # the edge's tiny weights are in there
+
+
+def test_closed_form_track_step_equals_the_block_system_step_and_holds_unseen_variables():
+    """Fixed poses, no field: the LM step of the pixel block in closed form (``node_schur.PixelBlock`` per
+    track) equals the generic block-system step (SciPy's solve of the same damped system), and a variable
+    that no factor with non-zero weight sees is held (step 0, counted) in the data-only graph."""
+    from mg_factor.factors import solver as fs
+    from mg_factor.refine import build_graph
+    scene = fx.make_plane_scene(3, H=20, W=28, seed=7)
+    Z = fx.perturb_depth(scene, smooth_rel=0.02, pixel_rel=0.003, seed=8)
+    m = fx.exact_correspondences(scene, stride=4, noise_px=0.3, outlier_share=0.08, seed=9)
+    graph, _ = build_graph(scene, DepthMaps(tuple(Z), tuple(np.ones_like(z) for z in Z)), m,
+                           RefineConfig(log_depth_prior=False))
+    V = graph.vars
+    n = V.n_vars
+    for stage in (1, 2):
+        terms, _, _ = fs._terms_and_costs(graph, stage, V.theta0, graph.poses0, True)
+        t = terms[0]
+        unseen = int(V.var_a[0])
+        w = np.where((t.var == unseen).any(axis=1), 0.0, t.weight)
+        terms = [fs.ResidualTerm(t.lin, w, t.var, t.pose)] + list(terms[1:])
+        groups = V.component if stage == 1 else np.arange(n)
+        lam = np.random.default_rng(stage).uniform(1e-4, 1e-1, int(groups.max()) + 1)
+        act = np.ones(n, bool)
+        rep_a, rep_b = fs.StageReport(), fs.StageReport()
+        dx, _ = fs._block_step(graph, terms, act, graph.pack_components(), lam, groups, [], "gtsam", rep_a)
+        ref, _ = fs._block_step(graph, terms, act, graph.pack_components(), lam, groups, [], "scipy", rep_b)
+        assert np.abs(dx).max() > 1e-6
+        np.testing.assert_allclose(dx, ref, rtol=1e-9, atol=1e-12)
+        assert dx[unseen] == 0.0 and rep_a.held_without_information >= 1
+        assert rep_a.held_without_information == rep_b.held_without_information
