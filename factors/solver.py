@@ -34,7 +34,6 @@ import gtsam
 import numpy as np
 import scipy.sparse as sp
 
-from mg_factor.errors import DegenerateError
 from mg_factor.factors import linear, node_schur
 from mg_factor.factors.consistency import Linearized, stage1_linearize, stage1_residual, stage2_linearize
 from mg_factor.factors.linear import KeyLayout, ResidualTerm
@@ -496,10 +495,11 @@ def _remap(terms, slot_of_var):
 
 
 def _track_step(graph, terms, avars, n, lam, groups, rep):
-    """LM step of the active per-pixel variables when the system is the pixel block alone (fixed poses, no
-    field): its blocks are independent tracks (``node_schur.TrackSolver``: short tracks by the coupled steps'
-    compiled Cholesky, the long ones by one sparse LU). At 9 views GTSAM's factor construction and
-    elimination of these blocks took 1.5 of the 2.2 s of the data-only pass."""
+    """LM step of the data-only graph (fixed poses, no prior, no field: the data-only pass that the prior's
+    noise model is fitted to). Its system is the pixel block alone, whose blocks are independent tracks
+    (``node_schur.TrackSolver``: short tracks by the coupled steps' compiled Cholesky, the long ones by one
+    sparse LU). At 9 views GTSAM's factor construction and elimination of these independent blocks took 1.5
+    of the 2.2 s of that pass; the MAP graphs (coupled or not) are still eliminated by GTSAM."""
     V = graph.vars
     local = np.full(n, -1, np.int64)
     local[avars] = np.arange(len(avars))
@@ -508,11 +508,7 @@ def _track_step(graph, terms, avars, n, lam, groups, rep):
     g = system.g_d
     empty = ~(dA > 0)
     if empty.any():
-        if graph.has_prior:
-            i = int(avars[np.flatnonzero(empty)[0]])
-            raise DegenerateError(f"refinement: {int(empty.sum())} variable(s) without information (no factor with "
-                                  f"a non-zero weight sees them), e.g. {graph.describe_var(i)}")
-        # the data-only graph's documented skip: no half with non-zero weight sees it, so it is held
+        # the data-only graph's documented skip: no factor with non-zero weight sees it, so it is held
         rep.held_without_information = max(rep.held_without_information, int(empty.sum()))
         dA = np.where(empty, 1.0, dA)
         g = np.where(empty, 0.0, g)
@@ -536,7 +532,8 @@ def _block_step(graph, terms, act_var, pack_comp, lam, groups, priors, solver, r
     """LM step of the active variables through the block-sparse system (GTSAM elimination or SciPy)."""
     n = len(act_var)
     avars = np.flatnonzero(act_var)
-    if solver == "gtsam" and not graph.free_poses and graph.coupling is None and not graph.vars.log_scale:
+    if (solver == "gtsam" and not graph.free_poses and graph.coupling is None and not graph.has_prior
+            and not graph.vars.log_scale):
         return _track_step(graph, terms, avars, n, lam, groups, rep)
     slot_local, n_slots, n_last = graph.pack(avars)
     slot_of_var = np.full(n, -1, np.int64)
