@@ -127,15 +127,17 @@ class BlockPattern:
     """Index arrays of :class:`PixelBlock` for one CSR structure of ``A`` and one ``component`` labelling,
     computed once and reused while the structure is unchanged (every LM iteration of one solve)."""
 
-    def __init__(self, indices: np.ndarray, indptr: np.ndarray, component: np.ndarray):
+    def __init__(self, indices: np.ndarray, indptr: np.ndarray, component: np.ndarray,
+                 max_small: int = None):
         n = len(indptr) - 1
         self.n = n
         self.indices, self.indptr = indices, indptr
         self.indices64, self.indptr64 = indices.astype(np.int64), indptr.astype(np.int64)
         starts, sizes = _runs(component)
         self.starts, self.sizes = starts.astype(np.int64), sizes.astype(np.int64)
-        self.big = [(int(a), int(b)) for a, b in zip(starts, sizes) if b > MAX_DENSE_COMPONENT]
-        small = self.sizes <= MAX_DENSE_COMPONENT
+        self.max_small = MAX_DENSE_COMPONENT if max_small is None else int(max_small)
+        self.big = [(int(a), int(b)) for a, b in zip(starts, sizes) if b > self.max_small]
+        small = self.sizes <= self.max_small
         sq = np.where(small, self.sizes ** 2, 0)
         self.out_off = np.r_[0, np.cumsum(sq)[:-1]].astype(np.int64) if len(sq) else np.zeros(0, np.int64)
         self.n_out = int(sq.sum())
@@ -152,8 +154,9 @@ class BlockPattern:
         diag = np.flatnonzero(row == indices)
         self.diag_pos = diag if len(diag) == n else None
 
-    def matches(self, A: sp.csr_matrix) -> bool:
-        return (A.shape[0] == self.n and len(A.indices) == len(self.indices)
+    def matches(self, A: sp.csr_matrix, max_small: int = None) -> bool:
+        return ((max_small is None or max_small == self.max_small)
+                and A.shape[0] == self.n and len(A.indices) == len(self.indices)
                 and np.array_equal(A.indptr, self.indptr) and np.array_equal(A.indices, self.indices))
 
 
@@ -184,23 +187,39 @@ class PixelBlock:
     Large blocks: sparse LU each. A block that is not positive definite is a ``DegenerateError`` naming a
     variable. ``pattern``: a :class:`BlockPattern` of ``A``'s structure (built here when None or when it does
     not match).
+    ``banded`` (the coupled steps, which need no inverse outside the reduction): every block above
+    ``SMALL_BLOCK`` is factored by banded Cholesky (:class:`BandedBlock`) instead of LAPACK inverses and LUs;
+    at 9 views 0.45-0.62 s per step against 0.75-0.91 s for block and reduction together, equal to rounding.
+    ``inverse_diagonal`` is then not available.
     """
 
-    def __init__(self, A: sp.csr_matrix, component: np.ndarray, describe=None, pattern: "BlockPattern | None" = None):
+    def __init__(self, A: sp.csr_matrix, component: np.ndarray, describe=None, pattern: "BlockPattern | None" = None,
+                 banded: bool = False):
         from mg_factor.kernels import small_block_inverses
         A = A.tocsr()
         if not A.has_sorted_indices:
             A.sort_indices()
-        if pattern is None or not pattern.matches(A):
-            pattern = BlockPattern(A.indices, A.indptr, component)
+        # banded mode: tracks above SMALL_BLOCK by banded Cholesky, the rest by the compiled explicit inverses
+        max_small = SMALL_BLOCK if banded else MAX_DENSE_COMPONENT
+        if pattern is None or not pattern.matches(A, max_small):
+            pattern = BlockPattern(A.indices, A.indptr, component, max_small)
         self.pattern = pattern
         n = A.shape[0]
         self.n = n
         self.big = pattern.big
+        self.banded = None
+        if banded and pattern.big:
+            self.banded = BandedBlock.build(A, np.array([a for a, _ in pattern.big], np.int64),
+                                            np.array([b for _, b in pattern.big], np.int64), describe)
+            if self.banded is None:                   # too much banded work: the explicit inverses
+                pattern = BlockPattern(A.indices, A.indptr, component)
+                self.pattern, self.big = pattern, pattern.big
+            else:
+                self.big = []
         out = np.empty(pattern.n_out)
         status, var = small_block_inverses(pattern.indptr64, pattern.indices64,
                                            np.ascontiguousarray(A.data, np.float64), pattern.starts, pattern.sizes,
-                                           SMALL_BLOCK, MAX_DENSE_COMPONENT, out, pattern.out_off)
+                                           SMALL_BLOCK, pattern.max_small, out, pattern.out_off)
         if status == 2:
             raise ValueError(f"PixelBlock: A couples variables of different components (row {var})")
         if status == 1:
@@ -230,6 +249,8 @@ class PixelBlock:
 
     def inverse_diagonal(self) -> np.ndarray:
         """diag(A^-1) (n,): the small blocks' inverses hold it; a large block's columns come from its LU."""
+        if getattr(self, "banded", None) is not None:
+            raise ValueError("PixelBlock.inverse_diagonal: not available in banded mode")
         d = self.small_inv.diagonal()
         for (a, s), lu in zip(self.big, self.lu):
             d[a:a + s] = np.diagonal(lu.solve(np.eye(s)))
@@ -240,6 +261,8 @@ class PixelBlock:
         x = self.small_inv @ b
         for (a, s), lu in zip(self.big, self.lu):
             x[a:a + s] = lu.solve(np.ascontiguousarray(b[a:a + s]))
+        if getattr(self, "banded", None) is not None:
+            self.banded.solve_rows(b, x)
         return x
 
     def big_columns(self, B: sp.csr_matrix):
@@ -249,6 +272,57 @@ class PixelBlock:
             cols = np.unique(Bc.indices)
             Bc = Bc[:, cols]
             yield slice(a, a + s), cols, Bc, lu.solve(Bc.toarray())
+
+
+MAX_BANDED_WORK = 2e8
+"""Above this many multiply-adds of the banded factorisation (sum of size x bandwidth^2 over the tracks) the
+coupled steps keep the explicit block inverses of :class:`PixelBlock` (a pathological ordering)."""
+
+
+class BandedBlock:
+    """Banded Cholesky factors of some tracks of the pixel block (rows ``starts[k] .. + sizes[k]`` of ``A``): the
+    tracks are numbered by reverse Cuthill-McKee (``factors.variables``), so each is banded (on the 9-view demo
+    scene the median bandwidth of the 9-64 variable tracks is 5, of the longer ones 19, max 95). Compiled
+    loops factor them all, solve with them and sum their share of ``B^T A^-1 B`` (``mg_factor.kernels.banded_*``)
+    without explicit inverses: at 9 views the LAPACK inverses of the 9-64 variable tracks and one SuperLU per
+    longer track took 0.55 s per coupled step, and the reduction through them 0.48 s."""
+
+    def __init__(self, A, starts, sizes, bw, describe=None):
+        from mg_factor.kernels import banded_factor
+        self.starts, self.sizes, self.bw = starts, sizes, bw
+        self.off = np.r_[0, np.cumsum(sizes * (bw + 1))[:-1]].astype(np.int64)
+        self.L = np.empty(int(np.sum(sizes * (bw + 1))))
+        status, var = banded_factor(A.indptr, A.indices, np.ascontiguousarray(A.data, np.float64), starts, sizes,
+                                    bw, self.off, self.L)
+        if status:
+            PixelBlock._singular(int(var), describe)
+
+    @classmethod
+    def build(cls, A: sp.csr_matrix, starts: np.ndarray, sizes: np.ndarray, describe=None) -> "BandedBlock | None":
+        """The factors of the tracks (starts, sizes) of the sorted CSR ``A``; None when the banded work (sum of
+        size x bandwidth^2) exceeds ``MAX_BANDED_WORK`` (a pathological ordering)."""
+        rows = np.concatenate([np.arange(a, a + s) for a, s in zip(starts, sizes)]) if len(starts) else \
+            np.zeros(0, np.int64)
+        first_col = A.indices[A.indptr[rows]]                      # sorted rows: the leftmost column
+        blk = np.repeat(np.arange(len(sizes)), sizes)
+        if np.any(first_col < starts[blk]):
+            raise ValueError("BandedBlock: A couples variables of different components")
+        bw = np.zeros(len(sizes), np.int64)
+        np.maximum.at(bw, blk, rows - first_col)
+        if float(np.sum(sizes * (bw + 1.0) ** 2)) > MAX_BANDED_WORK:
+            return None
+        return cls(A, starts, sizes, bw, describe)
+
+    def solve_rows(self, b: np.ndarray, x: np.ndarray) -> None:
+        """x[rows of these tracks] = A_track^-1 b[rows of these tracks] (the other rows of x untouched)."""
+        from mg_factor.kernels import banded_solve
+        banded_solve(self.L, self.starts, self.sizes, self.bw, self.off, np.ascontiguousarray(b, np.float64), x)
+
+    def subtract_bt_ainv_b(self, B: sp.csr_matrix, S: np.ndarray) -> None:
+        """S -= B_t^T A_t^-1 B_t summed over these tracks t (S dense, in place)."""
+        from mg_factor.kernels import banded_subtract_bt_ainv_b
+        banded_subtract_bt_ainv_b(self.L, self.starts, self.sizes, self.bw, self.off, B.indptr, B.indices,
+                                  np.ascontiguousarray(B.data, np.float64), S)
 
 
 class TrackSolver:
@@ -313,6 +387,8 @@ def _reduced(system: CoupledSystem, blk: PixelBlock, C: np.ndarray, with_X: bool
         S = np.array(C, np.float64, order="C", copy=True)
         subtract_bt_ainv_b(M.indptr, M.indices, np.ascontiguousarray(M.data, np.float64), B.indptr, B.indices,
                            np.ascontiguousarray(B.data, np.float64), S)
+        if getattr(blk, "banded", None) is not None:
+            blk.banded.subtract_bt_ainv_b(B, S)
     for _, cols, Bc, Xc in blk.big_columns(system.B):
         S[np.ix_(cols, cols)] -= Bc.T @ Xc
     return 0.5 * (S + S.T), X
@@ -399,11 +475,11 @@ def solve(system: CoupledSystem, component: np.ndarray, lam_d, lam_c, dim: int =
                               f"sees it): {describe(i) if describe else i}")
     cache = cache if cache is not None else PatternCache()
     A = _damped_pixel_block(system.A, dA + np.asarray(lam_d) * (dA + min_diag) + min_diag, cache.block)
-    blk = PixelBlock(A, component, describe, cache.block)
-    cache.block = blk.pattern
     C = system.C.copy()
     dC = np.diag(C).copy()
     C[np.diag_indices_from(C)] = dC + lam_c * (dC + min_diag) + min_diag
+    blk = PixelBlock(A, component, describe, cache.block, banded=True)
+    cache.block = blk.pattern
     S, _ = _reduced(system, blk, C, with_X=False)
     y = blk.solve(system.g_d)                                   # A^-1 g_d
     rhs = system.g_c - system.B.T @ y

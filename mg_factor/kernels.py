@@ -327,3 +327,130 @@ def row_quadratic_forms(indptr, indices, data, Sig, out):
             for b in range(indptr[i], indptr[i + 1]):
                 acc += xa * Sig[p, indices[b]] * data[b]
         out[i] = acc
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Banded Cholesky of the pixel block's tracks (``factors.node_schur.BandedBlock``). Tracks are numbered by
+# reverse Cuthill-McKee (``factors.variables``), so each block is banded: on the 9-view demo scene the median
+# bandwidth of the 9-64 variable tracks is 5, of the longer ones 19 (max 95). L is stored by rows,
+# L[i, i - d] at off + i * (p + 1) + d for d = 0..p (p the block's bandwidth).
+
+@njit(cache=True, nogil=True)
+def banded_factor(indptr, indices, data, bstart, bsize, bbw, boff, L):
+    """Cholesky factors of every block (rows bstart[b] .. + bsize[b] of the CSR matrix) into ``L``; returns
+    (0, -1), or (1, row) for the first row whose block is not positive definite."""
+    for b in range(bstart.shape[0]):
+        a, s, p, o = bstart[b], bsize[b], bbw[b], boff[b]
+        w = p + 1
+        for i in range(s):                                  # the band of A, by rows
+            for d in range(w):
+                L[o + i * w + d] = 0.0
+            for e in range(indptr[a + i], indptr[a + i + 1]):
+                d = i - (indices[e] - a)
+                if d >= 0:
+                    L[o + i * w + d] = data[e]
+        for i in range(s):
+            j0 = i - p if i - p > 0 else 0
+            for j in range(j0, i + 1):
+                acc = L[o + i * w + (i - j)]
+                for k in range(j0, j):                       # both rows' bands start at or before j0
+                    acc -= L[o + i * w + (i - k)] * L[o + j * w + (j - k)]
+                if j < i:
+                    L[o + i * w + (i - j)] = acc / L[o + j * w]
+                else:
+                    if not acc > 0.0:
+                        return 1, a + i
+                    L[o + i * w] = np.sqrt(acc)
+    return 0, -1
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _banded_solve_inplace(L, o, s, p, x, stride, col):
+    """Solve L L^T y = x in place for one block, on x[i * stride + col] (i = 0..s-1)."""
+    w = p + 1
+    for i in range(s):
+        acc = x[i * stride + col]
+        k0 = i - p if i - p > 0 else 0
+        for k in range(k0, i):
+            acc -= L[o + i * w + (i - k)] * x[k * stride + col]
+        x[i * stride + col] = acc / L[o + i * w]
+    for i in range(s - 1, -1, -1):
+        acc = x[i * stride + col]
+        k1 = i + p if i + p < s - 1 else s - 1
+        for k in range(i + 1, k1 + 1):
+            acc -= L[o + k * w + (k - i)] * x[k * stride + col]
+        x[i * stride + col] = acc / L[o + i * w]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _banded_solve_columns(L, o, s, p, X, k):
+    """Solve L L^T Y = X in place for one block and the k columns of the row-major s x k array X: row by row,
+    all columns at once (the inner loop runs along a row of X)."""
+    w = p + 1
+    for i in range(s):
+        k0 = i - p if i - p > 0 else 0
+        for m in range(k0, i):
+            l = L[o + i * w + (i - m)]
+            for t in range(k):
+                X[i * k + t] -= l * X[m * k + t]
+        d = L[o + i * w]
+        for t in range(k):
+            X[i * k + t] /= d
+    for i in range(s - 1, -1, -1):
+        k1 = i + p if i + p < s - 1 else s - 1
+        for m in range(i + 1, k1 + 1):
+            l = L[o + m * w + (m - i)]
+            for t in range(k):
+                X[i * k + t] -= l * X[m * k + t]
+        d = L[o + i * w]
+        for t in range(k):
+            X[i * k + t] /= d
+
+
+@njit(cache=True, nogil=True)
+def banded_solve(L, bstart, bsize, bbw, boff, b, x):
+    """x = A^-1 b on the rows of the blocks, block by block, from the factors of :func:`banded_factor` (the
+    other rows of x untouched)."""
+    for q in range(bstart.shape[0]):
+        a, s = bstart[q], bsize[q]
+        for i in range(a, a + s):
+            x[i] = b[i]
+        _banded_solve_inplace(L, boff[q], s, bbw[q], x[a:a + s], 1, 0)
+
+
+@njit(cache=True, nogil=True)
+def banded_subtract_bt_ainv_b(L, bstart, bsize, bbw, boff, b_indptr, b_indices, b_data, S):
+    """S -= B^T A^-1 B block by block: the block's rows of B as dense columns over the nodes they touch,
+    solved with the block's factors, then summed into S over those nodes only (scratch reused across blocks)."""
+    n_nodes = S.shape[0]
+    local = np.full(n_nodes, -1, np.int64)
+    cols = np.empty(n_nodes, np.int64)
+    X = np.empty(4096)
+    for q in range(bstart.shape[0]):
+        a, s = bstart[q], bsize[q]
+        k = 0
+        for r in range(a, a + s):                            # the nodes the block touches, numbered locally
+            for e in range(b_indptr[r], b_indptr[r + 1]):
+                c = b_indices[e]
+                if local[c] < 0:
+                    local[c] = k
+                    cols[k] = c
+                    k += 1
+        if k == 0:
+            continue
+        if s * k > X.shape[0]:
+            X = np.empty(2 * s * k)
+        for t in range(s * k):
+            X[t] = 0.0
+        for r in range(a, a + s):
+            for e in range(b_indptr[r], b_indptr[r + 1]):
+                X[(r - a) * k + local[b_indices[e]]] += b_data[e]
+        _banded_solve_columns(L, boff[q], s, bbw[q], X, k)
+        for r in range(a, a + s):
+            for e in range(b_indptr[r], b_indptr[r + 1]):
+                pn, bp = b_indices[e], b_data[e]
+                for t in range(k):
+                    S[pn, cols[t]] -= bp * X[(r - a) * k + t]
+        for t in range(k):
+            local[cols[t]] = -1
+    return 0

@@ -127,6 +127,48 @@ def test_compiled_schur_complement_equals_scipys_products_and_the_dense_one():
     np.testing.assert_allclose(S_kernel, S_dense, rtol=1e-9, atol=1e-10)
 
 
+def test_banded_pixel_block_equals_the_dense_solve_and_schur_complement(monkeypatch):
+    """Banded mode (the coupled steps): tracks above SMALL_BLOCK by banded Cholesky (here a dense 12 x 12 and
+    30 x 30 block, bandwidth s - 1, and the 80-variable chain), the rest by the compiled inverses: the step and
+    the Schur complement equal the dense ones; with too much banded work it falls back to the explicit
+    inverses with the same results."""
+    sysm, comp, _, _ = _random_coupled_system(n_small=30)
+    n = len(comp)
+    assert np.bincount(comp).max() > node_schur.MAX_DENSE_COMPONENT
+    extra = []
+    for s_ in (12, 30):                                       # two mid-size dense tracks appended
+        M = RNG.normal(size=(s_ + 3, s_))
+        extra.append(M.T @ M + 0.1 * np.eye(s_))
+    A2 = sp.block_diag([sysm.A] + extra, format="csr")
+    comp2 = np.r_[comp, np.repeat([comp.max() + 1, comp.max() + 2], [12, 30])]
+    m = A2.shape[0] - n
+    B2 = sp.vstack([sysm.B, sp.csr_matrix(RNG.normal(0, 0.3, (m, sysm.B.shape[1])) * (RNG.random((m, sysm.B.shape[1])) < 0.3))]).tocsr()
+    C2 = sysm.C + B2[n:].T @ B2[n:] + np.eye(len(sysm.C))
+    sys2 = node_schur.CoupledSystem(A2, B2, C2, RNG.normal(size=A2.shape[0]), sysm.g_c, 0.0)
+    Ad = A2.toarray()
+    S_dense = C2 - B2.T.toarray() @ np.linalg.solve(Ad, B2.toarray())
+    b = RNG.normal(size=A2.shape[0])
+    for work in (node_schur.MAX_BANDED_WORK, 0.0):
+        monkeypatch.setattr(node_schur, "MAX_BANDED_WORK", work)
+        blk = node_schur.PixelBlock(A2, comp2, banded=True)
+        assert (blk.banded is not None) == (work > 0)
+        S, _ = node_schur._reduced(sys2, blk, C2, with_X=False)
+        np.testing.assert_allclose(S, S_dense, rtol=1e-9, atol=1e-10)
+        np.testing.assert_allclose(blk.solve(b), np.linalg.solve(Ad, b), rtol=1e-9, atol=1e-12)
+
+
+def test_banded_block_names_a_variable_of_a_track_that_is_not_positive_definite():
+    import re
+    sysm, comp, _, _ = _random_coupled_system()
+    A = sysm.A.tolil()
+    big = np.flatnonzero(np.bincount(comp) > node_schur.SMALL_BLOCK)[0]
+    rows = np.flatnonzero(comp == big)
+    A[rows[3], rows[3]] = -1.0
+    with pytest.raises(DegenerateError, match="singular") as err:
+        node_schur.PixelBlock(A.tocsr(), comp, banded=True)
+    assert int(re.search(r"variable (\d+)", str(err.value)).group(1)) in rows
+
+
 def test_node_schur_marginals_equal_the_dense_inverse():
     sysm, comp, H, _ = _random_coupled_system()
     n = len(comp)
