@@ -189,7 +189,7 @@ class PixelBlock:
     not match).
     ``banded`` (the coupled steps, which need no inverse outside the reduction): every block above
     ``SMALL_BLOCK`` is factored by banded Cholesky (:class:`BandedBlock`) instead of LAPACK inverses and LUs;
-    at 9 views 0.45-0.62 s per step against 0.75-0.91 s for block and reduction together, equal to rounding.
+    at 9 views 0.45-0.62 s per step against 0.77-0.91 s for block and reduction together, equal to rounding.
     ``inverse_diagonal`` is then not available.
     """
 
