@@ -326,8 +326,8 @@ class BandedBlock:
 
 
 class TrackSolver:
-    """Solves with a block-diagonal pixel block when no inverse is needed (no node system: the data-only and
-    uncoupled steps): tracks of up to ``SMALL_BLOCK`` variables by the compiled Cholesky inverses of
+    """Solves with a block-diagonal pixel block when no inverse is needed (no node system: the data-only
+    pass): tracks of up to ``SMALL_BLOCK`` variables by the compiled Cholesky inverses of
     :class:`PixelBlock`, all longer tracks together by one sparse LU of their block-diagonal submatrix (at 9
     views the per-track LAPACK inverses and LUs took 0.6-0.8 s per step, one LU of the long tracks 0.25 s)."""
 
@@ -376,8 +376,10 @@ class DiagonalBlock(PixelBlock):
 
 def _reduced(system: CoupledSystem, blk: PixelBlock, C: np.ndarray, with_X: bool = True):
     """Schur complement S = C - B^T A^-1 B and the sparse A^-1 B of the small blocks (None unless ``with_X``:
-    the steps need only S, which a compiled loop sums from the non-zeros directly, 79 -> ~10 ms per step on
+    the steps need only S, which a compiled loop sums from the non-zeros directly, 79 -> ~25 ms per step on
     the demo scene; it equals SciPy's products to rounding, not bit for bit)."""
+    if with_X and getattr(blk, "banded", None) is not None:
+        raise ValueError("_reduced: A^-1 B of banded tracks is not formed; use a PixelBlock without banded=True")
     if with_X:
         X = (blk.small_inv @ system.B).tocsr()
         S = C - (system.B.T @ X).toarray()

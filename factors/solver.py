@@ -517,8 +517,9 @@ def _track_step(graph, terms, avars, n, lam, groups, rep):
     A = (system.A + sp.diags(new_diag - system.A.diagonal())).tocsr()
     ts = time.perf_counter()
     describe = lambda k: graph.describe_var(int(avars[k]))      # noqa: E731
-    if system.A.nnz == len(avars):                              # unary terms only (Stage II): diagonal
-        blk = node_schur.DiagonalBlock(new_diag, describe)
+    At = system.A
+    if np.array_equal(At.indices, np.repeat(np.arange(len(avars)), np.diff(At.indptr))):   # unary terms: diagonal
+        blk = node_schur.DiagonalBlock(new_diag, describe)            # (Stage II of the data-only graph)
     else:
         blk = node_schur.TrackSolver(A, V.component[avars], describe)
     dxs = blk.solve(g)

@@ -417,13 +417,13 @@ def _has_neighbours(points: np.ndarray, idx: np.ndarray, radius_m: float, need: 
         from scipy.spatial import cKDTree
         d, _ = cKDTree(P).query(P[idx], k=[need], distance_upper_bound=radius_m, workers=-1)
         return np.isfinite(d[:, 0])
-    from mg_factor.kernels import _NEAR_FIRST, has_neighbours
+    from mg_factor.kernels import NEAR_FIRST_OFFSETS, has_neighbours
     key = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
     order = np.argsort(key, kind="stable")
     out = np.zeros(len(idx), bool)
     has_neighbours(np.ascontiguousarray(P[order]), np.ascontiguousarray(P[idx]), np.ascontiguousarray(ijk[idx]),
                    np.asarray(origin, np.float64), dims.astype(np.int64), key[order], float(radius_m), int(need),
-                   _NEAR_FIRST, out)
+                   NEAR_FIRST_OFFSETS, out)
     return out
 
 

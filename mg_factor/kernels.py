@@ -232,8 +232,8 @@ def edge_aware_scatter(src, off, w, values, wsum, w2, num):
 # ---------------------------------------------------------------------------------------------------------------
 # Radius outlier filter (``mg_factor.fuse.radius_outlier_mask``)
 
-_NEAR_FIRST = np.array(sorted(((i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)),
-                              key=lambda o: o[0] * o[0] + o[1] * o[1] + o[2] * o[2]), np.int64)
+NEAR_FIRST_OFFSETS = np.array(sorted(((i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)),
+                                     key=lambda o: o[0] * o[0] + o[1] * o[1] + o[2] * o[2]), np.int64)
 """The 27 cell offsets, the query's own cell first, then faces, edges, corners (most neighbours come first)."""
 
 
@@ -242,7 +242,7 @@ def has_neighbours(points_sorted, query_xyz, query_ijk, origin, dims, keys_sorte
     """out[q] = whether at least ``need`` points (the query point itself included) lie strictly within
     ``radius`` of ``query_xyz[q]`` (integer cell ``query_ijk[q]`` of the grid of edge ``radius`` at ``origin``).
     ``keys_sorted``: the points' row-major cell keys in ascending order, ``points_sorted`` the points in that
-    order. Visits the 27 cells around the query in ``offsets`` order (``_NEAR_FIRST``), skips those farther
+    order. Visits the 27 cells around the query in ``offsets`` order (``NEAR_FIRST_OFFSETS``), skips those farther
     than ``radius`` from it, and stops as soon as ``need`` are found (a k-d tree's k-nearest query finds all
     ``need`` nearest, which in a dense cloud are a small share of the thousands inside the radius)."""
     r2 = radius * radius

@@ -142,7 +142,9 @@ def test_banded_pixel_block_equals_the_dense_solve_and_schur_complement(monkeypa
     A2 = sp.block_diag([sysm.A] + extra, format="csr")
     comp2 = np.r_[comp, np.repeat([comp.max() + 1, comp.max() + 2], [12, 30])]
     m = A2.shape[0] - n
-    B2 = sp.vstack([sysm.B, sp.csr_matrix(RNG.normal(0, 0.3, (m, sysm.B.shape[1])) * (RNG.random((m, sysm.B.shape[1])) < 0.3))]).tocsr()
+    k = sysm.B.shape[1]
+    B_new = RNG.normal(0, 0.3, (m, k)) * (RNG.random((m, k)) < 0.3)
+    B2 = sp.vstack([sysm.B, sp.csr_matrix(B_new)]).tocsr()
     C2 = sysm.C + B2[n:].T @ B2[n:] + np.eye(len(sysm.C))
     sys2 = node_schur.CoupledSystem(A2, B2, C2, RNG.normal(size=A2.shape[0]), sysm.g_c, 0.0)
     Ad = A2.toarray()
