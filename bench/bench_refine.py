@@ -12,7 +12,7 @@ the backend stages are timed on those same inputs:
   untimed run first (``first_run_s``: it also loads the compiled loops);
 * refine_s_median / modes: refinement wall time of the 5-view scene (per-pixel default, superpixel);
 * ratio_vs_scipy: the same refinement with SciPy as the linear solver (``RefineConfig.solver='scipy'``:
-  SuperLU for the uncoupled systems, SciPy's dense Cholesky for the coupled graph's node system; the same
+  SuperLU for the data-only and uncoupled systems, SciPy's dense Cholesky for the coupled graph's node system; the same
   objective, steps and iterations) over ours, whole refinement and linear solves, runs interleaved;
 * ratio_vs_naive_gtsam: the data-only Stage I objective as gtsam.CustomFactors optimised by
   LevenbergMarquardtOptimizer (capped at 2 iterations) on a random subset of correspondences (the naive

@@ -187,9 +187,12 @@ class RefineConfig:
     key_dim: int = 16
     """Per-pixel mode: scalar depth variables packed per GTSAM key (default 16, measured fastest)."""
     solver: str = "gtsam"
-    """'gtsam' (default): GTSAM eliminates every Gauss-Newton system. 'scipy' (benchmark reference): SuperLU
-    for the uncoupled systems; on the coupled graph the same closed-form depth elimination with SciPy's dense
-    Cholesky for the node system (``factors.node_schur.SOLVERS``)."""
+    """'gtsam' (default): GTSAM eliminates the MAP graphs' systems (the coupled graph's node system after the
+    closed-form elimination of the depths, the uncoupled graph's block factors); the data-only pass, whose
+    tracks are independent, is solved per track in closed form (``factors.solver._track_step``). 'scipy'
+    (benchmark reference): SuperLU for the data-only and uncoupled systems; on the coupled graph the same
+    closed-form depth elimination with SciPy's dense Cholesky for the node system
+    (``factors.node_schur.SOLVERS``)."""
 
     def __post_init__(self):
         if self.mode not in ("pixel", "superpixel"):
