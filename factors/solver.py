@@ -494,6 +494,35 @@ def _remap(terms, slot_of_var):
     return out
 
 
+def _pixel_system(terms, n: int) -> node_schur.CoupledSystem:
+    """J^T W J (CSR, summed from COO triplets) and -J^T W r of terms over pixel variables only (no nodes). The
+    active set changes every iteration of the data-only pass, so a ``node_schur.SystemPattern`` (built for
+    reuse) would be built anew each time: 13 patterns, 0.12 s of the 5-view demo scene's pass."""
+    rows, cols, vals = [], [], []
+    grad = np.zeros(n)
+    f = 0.0
+    for t in terms:
+        if not len(t.weight):
+            continue
+        sw = np.sqrt(t.weight)
+        Jt = t.lin.J_theta * sw[:, None, None]
+        rw = t.lin.r * sw[:, None]
+        f += float(np.sum(rw * rw))
+        for a in range(Jt.shape[2]):
+            va = t.var[:, a]
+            ok = va >= 0
+            grad += np.bincount(va[ok], np.einsum("nm,nm->n", Jt[:, :, a], rw)[ok], minlength=n)
+            for b in range(Jt.shape[2]):
+                vb = t.var[:, b]
+                both = ok & (vb >= 0)
+                rows.append(va[both]); cols.append(vb[both])
+                vals.append(np.einsum("nm,nm->n", Jt[:, :, a], Jt[:, :, b])[both])
+    cat = (lambda x, dt: np.concatenate(x).astype(dt, copy=False) if x else np.zeros(0, dt))  # noqa: E731
+    A = sp.coo_matrix((cat(vals, np.float64), (cat(rows, np.int64), cat(cols, np.int64))), shape=(n, n)).tocsr()
+    A.sum_duplicates()
+    return node_schur.CoupledSystem(A, sp.csr_matrix((n, 0)), np.zeros((0, 0)), -grad, np.zeros(0), f)
+
+
 def _track_step(graph, terms, avars, n, lam, groups, rep):
     """LM step of the data-only graph (fixed poses, no prior, no field: the data-only pass that the prior's
     noise model is fitted to). Its system is the pixel block alone, whose blocks are independent tracks
@@ -503,7 +532,7 @@ def _track_step(graph, terms, avars, n, lam, groups, rep):
     V = graph.vars
     local = np.full(n, -1, np.int64)
     local[avars] = np.arange(len(avars))
-    system = node_schur.accumulate(_remap(terms, local), len(avars), 0)
+    system = _pixel_system(_remap(terms, local), len(avars))
     dA = system.A.diagonal()
     g = system.g_d
     empty = ~(dA > 0)
@@ -592,7 +621,9 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
     # Coupled graph: one group, so the rows never change and the evaluation at an accepted point is the next
     # iteration's linearisation (the same call on the same values); it is kept instead of computed again.
     keep_terms = graph.coupling is not None
-    terms_here, cost, owner = _terms_and_costs(graph, stage, theta, poses, jac=keep_terms)
+    # no iteration (Stage II off): only the cost is needed, not the Jacobians
+    terms_here, cost, owner = _terms_and_costs(graph, stage, theta, poses,
+                                               jac=keep_terms and settings.max_iterations > 0)
     priors, pcost = graph.pose_priors(poses)
     gcost = np.bincount(groups[owner], cost, minlength=G)
     gcost[0] += pcost
