@@ -365,24 +365,6 @@ def banded_factor(indptr, indices, data, bstart, bsize, bbw, boff, L):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _banded_solve_inplace(L, o, s, p, x, stride, col):
-    """Solve L L^T y = x in place for one block, on x[i * stride + col] (i = 0..s-1)."""
-    w = p + 1
-    for i in range(s):
-        acc = x[i * stride + col]
-        k0 = i - p if i - p > 0 else 0
-        for k in range(k0, i):
-            acc -= L[o + i * w + (i - k)] * x[k * stride + col]
-        x[i * stride + col] = acc / L[o + i * w]
-    for i in range(s - 1, -1, -1):
-        acc = x[i * stride + col]
-        k1 = i + p if i + p < s - 1 else s - 1
-        for k in range(i + 1, k1 + 1):
-            acc -= L[o + k * w + (k - i)] * x[k * stride + col]
-        x[i * stride + col] = acc / L[o + i * w]
-
-
-@njit(cache=True, nogil=True, inline="always")
 def _banded_solve_columns(L, o, s, p, X, k):
     """Solve L L^T Y = X in place for one block and the k columns of the row-major s x k array X: row by row,
     all columns at once (the inner loop runs along a row of X)."""
@@ -415,7 +397,7 @@ def banded_solve(L, bstart, bsize, bbw, boff, b, x):
         a, s = bstart[q], bsize[q]
         for i in range(a, a + s):
             x[i] = b[i]
-        _banded_solve_inplace(L, boff[q], s, bbw[q], x[a:a + s], 1, 0)
+        _banded_solve_columns(L, boff[q], s, bbw[q], x[a:a + s], 1)
 
 
 @njit(cache=True, nogil=True)
