@@ -402,37 +402,65 @@ def banded_solve(L, bstart, bsize, bbw, boff, b, x):
 
 @njit(cache=True, nogil=True)
 def banded_subtract_bt_ainv_b(L, bstart, bsize, bbw, boff, b_indptr, b_indices, b_data, S):
-    """S -= B^T A^-1 B block by block: the block's rows of B as dense columns over the nodes they touch,
-    solved with the block's factors, then summed into S over those nodes only (scratch reused across blocks)."""
+    """S -= B^T A^-1 B block by block, as Y^T Y with Y = L^-1 B_block (A = L L^T): the block's rows of B as
+    dense columns over the nodes they touch, numbered in the order the rows first reach them, so column t is
+    zero above its first row and the forward solve and the product skip those zeros (on the 9-view demo
+    scene a third of the work of the full solve L^-T L^-1 B); summed locally, then into S once per block."""
     n_nodes = S.shape[0]
     local = np.full(n_nodes, -1, np.int64)
     cols = np.empty(n_nodes, np.int64)
     X = np.empty(4096)
+    G = np.empty(4096)
+    reach = np.empty(64, np.int64)                          # reach[i]: columns nonzero from row i on
     for q in range(bstart.shape[0]):
-        a, s = bstart[q], bsize[q]
+        a, s, p, o = bstart[q], bsize[q], bbw[q], boff[q]
+        w = p + 1
+        if s > reach.shape[0]:
+            reach = np.empty(2 * s, np.int64)
         k = 0
-        for r in range(a, a + s):                            # the nodes the block touches, numbered locally
+        for r in range(a, a + s):
             for e in range(b_indptr[r], b_indptr[r + 1]):
                 c = b_indices[e]
                 if local[c] < 0:
                     local[c] = k
                     cols[k] = c
                     k += 1
+            reach[r - a] = k
         if k == 0:
             continue
         if s * k > X.shape[0]:
             X = np.empty(2 * s * k)
+        if k * k > G.shape[0]:
+            G = np.empty(2 * k * k)
         for t in range(s * k):
             X[t] = 0.0
+        for t in range(k * k):
+            G[t] = 0.0
         for r in range(a, a + s):
             for e in range(b_indptr[r], b_indptr[r + 1]):
                 X[(r - a) * k + local[b_indices[e]]] += b_data[e]
-        _banded_solve_columns(L, boff[q], s, bbw[q], X, k)
-        for r in range(a, a + s):
-            for e in range(b_indptr[r], b_indptr[r + 1]):
-                pn, bp = b_indices[e], b_data[e]
-                for t in range(k):
-                    S[pn, cols[t]] -= bp * X[(r - a) * k + t]
+        for i in range(s):                                  # forward solve, row by row, then its share of Y^T Y
+            ki = reach[i]
+            m0 = i - p if i - p > 0 else 0
+            for m in range(m0, i):
+                l = L[o + i * w + (i - m)]
+                for t in range(reach[m]):
+                    X[i * k + t] -= l * X[m * k + t]
+            d = L[o + i * w]
+            for t in range(ki):
+                X[i * k + t] /= d
+            for t1 in range(ki):
+                y = X[i * k + t1]
+                if y != 0.0:
+                    for t2 in range(t1, ki):
+                        G[t1 * k + t2] += y * X[i * k + t2]
+        for t1 in range(k):
+            c1 = cols[t1]
+            S[c1, c1] -= G[t1 * k + t1]
+            for t2 in range(t1 + 1, k):
+                g = G[t1 * k + t2]
+                S[c1, cols[t2]] -= g
+                S[cols[t2], c1] -= g
         for t in range(k):
             local[cols[t]] = -1
     return 0
