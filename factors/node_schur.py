@@ -328,8 +328,9 @@ class BandedBlock:
 class TrackSolver:
     """Solves with a block-diagonal pixel block when no inverse is needed (no node system: the data-only
     pass): tracks of up to ``SMALL_BLOCK`` variables by the compiled Cholesky inverses of
-    :class:`PixelBlock`, all longer tracks together by one sparse LU of their block-diagonal submatrix (at 9
-    views the per-track LAPACK inverses and LUs took 0.6-0.8 s per step, one LU of the long tracks 0.25 s)."""
+    :class:`PixelBlock`, all longer tracks by their banded Cholesky (:class:`BandedBlock`; one sparse LU of
+    their block-diagonal submatrix when the banded work is over its limit). At 9 views the per-track LAPACK
+    inverses and LUs took 0.6-0.8 s per step, one LU of the long tracks 0.25 s."""
 
     def __init__(self, A: sp.csr_matrix, component: np.ndarray, describe=None):
         A = A.tocsr()
@@ -341,9 +342,16 @@ class TrackSolver:
             sub = A[self.i_small][:, self.i_small]
             self.small = PixelBlock(sub, np.asarray(component)[self.i_small],
                                     None if describe is None else (lambda k: describe(int(self.i_small[k]))))
+        self.banded = None
         if len(self.i_big):
+            sub = A[self.i_big][:, self.i_big]
+            big = sizes > SMALL_BLOCK
+            self.banded = BandedBlock.build(sub, np.r_[0, np.cumsum(sizes[big])[:-1]].astype(np.int64),
+                                            sizes[big].astype(np.int64),
+                                            None if describe is None else (lambda k: describe(int(self.i_big[k]))))
+        if len(self.i_big) and self.banded is None:
             try:
-                self.lu = spla.splu(A[self.i_big][:, self.i_big].tocsc())
+                self.lu = spla.splu(sub.tocsc())
             except RuntimeError:
                 PixelBlock._singular(int(self.i_big[0]), describe)
             if np.any(self.lu.U.diagonal() == 0):
@@ -353,7 +361,11 @@ class TrackSolver:
         x = np.empty(len(b))
         if self.small is not None:
             x[self.i_small] = self.small.solve(b[self.i_small])
-        if self.lu is not None:
+        if self.banded is not None:
+            xb = np.empty(len(self.i_big))
+            self.banded.solve_rows(np.ascontiguousarray(b[self.i_big]), xb)
+            x[self.i_big] = xb
+        elif self.lu is not None:
             x[self.i_big] = self.lu.solve(np.ascontiguousarray(b[self.i_big]))
         return x
 

@@ -526,8 +526,8 @@ def _pixel_system(terms, n: int) -> node_schur.CoupledSystem:
 def _track_step(graph, terms, avars, n, lam, groups, rep):
     """LM step of the data-only graph (fixed poses, no prior, no field: the data-only pass that the prior's
     noise model is fitted to). Its system is the pixel block alone, whose blocks are independent tracks
-    (``node_schur.TrackSolver``: short tracks by the coupled steps' compiled Cholesky, the long ones by one
-    sparse LU). At 9 views GTSAM's factor construction and elimination of these independent blocks took 1.5
+    (``node_schur.TrackSolver``: short tracks by the coupled steps' compiled Cholesky, the long ones by their
+    banded Cholesky). At 9 views GTSAM's factor construction and elimination of these independent blocks took 1.5
     of the 2.2 s of that pass; the MAP graphs (coupled or not) are still eliminated by GTSAM."""
     V = graph.vars
     local = np.full(n, -1, np.int64)

@@ -402,20 +402,24 @@ def test_compiled_neighbour_average_equals_the_numpy_scatter(case):
     assert any(np.any((g[0] > 0) & (g[0] < 1e-3)) for g in got)      # the edge's tiny weights are in there
 
 
-def test_closed_form_track_step_equals_the_block_system_step_and_holds_unseen_variables():
-    """Fixed poses, no field: the LM step of the pixel block in closed form (``node_schur.PixelBlock`` per
-    track) equals the generic block-system step (SciPy's solve of the same damped system), and a variable
-    that no factor with non-zero weight sees is held (step 0, counted) in the data-only graph."""
+def test_closed_form_track_step_equals_the_block_system_step_and_holds_unseen_variables(monkeypatch):
+    """Fixed poses, no field: the LM step of the pixel block in closed form (``node_schur.TrackSolver``: short
+    tracks by their compiled inverses, longer ones by banded Cholesky, or one sparse LU when the banded work
+    is over its limit) equals the generic block-system step (SciPy's solve of the same damped system), and a
+    variable that no factor with non-zero weight sees is held (step 0, counted) in the data-only graph."""
+    from mg_factor.factors import node_schur
     from mg_factor.factors import solver as fs
     from mg_factor.refine import build_graph
     scene = fx.make_plane_scene(3, H=20, W=28, seed=7)
     Z = fx.perturb_depth(scene, smooth_rel=0.02, pixel_rel=0.003, seed=8)
-    m = fx.exact_correspondences(scene, stride=4, noise_px=0.3, outlier_share=0.08, seed=9)
+    m = fx.exact_correspondences(scene, stride=1, noise_px=0.3, outlier_share=0.08, seed=9)
     graph, _ = build_graph(scene, DepthMaps(tuple(Z), tuple(np.ones_like(z) for z in Z)), m,
                            RefineConfig(log_depth_prior=False))
     V = graph.vars
     n = V.n_vars
-    for stage in (1, 2):
+    assert np.bincount(V.component).max() > 4 * node_schur.SMALL_BLOCK      # long tracks: the banded path
+    for work, stage in ((node_schur.MAX_BANDED_WORK, 1), (0.0, 1), (node_schur.MAX_BANDED_WORK, 2)):
+        monkeypatch.setattr(node_schur, "MAX_BANDED_WORK", work)
         terms, _, _ = fs._terms_and_costs(graph, stage, V.theta0, graph.poses0, True)
         t = terms[0]
         unseen = int(V.var_a[0])
