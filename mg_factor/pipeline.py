@@ -7,6 +7,7 @@ It returns the intermediate depth maps and a JSON-ready report; writing files is
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import Optional, Sequence
 
@@ -23,7 +24,7 @@ from mg_factor.progress import Progress
 from mg_factor.refine import RefineResult, refine_depths
 from mg_factor.scale import ScaleResult, pose_alignment_scales, recover_scales, typical_depth
 from mg_factor.types import Correspondences, DepthMaps, PairPrediction, Scene
-from mg_factor.uncertainty import DepthUncertainty, depth_sigmas
+from mg_factor.uncertainty import DepthUncertainty, depth_sigmas, marginal_posterior
 
 
 @dataclass
@@ -137,13 +138,22 @@ def _refine_stage(result: PipelineResult, config: PipelineConfig, progress: Prog
     """Two-stage refinement, then marginal uncertainty; fills depth_stage1 / depth_refined / scene_refined."""
     scene, valid, report = result.scene, result.matches, result.report
     timings = report["timings_s"]
-    with progress.stage("refinement", timings):
-        rres = refine_depths(scene, result.depth_scaled, valid, config.refine, progress)
-    for k in ("stage1", "stage2", "propagation"):
-        if k in rres.stats["timings_s"]:
-            timings[k] = rres.stats["timings_s"][k]
-    with progress.stage("uncertainty", timings):
-        unc = depth_sigmas(rres, config.uncertainty)
+    # The marginals need only the graph and the estimate: they run on a second thread while the refinement
+    # builds its dense maps and propagation (measured at 5 views: 0.61 -> 0.40-0.45 s for the two together;
+    # the compiled loops release the GIL). "uncertainty" is then the wall time after the refinement.
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="mg-factor-marginals") as pool:
+        posterior = []
+
+        def start_marginals(graph, theta, poses):
+            posterior.append(pool.submit(marginal_posterior, graph, theta, poses, config.uncertainty))
+
+        with progress.stage("refinement", timings):
+            rres = refine_depths(scene, result.depth_scaled, valid, config.refine, progress, start_marginals)
+        for k in ("stage1", "stage2", "propagation"):
+            if k in rres.stats["timings_s"]:
+                timings[k] = rres.stats["timings_s"][k]
+        with progress.stage("uncertainty", timings):
+            unc = depth_sigmas(rres, config.uncertainty, posterior[0].result() if posterior else None)
     depth_out = DepthMaps(rres.depth_refined.depth, result.depth_scaled.conf, tuple(unc.sigma_ray))
     scene_out = scene
     if config.refine.pose_sigma is not None:

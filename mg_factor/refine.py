@@ -51,7 +51,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 import scipy.sparse as sp
@@ -518,10 +518,14 @@ def build_graph(scene: Scene, depth: DepthMaps, matches: Sequence[Correspondence
 
 
 def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Correspondences], config: RefineConfig = RefineConfig(),
-                  progress: Optional[Progress] = None) -> RefineResult:
+                  progress: Optional[Progress] = None,
+                  on_estimate: Optional[Callable[[object, np.ndarray, tuple], None]] = None) -> RefineResult:
     """Two-stage refinement of the scaled depth ``depth`` (Z_tilde) with tau_Q-filtered ``matches``.
 
     ``matches`` may hold pairs i < j only or both orders; they are canonicalised and deduplicated.
+    ``on_estimate(graph, theta, T_world_cam)`` is called once the estimate is final (what the result will
+    carry), before the dense depth maps and the propagation are built from it: the pipeline starts the
+    marginals there, on a second thread.
     """
     progress = progress or Progress(quiet=True)
     t0 = time.perf_counter()
@@ -627,6 +631,9 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
     stats["outlier_share_3d"] = float(np.mean(e3 > config.delta_3d_m)) if len(e3) else 0.0
     stats["kernel_3d"] = config.kernel_3d
     stats["n_reverted_inconsistent"] = n_reverted
+    poses_out = tuple(np.asarray(T) for T in poses2)
+    if on_estimate is not None:
+        on_estimate(graph, theta2, poses_out)
     timings.update(stage1=rep1.seconds, stage2=rep2.seconds, linear_solve=rep1.seconds_linear_solve + rep2.seconds_linear_solve)
     timings["total"] = time.perf_counter() - t0
     stats["stage1"], stats["stage2"] = rep1.as_dict(), rep2.as_dict()
@@ -657,8 +664,7 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
             stats["n_propagated"] = int(sum(int(m.sum()) for m in propagation.mask))
             timings["propagation"] = time.perf_counter() - t
         d2 = DepthMaps(tuple(np.maximum(d, 0) for d in maps2), conf)
-        return RefineResult(d1, d2, tuple(np.asarray(T) for T in poses2), stats, graph, theta2, reverted,
-                            propagation, field_est)
+        return RefineResult(d1, d2, poses_out, stats, graph, theta2, reverted, propagation, field_est)
     d1 = DepthMaps(tuple(np.maximum(d, 0) for d in V.depth_maps(theta1)), conf)
     if config.mode == "pixel" and config.propagate_px > 0:
         t = time.perf_counter()
@@ -674,4 +680,4 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
     else:
         maps2 = V.depth_maps(theta2)
     d2 = DepthMaps(tuple(np.maximum(d, 0) for d in maps2), conf)
-    return RefineResult(d1, d2, tuple(np.asarray(T) for T in poses2), stats, graph, theta2, reverted, propagation)
+    return RefineResult(d1, d2, poses_out, stats, graph, theta2, reverted, propagation)

@@ -636,9 +636,61 @@ def _ray_norms(K: np.ndarray, H: int, W: int) -> np.ndarray:
     return np.linalg.norm(pixel_rays(uv, K), axis=1).reshape(H, W)
 
 
-# --------------------------------------------------------------------------- entry point
-def depth_sigmas(result, config: UncertaintyConfig = UncertaintyConfig()) -> DepthUncertainty:
-    """Marginal sigma of every depth variable of a ``RefineResult`` (see module docstring)."""
+# --------------------------------------------------------------------------- entry points
+@dataclass(frozen=True)
+class Posterior:
+    """The part of :func:`depth_sigmas` that needs only the graph and the estimate: the marginal variances of
+    the information at (theta, poses) and the variance-factor calibration. It does not depend on the dense
+    maps the refinement builds after its estimate, so the pipeline computes it on a second thread meanwhile
+    (``refine_depths(..., on_estimate=...)``)."""
+
+    theta: np.ndarray
+    """The estimate it was computed at (``depth_sigmas`` checks it against the result's)."""
+    var_h: np.ndarray
+    """[H^-1]_ii of every variable (and field node), before the variance factor."""
+    Sig_cc: Optional[np.ndarray]
+    """Coupled graph: covariance of the field nodes (None otherwise)."""
+    f: np.ndarray
+    """Per-variable sandwich factor of the calibration."""
+    s02: float
+    """Variance factor s0^2."""
+    dof: float
+    """Redundancy the variance factor was estimated from."""
+    F: np.ndarray
+    """Per-variable local variance factor (chi^2 test)."""
+    selected: Optional[tuple]
+    """Uncoupled graph: (diag, cov, slot, layout) of the selected inversion (the world covariances with
+    free poses read them); None for the coupled graph."""
+    seconds: float
+    """Wall time of linearise + eliminate + inversion + calibration."""
+
+
+def marginal_posterior(graph, theta: np.ndarray, poses, config: UncertaintyConfig = UncertaintyConfig()) -> Posterior:
+    """Marginals and calibration of ``graph`` at ``theta`` / ``poses`` (see :class:`Posterior`)."""
+    t0 = time.perf_counter()
+    V = graph.vars
+    terms, _, _ = _terms_and_costs(graph, 2, theta, poses, True)
+    Sig_cc, selected = None, None
+    if graph.coupling is not None:
+        # coupled graph: depths eliminated onto the field nodes in closed form, GTSAM the node system
+        from mg_factor.factors import node_schur
+        var_h, Sig_cc = node_schur.marginals(node_schur.accumulate(terms, V.n_vars, graph.coupling.n_nodes),
+                                             V.component, min_diag=config.min_information)
+    else:
+        gfg, layout, slot, _, _ = _information_graph(graph, theta, poses, config.min_information, terms)
+        bn = linear.eliminate(gfg, layout, graph.describe_key)
+        diag, cov, _ = _selected_inverse(bn, layout)
+        var_h = np.einsum("kii->ki", diag).reshape(-1)[slot]
+        selected = (diag, cov, slot, layout)
+    Sig = _half_noise(graph, theta, poses, config.endpoint_noise)
+    f, s02, dof, F = _calibration(graph, terms[0], terms[1] if len(terms) > 1 else None, Sig, config)
+    return Posterior(theta, var_h, Sig_cc, f, s02, dof, F, selected, time.perf_counter() - t0)
+
+
+def depth_sigmas(result, config: UncertaintyConfig = UncertaintyConfig(),
+                 posterior: Optional[Posterior] = None) -> DepthUncertainty:
+    """Marginal sigma of every depth variable of a ``RefineResult`` (see module docstring); ``posterior``:
+    its :func:`marginal_posterior`, when already computed (at the result's estimate)."""
     graph, theta = result.graph, result.theta
     if graph is None or theta is None:
         raise DegenerateError("depth_sigmas: the RefineResult carries no graph (was it built by refine_depths?)")
@@ -650,24 +702,18 @@ def depth_sigmas(result, config: UncertaintyConfig = UncertaintyConfig()) -> Dep
         reverted = np.asarray(reverted, bool)
     else:
         reverted = np.zeros(V.n_vars, bool)
-    terms, _, _ = _terms_and_costs(graph, 2, theta, poses, True)
-    if graph.coupling is not None:
-        # coupled graph: depths eliminated onto the field nodes in closed form, GTSAM the node system
-        from mg_factor.factors import node_schur
-        var_h, Sig_cc = node_schur.marginals(node_schur.accumulate(terms, V.n_vars, graph.coupling.n_nodes),
-                                             V.component, min_diag=config.min_information)
-    else:
-        gfg, layout, slot, _, _ = _information_graph(graph, theta, poses, config.min_information, terms)
-        bn = linear.eliminate(gfg, layout, graph.describe_key)
-        diag, cov, _ = _selected_inverse(bn, layout)
-        D = layout.dim
-        var_h = np.einsum("kii->ki", diag).reshape(-1)[slot]
-    Sig = _half_noise(graph, theta, poses, config.endpoint_noise)
-    f, s02, dof, F = _calibration(graph, terms[0], terms[1] if len(terms) > 1 else None, Sig, config)
+    if posterior is None:
+        posterior = marginal_posterior(graph, theta, poses, config)
+    elif not np.array_equal(posterior.theta, theta):
+        raise ValueError("depth_sigmas: the posterior was computed at another estimate than the result's")
+    var_h, Sig_cc, f, s02, dof, F = (posterior.var_h, posterior.Sig_cc, posterior.f, posterior.s02, posterior.dof,
+                                     posterior.F)
     scale = s02 * f * F                                  # per-variable factor on [H^-1]_ii
     var = var_h[:V.n_vars] * scale
     cov_world = None
     if graph.free_poses and not V.log_scale:
+        diag, cov, slot, layout = posterior.selected
+        D = layout.dim
         cov_world = np.zeros((V.n_vars, 3, 3))
         W = V.hw[1]
         for v in range(len(poses)):
@@ -728,4 +774,5 @@ def depth_sigmas(result, config: UncertaintyConfig = UncertaintyConfig()) -> Dep
             norms[key] = _ray_norms(graph.K[v], H, W)
         sig_r.append(sz * norms[key])
     return DepthUncertainty(tuple(s.astype(np.float32) for s in sig_z), tuple(s.astype(np.float32) for s in sig_r),
-                            float(s02), int(dof), var, cov_world, time.perf_counter() - t0, F, int(reverted.sum()))
+                            float(s02), int(dof), var, cov_world, posterior.seconds + time.perf_counter() - t0, F,
+                            int(reverted.sum()))

@@ -10,7 +10,8 @@ from mg_factor.factors import fixtures as fx
 from mg_factor.factors import linear
 from mg_factor.refine import RefineConfig, refine_depths
 from mg_factor.types import DepthMaps, depth_to_world
-from mg_factor.uncertainty import UncertaintyConfig, _information_graph, _selected_inverse, depth_sigmas
+from mg_factor.uncertainty import (UncertaintyConfig, _information_graph, _selected_inverse, depth_sigmas,
+                                  marginal_posterior)
 
 
 @pytest.fixture(scope="module")
@@ -64,6 +65,26 @@ def test_free_pose_world_covariance(case):
     assert u.cov_world is not None and u.cov_world.shape[1:] == (3, 3)
     ev = np.linalg.eigvalsh(u.cov_world[:50])
     assert np.all(ev > -1e-12) and np.all(ev[:, -1] > 0)
+
+
+@pytest.mark.parametrize("cfg", [RefineConfig(), RefineConfig(pose_sigma=(0.005, 0.005))])
+def test_posterior_from_the_estimate_hook_gives_the_same_sigmas(case, cfg):
+    """The pipeline's split: the marginals computed from ``on_estimate`` (the final estimate, before the dense
+    maps exist) give depth_sigmas bit for bit the sigmas it computes itself; a posterior of another
+    estimate is refused."""
+    scene, dz, m = case
+    seen = []
+    r = refine_depths(scene, dz, m, cfg, on_estimate=lambda g, th, P: seen.append(marginal_posterior(g, th, P)))
+    assert len(seen) == 1 and seen[0].theta is r.theta
+    a, b = depth_sigmas(r), depth_sigmas(r, posterior=seen[0])
+    for x, y in zip(a.sigma_depth + a.sigma_ray, b.sigma_depth + b.sigma_ray):
+        assert np.array_equal(x, y) and np.any(x > 0)
+    assert a.variance_factor == b.variance_factor and np.array_equal(a.var_theta, b.var_theta)
+    if cfg.pose_sigma is not None:
+        assert np.array_equal(a.cov_world, b.cov_world)
+    other = marginal_posterior(r.graph, r.theta * 1.001, list(r.T_world_cam_refined))
+    with pytest.raises(ValueError, match="another estimate"):
+        depth_sigmas(r, posterior=other)
 
 
 # --------------------------------------------------------------------------- noise model and calibration
