@@ -115,8 +115,10 @@ class CorrectionGrid:
     def field_maps(self, theta: np.ndarray) -> list[np.ndarray]:
         """Per view H x W correction maps c_v (log depth)."""
         H, W = self.shape.H, self.shape.W
-        v, u = np.mgrid[0:H, 0:W]
-        idx, w = bilinear(self.shape, u.ravel(), v.ravel())
+        if getattr(self, "_image_weights", None) is None:      # the same for every view and every call
+            v, u = np.mgrid[0:H, 0:W]
+            self._image_weights = bilinear(self.shape, u.ravel(), v.ravel())
+        idx, w = self._image_weights
         out = []
         for k in range(self.n_views):
             nodes = theta[self.offset + k * self.shape.n: self.offset + (k + 1) * self.shape.n]

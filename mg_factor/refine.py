@@ -597,7 +597,7 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
     theta2, poses2, rep2 = fsolver.levenberg_marquardt(graph, 2, theta1, poses1, settings2,
                                                        np.arange(V.n_vars), config.solver)
     progress.log(f"refine stage II: {rep2.iterations} iterations, cost {rep2.cost_initial:.4g} -> {rep2.cost_final:.4g}")
-    n_reverted, reverted, worst = 0, None, None
+    n_reverted, reverted, worst, field2 = 0, None, None, None
     if config.mode == "pixel" and not graph.has_prior:
         # data-only graph: a variable that no Stage II half with non-zero weight sees has no estimate
         # (documented skip): it keeps Z_tilde and counts as reverted
@@ -621,7 +621,8 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
             bad |= reverted
         # a variable none of whose matches agrees keeps the front end's depth: with coupling the corrected
         # one, Z_tilde exp(c_v(p)), which is what its unmatched neighbours get
-        back = V.theta0 if grid is None else V.theta0 * np.exp(grid.field(theta2, V.view_of_var, V.pix_of_var))
+        field2 = None if grid is None else grid.field(theta2, V.view_of_var, V.pix_of_var)   # c_v at the variables
+        back = V.theta0 if grid is None else V.theta0 * np.exp(field2)
         theta2 = theta2.copy()
         theta2[:V.n_vars] = np.where(bad, back, theta2[:V.n_vars])
         n_reverted = int(bad.sum())
@@ -643,10 +644,14 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
     conf = depth.conf
     propagation = None
     if grid is not None:
-        d1 = DepthMaps(tuple(np.maximum(d, 0) for d in _dense_depth(V, grid.field_maps(theta1), theta1)), conf)
-        corr2 = grid.field_maps(theta2)
+        corr1 = grid.field_maps(theta1)
+        d1 = DepthMaps(tuple(np.maximum(d, 0) for d in _dense_depth(V, corr1, theta1)), conf)
+        # Stage II off (the default) and the revert leave the nodes where Stage I put them
+        same_nodes = np.array_equal(theta1[V.n_vars:], theta2[V.n_vars:])
+        corr2 = corr1 if same_nodes else grid.field_maps(theta2)
         maps2 = _dense_depth(V, corr2, theta2)
-        field_at_vars = grid.field(theta2, V.view_of_var, V.pix_of_var)
+        # the revert changed no node, so the field computed for it holds
+        field_at_vars = field2 if field2 is not None else grid.field(theta2, V.view_of_var, V.pix_of_var)
         data_res = np.log(np.maximum(theta_data, 1e-12) / V.theta0) - field_at_vars
         field_est = FieldEstimate(grid, tuple(corr2),
                                   tuple(model.sigma(np.asarray(c, np.float64)) for c in conf), model, data_res)
