@@ -22,7 +22,7 @@ in one clique), and for a depth ``Var(d_i) = [A^-1]_ii + x_i^T Sigma_cc x_i`` wi
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Optional, Sequence
 
 import gtsam
 import numpy as np
@@ -408,15 +408,19 @@ def _reduced(system: CoupledSystem, blk: PixelBlock, C: np.ndarray, with_X: bool
     return 0.5 * (S + S.T), X
 
 
-def _node_graph(S: np.ndarray, rhs: np.ndarray, dim: int) -> tuple[gtsam.GaussianFactorGraph, int]:
-    """HessianFactors of the dense node system over keys of ``dim`` nodes (the last key padded)."""
+def _node_graph(S: np.ndarray, rhs: np.ndarray, dim: Optional[int]) -> tuple[gtsam.GaussianFactorGraph, int, int]:
+    """HessianFactors of the dense node system over keys of ``dim`` nodes (the last key padded), or one
+    HessianFactor on a single key of all nodes (``dim`` None): (graph, number of keys, nodes per key)."""
     m = len(rhs)
+    graph = gtsam.GaussianFactorGraph()
+    if dim is None or dim >= m:
+        graph.add(gtsam.HessianFactor(0, np.ascontiguousarray(S), np.ascontiguousarray(rhs), 0.0))
+        return graph, 1, m
     K = -(-m // dim)
     Sp = np.eye(K * dim)
     Sp[:m, :m] = S
     rp = np.zeros(K * dim)
     rp[:m] = rhs
-    graph = gtsam.GaussianFactorGraph()
     z = np.zeros(dim)
     zz = np.zeros((dim, dim))
     for k in range(K):
@@ -426,7 +430,7 @@ def _node_graph(S: np.ndarray, rhs: np.ndarray, dim: int) -> tuple[gtsam.Gaussia
             sl = slice(l * dim, (l + 1) * dim)
             if np.any(Sp[sk, sl]):
                 graph.add(gtsam.HessianFactor(k, l, zz, Sp[sk, sl], z, zz, z, 0.0))
-    return graph, K
+    return graph, K, dim
 
 
 def _eliminate(graph, K: int):
@@ -464,9 +468,18 @@ def _damped_pixel_block(A: sp.csr_matrix, new_diag: np.ndarray, pattern: "BlockP
 
 
 NODE_KEY_DIM = 32
-"""Field nodes per GTSAM key of the node system. Fewer, larger keys cut the Python-side factor construction
-(one HessianFactor per non-zero key pair) and GTSAM's per-key overhead: measured on an 850-node system
-(5 views), factor construction plus elimination took 110 ms at 32 nodes per key against 260 ms at 16."""
+"""Field nodes per GTSAM key of the marginals' node system. Fewer, larger keys cut the Python-side factor
+construction (one HessianFactor per non-zero key pair) and GTSAM's per-key overhead: measured on an 850-node
+system (5 views), factor construction plus elimination took 110 ms at 32 nodes per key against 260 ms at 16.
+That system couples the nodes of one view only (Stage II's terms are unary in the depths), so its keys stay
+small: one key of all nodes took 0.63-0.78 s against 0.13-0.21 s for the marginals at 9 views."""
+
+STEP_KEY_DIM: Optional[int] = None
+"""Field nodes per GTSAM key of the coupled steps' node system; None: one key of all nodes, whose elimination
+is one dense Cholesky inside GTSAM. Stage I's tracks couple the nodes of every view, so that system is dense
+after the reduction; factor construction plus elimination plus solve, CPU medians on captured systems:
+850 nodes (5 views) 49 / 43 / 35 ms at 32 / 128 nodes per key / one key, 1530 nodes (9 views) 309 / 189 /
+189 ms."""
 
 
 SOLVERS = ("gtsam", "scipy")
@@ -476,7 +489,7 @@ the whole coupled system, without the reduction, did not finish one step in 9 mi
 (every field node couples hundreds of depths: the factor fills in)."""
 
 
-def solve(system: CoupledSystem, component: np.ndarray, lam_d, lam_c, dim: int = NODE_KEY_DIM, describe=None,
+def solve(system: CoupledSystem, component: np.ndarray, lam_d, lam_c, dim: Optional[int] = STEP_KEY_DIM, describe=None,
           min_diag: float = 1e-12, cache: "PatternCache | None" = None, solver: str = "gtsam"):
     """Levenberg-Marquardt step (H_kk += lam (H_kk + min_diag) + min_diag): (dd (n_pix,), dc (n_nodes,)).
     ``cache``: patterns kept between the calls of one LM solve (optional). ``solver``: see ``SOLVERS``."""
@@ -500,7 +513,7 @@ def solve(system: CoupledSystem, component: np.ndarray, lam_d, lam_c, dim: int =
     if solver == "scipy":
         dc = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S), rhs)
     else:
-        graph, K = _node_graph(S, rhs, dim)
+        graph, K, _ = _node_graph(S, rhs, dim)
         vv = _eliminate(graph, K).optimize()
         dc = vv.vector(list(range(K))).ravel()[:len(rhs)]
     dd = blk.solve(system.g_d - system.B @ dc)
@@ -518,7 +531,8 @@ def _row_quadratic_forms(X: sp.csr_matrix, Sig: np.ndarray) -> np.ndarray:
     return out
 
 
-def marginals(system: CoupledSystem, component: np.ndarray, dim: int = NODE_KEY_DIM, min_diag: float = 1e-12):
+def marginals(system: CoupledSystem, component: np.ndarray, dim: Optional[int] = NODE_KEY_DIM,
+              min_diag: float = 1e-12):
     """Marginal variances of the depths (n_pix,) and the node covariance Sigma_cc (n_nodes, n_nodes) of the
     undamped system (unit variance factor). Sigma_cc comes from GTSAM's Bayes net of the node system; diag(A^-1)
     from the pixel block's closed-form inverses, the same the steps use (``PixelBlock.inverse_diagonal``; GTSAM's
@@ -538,7 +552,7 @@ def marginals(system: CoupledSystem, component: np.ndarray, dim: int = NODE_KEY_
     C = system.C + min_diag * np.eye(len(system.C))
     S, X = _reduced(system, blk, C)
     m = len(S)
-    graph, K = _node_graph(S, np.zeros(m), dim)
+    graph, K, dim = _node_graph(S, np.zeros(m), dim)
     bn = _eliminate(graph, K)
     diag, cov, _ = _selected_inverse(bn, KeyLayout(K * dim, dim))
     Sig = np.zeros((K * dim, K * dim))
