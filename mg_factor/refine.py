@@ -50,6 +50,7 @@ Documented behaviour on degenerate input:
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import Callable, Optional, Sequence
 
@@ -537,13 +538,17 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
     settings1 = fsolver.LMSettings(config.n_3d, config.rel_cost_tol, config.rel_step_tol, config.lambda_initial)
     n_2d = config.n_2d if (config.n_2d > 0 or config.pose_sigma is None) else 100
     settings2 = fsolver.LMSettings(n_2d, config.rel_cost_tol, config.rel_step_tol, config.lambda_initial)
-    stats["before"] = _reproj_stats(graph, theta, poses)[0]
     # Stage I always holds the poses fixed: with free poses a 3D-distance objective is minimised by
     # shrinking the rig (a scale bias); poses are refined in Stage II, whose reprojection error is a BA.
     graph1 = graph if not graph.free_poses else fsolver.RefinementGraph(
         scene, graph.obs, V, config.delta_3d_m, config.delta_2d_px, None, config.log_scale_prior_sigma, config.key_dim,
         config.kernel_3d)
-    theta1, poses1, rep1 = fsolver.levenberg_marquardt(graph1, 1, theta, poses, settings1, V.component, config.solver)
+    # the errors at the start are only reported: evaluated (read-only on the graph) beside the data-only pass
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="mg-factor-summary") as bg:
+        before = bg.submit(_reproj_stats, graph, theta.copy(), [T.copy() for T in poses])
+        theta1, poses1, rep1 = fsolver.levenberg_marquardt(graph1, 1, theta, poses, settings1, V.component,
+                                                           config.solver)
+    stats["before"] = before.result()[0]
     grid, field_est = None, None
     if config.mode == "pixel" and config.log_depth_prior:
         # MAP with the front end's depth: sigma(C_hat) is fitted to the data-only solution (every variable
