@@ -55,7 +55,8 @@ class SystemPattern:
     becomes an addition into fixed positions, instead of a COO -> CSR conversion per iteration.
 
     Positions: the pixel rows' entries (``A`` and ``B``) in CSR order, then the dense node block ``C``
-    row-major. The node rows' pixel columns (``B^T``) are never summed. Built and applied by compiled loops
+    row-major. Only the pixel rows' products are stored with a position (a node row's product with a node
+    column has its place in ``C`` by index); the node rows' pixel columns (``B^T``) are never summed. Built and applied by compiled loops
     (``mg_factor.kernels``): on the demo scene's 96k variables their NumPy forms (broadcast pairs, masks,
     ``np.unique``, ``bincount``) took 0.25-0.3 s per pattern and 45 ms per system, the loops 50-90 ms and
     25 ms."""
@@ -64,14 +65,15 @@ class SystemPattern:
         from mg_factor.kernels import emit_products, product_positions
         self.n_pix, self.n_nodes = n_pix, n_nodes
         self.vars = [np.ascontiguousarray(t.var, np.int64) for t in terms if len(t.weight)]
-        total = sum(v.size * v.shape[1] for v in self.vars)
+        # a bound on the pixel rows' products: per row, its pixel variables times all its variables
+        total = sum(int(np.sum((v >= 0) & (v < n_pix))) * v.shape[1] for v in self.vars)
         rows, cols = np.empty(total, np.int64), np.empty(total, np.int64)
-        self.starts = []                                   # first product index of each term
+        self.starts = []                                   # first pixel-row product index of each term
         k = 0
         for v in self.vars:
             self.starts.append(k)
             k = emit_products(v, n_pix, rows, cols, k)
-        self.pos, r, c = product_positions(rows[:k], cols[:k], n_pix, n_nodes)
+        self.pos, r, c = product_positions(rows[:k], cols[:k], n_pix)
         self.nnz_pix = len(r)
         self.nnz = self.nnz_pix + n_nodes * n_nodes
         self.sel_A = np.flatnonzero(c < n_pix)
@@ -105,7 +107,8 @@ def accumulate(terms: Sequence, n_pix: int, n_nodes: int, pattern: "SystemPatter
         g = np.einsum("nma,nm->na", Jt, rw)
         has = t.var >= 0
         grad += np.bincount(t.var[has], g[has], minlength=n)
-        add_products(np.ascontiguousarray(Jt, np.float64), var, n_pix, pattern.pos, start, h)
+        add_products(np.ascontiguousarray(Jt, np.float64), var, n_pix, pattern.pos, start, h, pattern.nnz_pix,
+                     n_nodes)
     A = sp.csr_matrix((h[pattern.sel_A], *pattern.A_struct), shape=(n_pix, n_pix))
     B = sp.csr_matrix((h[pattern.sel_B], *pattern.B_struct), shape=(n_pix, n_nodes))
     C = h[pattern.nnz_pix:].reshape(n_nodes, n_nodes)

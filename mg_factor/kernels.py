@@ -33,18 +33,20 @@ def add_seen_through(points, M, m, near, tol_m, counts):
 # Normal equations of the coupled graph (``factors.node_schur.SystemPattern`` / ``accumulate``). A term's
 # products J_a^T J_b are visited in (a, b, row) order -- the order of the NumPy code these loops replaced, so
 # every entry is summed in the same order and the system is the same bit for bit. Products of a node row
-# with a pixel column (the B^T half) are skipped: they are never summed.
+# with a pixel column (the B^T half) are skipped: they are never summed. Only the pixel rows' products (A and
+# B) need a stored position; a node row's product with a node column goes straight to the dense block C.
 
 @njit(cache=True, nogil=True, inline="always")
-def _summed(r, c, n_pix):
-    """Whether the product of entries (r, c) is summed: both variables present, and not the B^T half. The one
-    test of ``emit_products`` and ``add_products``, whose product indices must agree."""
-    return r >= 0 and c >= 0 and not (r >= n_pix and c < n_pix)
+def _pixel_row(r, c, n_pix):
+    """Whether the product of entries (r, c) is a pixel row's (an entry of A or B): both variables present,
+    the row a pixel's. The one test of ``emit_products`` and ``add_products``, whose product indices must
+    agree."""
+    return r >= 0 and c >= 0 and r < n_pix
 
 
 @njit(cache=True, nogil=True)
 def emit_products(var, n_pix, out_r, out_c, start):
-    """Write the (row, column) of every summed product of one term (variables ``var`` (n, nt), -1 = none)
+    """Write the (row, column) of every pixel-row product of one term (variables ``var`` (n, nt), -1 = none)
     to out_r / out_c from ``start``; returns the next free index."""
     n, nt = var.shape
     k = start
@@ -52,7 +54,7 @@ def emit_products(var, n_pix, out_r, out_c, start):
         for b in range(nt):
             for i in range(n):
                 r, c = var[i, a], var[i, b]
-                if not _summed(r, c, n_pix):
+                if not _pixel_row(r, c, n_pix):
                     continue
                 out_r[k] = r
                 out_c[k] = c
@@ -61,27 +63,25 @@ def emit_products(var, n_pix, out_r, out_c, start):
 
 
 @njit(cache=True, nogil=True)
-def product_positions(rows, cols, n_pix, n_nodes):
-    """Positions of the products (rows, cols) in the summed system: the pixel rows' distinct entries in CSR
-    order (row, then column ascending), then the dense node block row-major. Returns (position of each
-    product, row and column of each distinct pixel-row entry)."""
+def product_positions(rows, cols, n_pix):
+    """Positions of the pixel-row products (rows, cols) among the pixel rows' distinct entries in CSR order
+    (row, then column ascending). Returns (position of each product, row and column of each distinct
+    entry)."""
     m = rows.shape[0]
     cnt = np.zeros(n_pix + 1, np.int64)
     for k in range(m):
-        if rows[k] < n_pix:
-            cnt[rows[k] + 1] += 1
+        cnt[rows[k] + 1] += 1
     for r in range(n_pix):
         cnt[r + 1] += cnt[r]
     fill = cnt[:-1].copy()
-    order = np.empty(cnt[n_pix], np.int64)
+    order = np.empty(m, np.int64)
     for k in range(m):
         r = rows[k]
-        if r < n_pix:
-            order[fill[r]] = k
-            fill[r] += 1
+        order[fill[r]] = k
+        fill[r] += 1
     pos = np.empty(m, np.int64)
-    uniq_r = np.empty(cnt[n_pix], np.int64)
-    uniq_c = np.empty(cnt[n_pix], np.int64)
+    uniq_r = np.empty(m, np.int64)
+    uniq_c = np.empty(m, np.int64)
     nu = 0
     for r in range(n_pix):
         a0, a1 = cnt[r], cnt[r + 1]
@@ -101,29 +101,30 @@ def product_positions(rows, cols, n_pix, n_nodes):
                 uniq_c[nu] = last
                 nu += 1
             pos[k] = nu - 1
-    for k in range(m):
-        if rows[k] >= n_pix:
-            pos[k] = nu + (rows[k] - n_pix) * n_nodes + (cols[k] - n_pix)
     return pos, uniq_r[:nu], uniq_c[:nu]
 
 
 @njit(cache=True, nogil=True)
-def add_products(Jw, var, n_pix, pos, start, h):
-    """h[pos[k]] += (J_a^T J_b) of row i for every summed product k of one term (``Jw`` (n, m, nt): the
-    weighted Jacobians), in the order of ``emit_products``; returns the next product index."""
+def add_products(Jw, var, n_pix, pos, start, h, c_off, n_nodes):
+    """Sum (J_a^T J_b) of row i of one term (``Jw`` (n, m, nt): the weighted Jacobians) into h: a pixel row's
+    product k (in the order of ``emit_products``, from ``start``) at pos[k], a node row's product with a
+    node column at c_off + its row-major index in the dense node block. Returns the next product index."""
     n, m, nt = Jw.shape
     k = start
     for a in range(nt):
         for b in range(nt):
             for i in range(n):
                 r, c = var[i, a], var[i, b]
-                if not _summed(r, c, n_pix):
+                if r < 0 or c < 0 or (r >= n_pix and c < n_pix):      # absent, or the B^T half
                     continue
                 p = Jw[i, 0, a] * Jw[i, 0, b]
                 for q in range(1, m):
                     p += Jw[i, q, a] * Jw[i, q, b]
-                h[pos[k]] += p
-                k += 1
+                if _pixel_row(r, c, n_pix):
+                    h[pos[k]] += p
+                    k += 1
+                else:
+                    h[c_off + (r - n_pix) * n_nodes + (c - n_pix)] += p
     return k
 
 

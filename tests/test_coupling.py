@@ -317,9 +317,9 @@ def test_patterns_reused_across_iterations_give_the_fresh_systems_and_steps():
 
 def test_compiled_pattern_equals_unique_and_sums_in_the_order_of_bincount():
     """The compiled loops of SystemPattern / accumulate (mg_factor.kernels) against their NumPy definitions:
-    products visited in (a, b, row) order without the B^T half, distinct pixel-row entries numbered in CSR
-    order as np.unique numbers them, and every entry summed in that order (bit for bit what np.bincount
-    gives)."""
+    products visited in (a, b, row) order without the B^T half; the pixel rows' products emitted and their
+    distinct entries numbered in CSR order as np.unique numbers them; a node row's product placed in the
+    dense node block by index; every entry summed in that order (bit for bit what np.bincount gives)."""
     from mg_factor.kernels import add_products, emit_products, product_positions
     n_pix, n_nodes = 40, 7
     var = np.c_[RNG.integers(-1, n_pix, (300, 2)), RNG.integers(n_pix, n_pix + n_nodes, (300, 3))]
@@ -334,14 +334,17 @@ def test_compiled_pattern_equals_unique_and_sums_in_the_order_of_bincount():
                 r, c = var[i, a], var[i, b]
                 if r >= 0 and c >= 0 and not (r >= n_pix and c < n_pix):
                     ref_r.append(r), ref_c.append(c), ref_p.append(J[i, 0, a] * J[i, 0, b] + J[i, 1, a] * J[i, 1, b])
-    assert k == len(ref_r) and np.array_equal(rows[:k], ref_r) and np.array_equal(cols[:k], ref_c)
-    pos, ur, uc = product_positions(rows[:k], cols[:k], n_pix, n_nodes)
-    pix = rows[:k] < n_pix
+    ref_r, ref_c = np.array(ref_r), np.array(ref_c)
+    pix = ref_r < n_pix
+    assert 0 < pix.sum() < len(ref_r)
+    assert k == pix.sum() and np.array_equal(rows[:k], ref_r[pix]) and np.array_equal(cols[:k], ref_c[pix])
+    pos, ur, uc = product_positions(rows[:k], cols[:k], n_pix)
     n = n_pix + n_nodes
-    uniq, inv = np.unique(rows[:k][pix] * n + cols[:k][pix], return_inverse=True)
-    assert np.array_equal(pos[pix], inv) and np.array_equal(ur * n + uc, uniq)
-    node = ~pix
-    assert np.array_equal(pos[node], len(uniq) + (rows[:k][node] - n_pix) * n_nodes + cols[:k][node] - n_pix)
+    uniq, inv = np.unique(rows[:k] * n + cols[:k], return_inverse=True)
+    assert np.array_equal(pos, inv) and np.array_equal(ur * n + uc, uniq)
+    ref_pos = np.empty(len(ref_r), np.int64)
+    ref_pos[pix] = pos
+    ref_pos[~pix] = len(uniq) + (ref_r[~pix] - n_pix) * n_nodes + ref_c[~pix] - n_pix
     h = np.zeros(len(uniq) + n_nodes * n_nodes)
-    assert add_products(J, var, n_pix, pos, 0, h) == k
-    assert np.array_equal(h, np.bincount(pos, np.array(ref_p), minlength=len(h)))
+    assert add_products(J, var, n_pix, pos, 0, h, len(uniq), n_nodes) == k
+    assert np.array_equal(h, np.bincount(ref_pos, np.array(ref_p), minlength=len(h)))
