@@ -318,10 +318,26 @@ def _half_noise(graph, theta, poses, endpoint_noise: bool) -> np.ndarray:
 
 
 def _chi2_quantile(level: float, dof: np.ndarray) -> np.ndarray:
-    """chi^2 quantile for (fractional) degrees of freedom, evaluated on a 0.01 grid of dof (fast)."""
+    """chi^2 quantile for (fractional) degrees of freedom, evaluated on a 0.01 grid of dof (fast): once per
+    grid value present, found by counting (the grid value k / 100 is the float np.round(dof, 2) gives)."""
     d = np.maximum(np.round(dof, 2), 0.01)
-    u, inv = np.unique(d, return_inverse=True)
-    return chi2.ppf(level, u)[inv.reshape(-1)]
+    if not len(d):
+        return np.zeros(0)
+    k = np.rint(d * 100).astype(np.int64)
+    if k.max() > 10 ** 6:                       # a huge dof: no table
+        u, inv = np.unique(d, return_inverse=True)
+        return chi2.ppf(level, u)[inv.reshape(-1)]
+    ks = np.flatnonzero(np.bincount(k))
+    table = np.zeros(ks[-1] + 1)
+    table[ks] = chi2.ppf(level, ks / 100)
+    return table[k]
+
+
+def _quadratic_2x2(a: np.ndarray, S: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a_n^T S_n b_n for (n, 2) a, b and (n, 2, 2) S, by components (np.einsum over 2 x 2 blocks took 40 ms
+    per call for the 620k halves at 9 views)."""
+    a0, a1, b0, b1 = a[:, 0], a[:, 1], b[:, 0], b[:, 1]
+    return a0 * (S[:, 0, 0] * b0 + S[:, 0, 1] * b1) + a1 * (S[:, 1, 0] * b0 + S[:, 1, 1] * b1)
 
 
 def _calibration(graph, term, prior_term, Sig, config: UncertaintyConfig):
@@ -332,7 +348,7 @@ def _calibration(graph, term, prior_term, Sig, config: UncertaintyConfig):
     r, w, var = term.lin.r, term.weight, term.var[:, 0]
     live = w > 0
     JJ = np.einsum("ni,ni->n", J, J)
-    JSJ = np.einsum("ni,nij,nj->n", J, Sig, J)
+    JSJ = _quadratic_2x2(J, Sig, J)
     S = np.bincount(var, w * JJ, minlength=n)
     N = np.bincount(var, w * w * JSJ, minlength=n)
     if prior_term is not None:                     # unary priors: whitened (Sigma = 1), Huber weight w
@@ -344,9 +360,9 @@ def _calibration(graph, term, prior_term, Sig, config: UncertaintyConfig):
     Sinv = np.empty_like(Sig)                       # symmetric 2 x 2: closed form
     Sinv[:, 0, 0], Sinv[:, 1, 1] = Sig[:, 1, 1] / det, Sig[:, 0, 0] / det
     Sinv[:, 0, 1] = Sinv[:, 1, 0] = -Sig[:, 0, 1] / det
-    t = np.einsum("ni,nij,nj->n", r, Sinv, r)
+    t = _quadratic_2x2(r, Sinv, r)
     Sv, Nv = np.maximum(S[var], 1e-300), N[var]
-    c = 2.0 - 2.0 * w * JJ / Sv + np.einsum("ni,nij,nj->n", J, Sinv, J) * Nv / Sv ** 2
+    c = 2.0 - 2.0 * w * JJ / Sv + _quadratic_2x2(J, Sinv, J) * Nv / Sv ** 2
     c = np.clip(c, 0.0, 2.0)
     f = np.where(S > 0, N / np.maximum(S, 1e-300), 1.0)
     if not config.calibrate:
