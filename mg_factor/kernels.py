@@ -465,3 +465,55 @@ def banded_subtract_bt_ainv_b(L, bstart, bsize, bbw, boff, b_indptr, b_indices, 
         for t in range(k):
             local[cols[t]] = -1
     return 0
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Noise of the Stage II halves (``mg_factor.uncertainty._half_noise``): Sigma = I + A A^T per half, with A the
+# derivative of the reprojection residual by the source endpoint's pixel (see that module's docstring).
+
+@njit(cache=True, nogil=True)
+def half_endpoint_noise(uv, pix, ray, var, off, theta, z0_map, gu_map, gv_map, s_view, Ks, Kt, Ts, Tt, W,
+                        max_off_rel, out):
+    """out[h] += A_h A_h^T for the halves of one direction of one view pair (source view ``s_view``: its
+    smoothed initial depth z0_map and its gradients gu_map / gv_map, flat per pixel); ``out`` (n, 2, 2)."""
+    Mr = np.zeros((3, 3))                                   # R_t^T R_s, and R_t^T (c_s - c_t)
+    tt = np.zeros(3)
+    for a in range(3):
+        for k in range(3):
+            tt[a] += Tt[k, a] * (Ts[k, 3] - Tt[k, 3])
+            for b in range(3):
+                Mr[a, b] += Tt[k, a] * Ts[k, b]
+    fx, sk, fy = Kt[0, 0], Kt[0, 1], Kt[1, 1]
+    mu = Mr[:, 0] / Ks[0, 0]
+    mv = Mr[:, 0] * (-Ks[0, 1] / (Ks[0, 0] * Ks[1, 1])) + Mr[:, 1] / Ks[1, 1]
+    for h in range(uv.shape[0]):
+        th = theta[var[h]]
+        z = th * (1.0 + off[h])
+        p = pix[h]
+        z0 = z0_map[s_view, p]
+        if z0 < 1e-12:
+            z0 = 1e-12
+        gu = gu_map[s_view, p] / z0
+        gv = gv_map[s_view, p] / z0
+        # where factors.variables disabled the offset (depth edge) the variable is the depth along the ray
+        if abs(gu * (uv[h, 0] - p % W) + gv * (uv[h, 1] - p // W)) > max_off_rel:
+            gu = 0.0
+            gv = 0.0
+        gu *= th
+        gv *= th
+        q0 = Mr[0, 0] * ray[h, 0] + Mr[0, 1] * ray[h, 1] + Mr[0, 2] * ray[h, 2]
+        q1 = Mr[1, 0] * ray[h, 0] + Mr[1, 1] * ray[h, 1] + Mr[1, 2] * ray[h, 2]
+        q2 = Mr[2, 0] * ray[h, 0] + Mr[2, 1] * ray[h, 1] + Mr[2, 2] * ray[h, 2]
+        p0, p1, p2 = q0 * z + tt[0], q1 * z + tt[1], q2 * z + tt[2]
+        Z = p2 if abs(p2) >= 1e-9 else 1e-9
+        pa, pb = (fx * p0 + sk * p1) / Z, fy * p1 / Z
+        # d p_t / d x_s = g q + z M K^-1 e, one column per image axis
+        w0, w1, w2 = gu * q0 + z * mu[0], gu * q1 + z * mu[1], gu * q2 + z * mu[2]
+        a00, a10 = (fx * w0 + sk * w1 - pa * w2) / Z, (fy * w1 - pb * w2) / Z
+        w0, w1, w2 = gv * q0 + z * mv[0], gv * q1 + z * mv[1], gv * q2 + z * mv[2]
+        a01, a11 = (fx * w0 + sk * w1 - pa * w2) / Z, (fy * w1 - pb * w2) / Z
+        out[h, 0, 0] += a00 * a00 + a01 * a01
+        out[h, 1, 1] += a10 * a10 + a11 * a11
+        c = a00 * a10 + a01 * a11
+        out[h, 0, 1] += c
+        out[h, 1, 0] += c

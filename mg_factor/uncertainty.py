@@ -269,52 +269,68 @@ def _half_noise(graph, theta, poses, endpoint_noise: bool) -> np.ndarray:
     Sig = np.zeros((2 * M, 2, 2))
     Sig[:, 0, 0] = Sig[:, 1, 1] = 1.0
     if endpoint_noise and M:
-        W = V.hw[1]
-        grads = {}
-        for direction in (0, 1):
-            for i, j, sl in o.pairs:
-                ix = np.arange(sl.start, sl.stop)
-                if direction == 0:
-                    s_, t_, uv, pix, d, var = i, j, o.uv_a[ix], o.pix_a[ix], o.ray_a[ix], V.var_a[ix]
-                else:
-                    s_, t_, uv, pix, d, var = j, i, o.uv_b[ix], o.pix_b[ix], o.ray_b[ix], V.var_b[ix]
-                if V.log_scale:          # z0 is taken at the rounded pixel: constant inside it
-                    z = V.depth(theta, var, V.z0_a[ix] if direction == 0 else V.z0_b[ix])[0]
-                    gu = gv = np.zeros(len(ix))
-                else:
-                    off = V.off_a[ix] if direction == 0 else V.off_b[ix]
-                    z = V.depth(theta, var, off)[0]                 # theta (1 + off), off relative
-                    if s_ not in grads:
-                        grads[s_] = _depth_gradients(V.init_depth[s_])
-                    z0 = np.maximum(V.init_depth[s_].reshape(-1)[pix], 1e-12)
-                    gu, gv = grads[s_][0][pix] / z0, grads[s_][1][pix] / z0     # relative gradient
-                    # where factors.variables disabled the offset (depth edge), the variable is the depth
-                    # along the measured ray: no slope term
-                    capped = np.abs(gu * (uv[:, 0] - pix % W) + gv * (uv[:, 1] - pix // W)) > MAX_SUBPIXEL_OFFSET_REL
-                    gu = np.where(capped, 0.0, gu) * theta[var]             # d z / d x = theta grad(off)
-                    gv = np.where(capped, 0.0, gv) * theta[var]
-                Ks, Kt = graph.K[s_], graph.K[t_]
-                Ts, Tt = poses[s_], poses[t_]
-                Mr = Tt[:3, :3].T @ Ts[:3, :3]
-                q = d @ Mr.T                                            # d p_t / d z
-                p_t = q * z[:, None] + (Ts[:3, 3] - Tt[:3, 3]) @ Tt[:3, :3]
-                Z = np.where(np.abs(p_t[:, 2]) < 1e-9, 1e-9, p_t[:, 2])
-                fx, sk, fy = Kt[0, 0], Kt[0, 1], Kt[1, 1]
-                pa, pb = (fx * p_t[:, 0] + sk * p_t[:, 1]) / Z, fy * p_t[:, 1] / Z
-                mu = Mr @ np.array([1.0 / Ks[0, 0], 0.0, 0.0])
-                mv = Mr @ np.array([-Ks[0, 1] / (Ks[0, 0] * Ks[1, 1]), 1.0 / Ks[1, 1], 0.0])
-                cols = []
-                for g_, m_ in ((gu, mu), (gv, mv)):                    # d p_t / d x_s = g q + z M K^-1 e
-                    w_ = g_[:, None] * q + z[:, None] * m_
-                    cols.append(((fx * w_[:, 0] + sk * w_[:, 1] - pa * w_[:, 2]) / Z,
-                                 (fy * w_[:, 1] - pb * w_[:, 2]) / Z))
-                (a00, a10), (a01, a11) = cols                          # A = d r / d x_s (2 x 2)
-                h = direction * M + ix
-                Sig[h, 0, 0] += a00 * a00 + a01 * a01
-                Sig[h, 1, 1] += a10 * a10 + a11 * a11
-                Sig[h, 0, 1] += a00 * a10 + a01 * a11
-                Sig[h, 1, 0] = Sig[h, 0, 1]
+        if V.log_scale:
+            # z0 is taken at the rounded pixel, constant inside it: the source endpoint enters only through
+            # its ray
+            _half_noise_numpy(graph, theta, poses, Sig)
+        else:
+            from mg_factor.kernels import half_endpoint_noise
+            views = sorted(set(np.r_[o.view_a, o.view_b].tolist()))
+            n_views = len(V.init_depth)
+            z0 = np.zeros((n_views, V.hw[0] * V.hw[1]))
+            gu, gv = np.zeros_like(z0), np.zeros_like(z0)
+            for v in views:
+                z0[v] = np.asarray(V.init_depth[v], np.float64).reshape(-1)
+                gu[v], gv[v] = _depth_gradients(V.init_depth[v])
+            th = np.ascontiguousarray(theta, np.float64)
+            f64 = lambda x: np.ascontiguousarray(x, np.float64)       # noqa: E731
+            for direction in (0, 1):
+                side = ((o.uv_a, o.pix_a, o.ray_a, V.var_a, V.off_a) if direction == 0 else
+                        (o.uv_b, o.pix_b, o.ray_b, V.var_b, V.off_b))
+                for i, j, sl in o.pairs:
+                    s_, t_ = (i, j) if direction == 0 else (j, i)
+                    uv, pix, ray, var, off = (x[sl] for x in side)
+                    half_endpoint_noise(f64(uv), np.ascontiguousarray(pix, np.int64), f64(ray),
+                                        np.ascontiguousarray(var, np.int64), f64(off), th, z0, gu, gv, int(s_),
+                                        f64(graph.K[s_]), f64(graph.K[t_]), f64(poses[s_]), f64(poses[t_]),
+                                        int(V.hw[1]), MAX_SUBPIXEL_OFFSET_REL,
+                                        Sig[direction * M + sl.start: direction * M + sl.stop])
     return Sig / q2[:, None, None]
+
+
+def _half_noise_numpy(graph, theta, poses, Sig: np.ndarray) -> None:
+    """Sig += A A^T for log-scale variables (no slope term: the endpoint enters through its ray only)."""
+    o, V = graph.obs, graph.vars
+    M = len(o)
+    for direction in (0, 1):
+        for i, j, sl in o.pairs:
+            ix = np.arange(sl.start, sl.stop)
+            if direction == 0:
+                s_, t_, d, var, z0 = i, j, o.ray_a[ix], V.var_a[ix], V.z0_a[ix]
+            else:
+                s_, t_, d, var, z0 = j, i, o.ray_b[ix], V.var_b[ix], V.z0_b[ix]
+            z = V.depth(theta, var, z0)[0]
+            Ks, Kt = graph.K[s_], graph.K[t_]
+            Ts, Tt = poses[s_], poses[t_]
+            Mr = Tt[:3, :3].T @ Ts[:3, :3]
+            q = d @ Mr.T                                            # d p_t / d z
+            p_t = q * z[:, None] + (Ts[:3, 3] - Tt[:3, 3]) @ Tt[:3, :3]
+            Z = np.where(np.abs(p_t[:, 2]) < 1e-9, 1e-9, p_t[:, 2])
+            fx, sk, fy = Kt[0, 0], Kt[0, 1], Kt[1, 1]
+            pa, pb = (fx * p_t[:, 0] + sk * p_t[:, 1]) / Z, fy * p_t[:, 1] / Z
+            mu = Mr @ np.array([1.0 / Ks[0, 0], 0.0, 0.0])
+            mv = Mr @ np.array([-Ks[0, 1] / (Ks[0, 0] * Ks[1, 1]), 1.0 / Ks[1, 1], 0.0])
+            cols = []
+            for m_ in (mu, mv):                                     # d p_t / d x_s = z M K^-1 e
+                w_ = z[:, None] * m_
+                cols.append(((fx * w_[:, 0] + sk * w_[:, 1] - pa * w_[:, 2]) / Z,
+                             (fy * w_[:, 1] - pb * w_[:, 2]) / Z))
+            (a00, a10), (a01, a11) = cols                          # A = d r / d x_s (2 x 2)
+            h = direction * M + ix
+            Sig[h, 0, 0] += a00 * a00 + a01 * a01
+            Sig[h, 1, 1] += a10 * a10 + a11 * a11
+            Sig[h, 0, 1] += a00 * a10 + a01 * a11
+            Sig[h, 1, 0] = Sig[h, 0, 1]
 
 
 def _chi2_quantile(level: float, dof: np.ndarray) -> np.ndarray:

@@ -102,7 +102,8 @@ def strided():
 
 def test_endpoint_noise_term_is_the_residual_jacobian_wrt_the_source_pixel(strided):
     """Sigma Q - I of a Stage II half equals A A^T with A = d r / d x_s, checked by central differences of the
-    residual through the ray *and* the sub-pixel offset of factors.variables."""
+    residual through the ray *and* the sub-pixel offset of factors.variables, in both directions of a pair
+    (the compiled ``kernels.half_endpoint_noise``)."""
     from mg_factor.factors.consistency import rays, stage2_linearize
     from mg_factor.factors.variables import MAX_SUBPIXEL_OFFSET_REL
     from mg_factor.uncertainty import _depth_gradients, _half_noise
@@ -113,32 +114,69 @@ def test_endpoint_noise_term_is_the_residual_jacobian_wrt_the_source_pixel(strid
     Sig = _half_noise(g, r.theta, poses, True)
     q2 = np.r_[o.q, o.q]
     assert np.allclose(_half_noise(g, r.theta, poses, False) * q2[:, None, None], np.eye(2))
-    i, j, sl = o.pairs[0]
     W = V.hw[1]
-    grad = _depth_gradients(V.init_depth[i])
-    rows = np.arange(sl.start, sl.stop)[:40]
-    checked = 0
-    for k in rows:
-        pix, var = int(o.pix_a[k]), int(V.var_a[k])
-        z0 = float(V.init_depth[i].reshape(-1)[pix])
+    M = len(o)
+    i0, j0, sl = o.pairs[-1]
+    for direction in (0, 1):                  # a -> b halves (rows k), then b -> a (rows M + k)
+        i, j = (i0, j0) if direction == 0 else (j0, i0)
+        uv_s, pix_s, var_s, uv_t = ((o.uv_a, o.pix_a, V.var_a, o.uv_b) if direction == 0 else
+                                    (o.uv_b, o.pix_b, V.var_b, o.uv_a))
+        grad = _depth_gradients(V.init_depth[i])
+        checked = 0
+        for k in np.arange(sl.start, sl.stop)[:40]:
+            pix, var = int(pix_s[k]), int(var_s[k])
+            z0 = float(V.init_depth[i].reshape(-1)[pix])
 
-        def resid(uv):
-            off = (grad[0][pix] * (uv[0] - pix % W) + grad[1][pix] * (uv[1] - pix // W)) / z0
-            if abs(off) > MAX_SUBPIXEL_OFFSET_REL:
-                off = 0.0
-            z = np.array([r.theta[var] * (1 + off)])
-            lin, _ = stage2_linearize(z, np.ones(1), rays(uv[None], scene.views[i].K), poses[i], scene.views[j].K,
-                                      poses[j], o.uv_b[k][None], jac=False)
-            return lin.r[0]
-        uv0 = o.uv_a[k].astype(float)
-        off0 = (grad[0][pix] * (uv0[0] - pix % W) + grad[1][pix] * (uv0[1] - pix // W)) / z0
-        if abs(off0) > 0.5 * MAX_SUBPIXEL_OFFSET_REL:      # keep clear of the offset cap
-            continue
-        h = 1e-4
-        A = np.stack([(resid(uv0 + h * e) - resid(uv0 - h * e)) / (2 * h) for e in np.eye(2)], axis=1)
-        np.testing.assert_allclose(Sig[k] * q2[k] - np.eye(2), A @ A.T, rtol=1e-4, atol=1e-6)
-        checked += 1
-    assert checked >= 20
+            def resid(uv):
+                off = (grad[0][pix] * (uv[0] - pix % W) + grad[1][pix] * (uv[1] - pix // W)) / z0
+                if abs(off) > MAX_SUBPIXEL_OFFSET_REL:
+                    off = 0.0
+                z = np.array([r.theta[var] * (1 + off)])
+                lin, _ = stage2_linearize(z, np.ones(1), rays(uv[None], scene.views[i].K), poses[i],
+                                          scene.views[j].K, poses[j], uv_t[k][None], jac=False)
+                return lin.r[0]
+            uv0 = uv_s[k].astype(float)
+            off0 = (grad[0][pix] * (uv0[0] - pix % W) + grad[1][pix] * (uv0[1] - pix // W)) / z0
+            if abs(off0) > 0.5 * MAX_SUBPIXEL_OFFSET_REL:      # keep clear of the offset cap
+                continue
+            h = 1e-4
+            A = np.stack([(resid(uv0 + h * e) - resid(uv0 - h * e)) / (2 * h) for e in np.eye(2)], axis=1)
+            hk = direction * M + k
+            np.testing.assert_allclose(Sig[hk] * q2[hk] - np.eye(2), A @ A.T, rtol=1e-4, atol=1e-6)
+            checked += 1
+        assert checked >= 20
+
+
+def test_endpoint_noise_of_superpixel_variables_is_the_ray_jacobian(case):
+    """Log-scale (superpixel) variables take z0 at the rounded pixel, so the source endpoint moves the point
+    only along its ray: Sigma Q - I = A A^T with A the central-difference derivative through the ray."""
+    from mg_factor.factors.consistency import rays, stage2_linearize
+    from mg_factor.uncertainty import _half_noise
+
+    scene, dz, m = case
+    r = refine_depths(scene, dz, m, RefineConfig(mode="superpixel", superpixel_method="grid", n_superpixels=30))
+    g, V, o = r.graph, r.graph.vars, r.graph.obs
+    assert V.log_scale
+    poses = list(r.T_world_cam_refined)
+    Sig = _half_noise(g, r.theta, poses, True)
+    q2 = np.r_[o.q, o.q]
+    i, j, sl = o.pairs[0]
+    M = len(o)
+    for direction in (0, 1):
+        s_, t_ = (i, j) if direction == 0 else (j, i)
+        uv_s, var_s, z0_s, uv_t = ((o.uv_a, V.var_a, V.z0_a, o.uv_b) if direction == 0 else
+                                   (o.uv_b, V.var_b, V.z0_b, o.uv_a))
+        for k in np.arange(sl.start, sl.stop)[:20]:
+            z = V.depth(r.theta, var_s[k:k + 1], z0_s[k:k + 1])[0]
+
+            def resid(uv):
+                lin, _ = stage2_linearize(z, np.ones(1), rays(uv[None], scene.views[s_].K), poses[s_],
+                                          scene.views[t_].K, poses[t_], uv_t[k][None], jac=False)
+                return lin.r[0]
+            uv0, h = uv_s[k].astype(float), 1e-4
+            A = np.stack([(resid(uv0 + h * e) - resid(uv0 - h * e)) / (2 * h) for e in np.eye(2)], axis=1)
+            hk = direction * M + k
+            np.testing.assert_allclose(Sig[hk] * q2[hk] - np.eye(2), A @ A.T, rtol=1e-4, atol=1e-6)
 
 
 def test_variance_factor_follows_the_true_match_noise():
