@@ -275,7 +275,7 @@ def _half_noise(graph, theta, poses, endpoint_noise: bool) -> np.ndarray:
             _half_noise_numpy(graph, theta, poses, Sig)
         else:
             from mg_factor.kernels import half_endpoint_noise
-            views = sorted(set(np.r_[o.view_a, o.view_b].tolist()))
+            views = np.unique(np.r_[o.view_a, o.view_b])
             n_views = len(V.init_depth)
             z0 = np.zeros((n_views, V.hw[0] * V.hw[1]))
             gu, gv = np.zeros_like(z0), np.zeros_like(z0)
