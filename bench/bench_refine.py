@@ -8,7 +8,8 @@ number of views; its front end (simulated predictions and the dense matcher) run
 the backend stages are timed on those same inputs:
 * backend: ``run_pipeline`` per view count, median over --reps runs (fewer for counts without a goal) of
   each stage of ``report.json`` ``timings_s`` and of their sum (scale recovery + refinement + uncertainty
-  + fusion), with issue 11's goals (5 views <= 0.6 s, 9 views <= 2.0 s) and whether they are met; one
+  + fusion; the marginals run on a second thread during the refinement's last part, and ``uncertainty``
+  is the wall time after the refinement, so the sum is the backend's wall time), with issue 11's goals (5 views <= 0.6 s, 9 views <= 2.0 s) and whether they are met; one
   untimed run first (``first_run_s``: it also loads the compiled loops);
 * refine_s_median / modes: refinement wall time of the 5-view scene (per-pixel default, superpixel);
 * ratio_vs_scipy: the same refinement with SciPy as the linear solver (``RefineConfig.solver='scipy'``:
