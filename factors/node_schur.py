@@ -21,6 +21,7 @@ in one clique), and for a depth ``Var(d_i) = [A^-1]_ii + x_i^T Sigma_cc x_i`` wi
 """
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
@@ -277,6 +278,25 @@ class PixelBlock:
             yield slice(a, a + s), cols, Bc, lu.solve(Bc.toarray())
 
 
+def subtract_in_two_runs(run, work: np.ndarray, S: np.ndarray) -> None:
+    """``run(lo, hi, out)`` subtracts items lo .. hi - 1's share from ``out``: split the items into two runs
+    of about equal ``work``, the second summed into its own matrix on a second thread (the compiled loops
+    release the GIL) and subtracted at the end. Always two runs, so the sums do not depend on the machine's
+    core count."""
+    n = len(work)
+    cum = np.cumsum(work)
+    cut = int(np.searchsorted(cum, cum[-1] / 2)) + 1 if n else 0
+    if cut >= n:
+        run(0, n, S)
+        return
+    S2 = np.zeros_like(S)
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        second = pool.submit(run, cut, n, S2)
+        run(0, cut, S)
+        second.result()
+    S += S2
+
+
 MAX_BANDED_WORK = 2e8
 """Above this many multiply-adds of the banded factorisation (sum of size x bandwidth^2 over the tracks) the
 coupled steps keep the explicit block inverses of :class:`PixelBlock` (a pathological ordering)."""
@@ -322,10 +342,16 @@ class BandedBlock:
         banded_solve(self.L, self.starts, self.sizes, self.bw, self.off, np.ascontiguousarray(b, np.float64), x)
 
     def subtract_bt_ainv_b(self, B: sp.csr_matrix, S: np.ndarray) -> None:
-        """S -= B_t^T A_t^-1 B_t summed over these tracks t (S dense, in place)."""
+        """S -= B_t^T A_t^-1 B_t summed over these tracks t (S dense, in place).
+
+        In two runs of tracks (:func:`subtract_in_two_runs`): at 9 views 0.28 -> 0.16 s per coupled step."""
         from mg_factor.kernels import banded_subtract_bt_ainv_b
-        banded_subtract_bt_ainv_b(self.L, self.starts, self.sizes, self.bw, self.off, B.indptr, B.indices,
-                                  np.ascontiguousarray(B.data, np.float64), S)
+        data = np.ascontiguousarray(B.data, np.float64)
+
+        def run(lo: int, hi: int, out: np.ndarray) -> None:
+            banded_subtract_bt_ainv_b(self.L, self.starts[lo:hi], self.sizes[lo:hi], self.bw[lo:hi],
+                                      self.off[lo:hi], B.indptr, B.indices, data, out)
+        subtract_in_two_runs(run, self.sizes * (self.bw + 4.0), S)
 
 
 class TrackSolver:
@@ -402,8 +428,11 @@ def _reduced(system: CoupledSystem, blk: PixelBlock, C: np.ndarray, with_X: bool
         from mg_factor.kernels import subtract_bt_ainv_b
         X, B, M = None, system.B.tocsr(), blk.small_inv
         S = np.array(C, np.float64, order="C", copy=True)
-        subtract_bt_ainv_b(M.indptr, M.indices, np.ascontiguousarray(M.data, np.float64), B.indptr, B.indices,
-                           np.ascontiguousarray(B.data, np.float64), S)
+        m_data, b_data = np.ascontiguousarray(M.data, np.float64), np.ascontiguousarray(B.data, np.float64)
+        # in two runs of pixel rows (subtract_in_two_runs), work ~ the row's non-zeros of M times B's
+        subtract_in_two_runs(lambda lo, hi, out: subtract_bt_ainv_b(M.indptr, M.indices, m_data, B.indptr,
+                                                                    B.indices, b_data, out, lo, hi),
+                             np.diff(M.indptr) * (np.diff(B.indptr) + 1.0), S)
         if getattr(blk, "banded", None) is not None:
             blk.banded.subtract_bt_ainv_b(B, S)
     for _, cols, Bc, Xc in blk.big_columns(system.B):

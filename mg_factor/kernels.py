@@ -286,15 +286,16 @@ def has_neighbours(points_sorted, query_xyz, query_ijk, origin, dims, keys_sorte
 # Schur complement of the coupled system (``factors.node_schur._reduced``)
 
 @njit(cache=True, nogil=True)
-def subtract_bt_ainv_b(inv_indptr, inv_indices, inv_data, b_indptr, b_indices, b_data, S):
-    """S -= B^T M B for the sparse M (CSR, the pixel block's small-block inverses) and B (CSR, pixel rows x
-    node columns), S dense. Row by row: x_i = M_i B (a sparse accumulator over the nodes), then
-    S[p, :] -= B_ip x_i for the non-zeros p of B_i -- SciPy's M B and B^T (M B) without forming either."""
+def subtract_bt_ainv_b(inv_indptr, inv_indices, inv_data, b_indptr, b_indices, b_data, S, lo, hi):
+    """S -= B^T M B over the pixel rows lo .. hi - 1, for the sparse M (CSR, the pixel block's small-block
+    inverses) and B (CSR, pixel rows x node columns), S dense. Row by row: x_i = M_i B (a sparse accumulator
+    over the nodes), then S[p, :] -= B_ip x_i for the non-zeros p of B_i -- SciPy's M B and B^T (M B) without
+    forming either."""
     n_nodes = S.shape[0]
     x = np.zeros(n_nodes)
     mark = np.full(n_nodes, -1, np.int64)
     touched = np.empty(n_nodes, np.int64)
-    for i in range(inv_indptr.shape[0] - 1):
+    for i in range(lo, hi):
         nt = 0
         for e in range(inv_indptr[i], inv_indptr[i + 1]):
             j = inv_indices[e]
