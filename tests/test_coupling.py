@@ -348,3 +348,24 @@ def test_compiled_pattern_equals_unique_and_sums_in_the_order_of_bincount():
     h = np.zeros(len(uniq) + n_nodes * n_nodes)
     assert add_products(J, var, n_pix, pos, 0, h, len(uniq), n_nodes) == k
     assert np.array_equal(h, np.bincount(ref_pos, np.array(ref_p), minlength=len(h)))
+
+
+def test_two_runs_sum_every_item_once_and_split_by_work():
+    """subtract_in_two_runs: every item's share subtracted exactly once (against one run), the split at half
+    the work (the first run's items carry about half of it), a single item in one run."""
+    shares = RNG.normal(size=(9, 6, 6))
+    work = np.array([1.0, 1, 1, 1, 10, 1, 1, 1, 1])
+    calls = []
+
+    def run(lo, hi, out):
+        calls.append((lo, hi))
+        out -= shares[lo:hi].sum(axis=0)
+    S0 = RNG.normal(size=(6, 6))
+    S = S0.copy()
+    node_schur.subtract_in_two_runs(run, work, S)
+    np.testing.assert_allclose(S, S0 - shares.sum(axis=0), rtol=0, atol=1e-12)
+    assert sorted(calls) == [(0, 5), (5, 9)]            # the heavy item closes the first half
+    calls.clear()
+    S = S0.copy()
+    node_schur.subtract_in_two_runs(run, work[:1], S)
+    assert calls == [(0, 1)] and np.allclose(S, S0 - shares[0])
