@@ -57,7 +57,8 @@ class SystemPattern:
 
     Positions: the pixel rows' entries (``A`` and ``B``) in CSR order, then the dense node block ``C``
     row-major. Only the pixel rows' products are stored with a position (a node row's product with a node
-    column has its place in ``C`` by index); the node rows' pixel columns (``B^T``) are never summed. Built and applied by compiled loops
+    column has its place in ``C`` by index: the marginals' pattern at 9 views 0.39 -> 0.17 s); the node
+    rows' pixel columns (``B^T``) are never summed. Built and applied by compiled loops
     (``mg_factor.kernels``): on the demo scene's 96k variables their NumPy forms (broadcast pairs, masks,
     ``np.unique``, ``bincount``) took 0.25-0.3 s per pattern and 45 ms per system, the loops 50-90 ms and
     25 ms."""
