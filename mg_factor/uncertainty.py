@@ -686,8 +686,8 @@ class Posterior:
     """Per-variable sandwich factor of the calibration."""
     s02: float
     """Variance factor s0^2."""
-    dof: float
-    """Redundancy the variance factor was estimated from."""
+    dof: int
+    """Redundancy the variance factor was estimated from (rounded)."""
     F: np.ndarray
     """Per-variable local variance factor (chi^2 test)."""
     selected: Optional[tuple]
