@@ -367,28 +367,19 @@ def banded_factor(indptr, indices, data, bstart, bsize, bbw, boff, L):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _banded_solve_columns(L, o, s, p, X, k):
-    """Solve L L^T Y = X in place for one block and the k columns of the row-major s x k array X: row by row,
-    all columns at once (the inner loop runs along a row of X)."""
+def _banded_solve_vector(L, o, s, p, x):
+    """Solve L L^T y = x in place for one block (forward, then backward substitution along its band)."""
     w = p + 1
     for i in range(s):
         k0 = i - p if i - p > 0 else 0
         for m in range(k0, i):
-            l = L[o + i * w + (i - m)]
-            for t in range(k):
-                X[i * k + t] -= l * X[m * k + t]
-        d = L[o + i * w]
-        for t in range(k):
-            X[i * k + t] /= d
+            x[i] -= L[o + i * w + (i - m)] * x[m]
+        x[i] /= L[o + i * w]
     for i in range(s - 1, -1, -1):
         k1 = i + p if i + p < s - 1 else s - 1
         for m in range(i + 1, k1 + 1):
-            l = L[o + m * w + (m - i)]
-            for t in range(k):
-                X[i * k + t] -= l * X[m * k + t]
-        d = L[o + i * w]
-        for t in range(k):
-            X[i * k + t] /= d
+            x[i] -= L[o + m * w + (m - i)] * x[m]
+        x[i] /= L[o + i * w]
 
 
 @njit(cache=True, nogil=True)
@@ -399,7 +390,7 @@ def banded_solve(L, bstart, bsize, bbw, boff, b, x):
         a, s = bstart[q], bsize[q]
         for i in range(a, a + s):
             x[i] = b[i]
-        _banded_solve_columns(L, boff[q], s, bbw[q], x[a:a + s], 1)
+        _banded_solve_vector(L, boff[q], s, bbw[q], x[a:a + s])
 
 
 @njit(cache=True, nogil=True)
