@@ -598,13 +598,16 @@ def _block_step(graph, terms, act_var, pack_comp, lam, groups, priors, solver, r
 
 def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, poses: list,
                         settings: LMSettings, groups: Optional[np.ndarray], solver: str = "gtsam",
-                        log=None, patterns: Optional[node_schur.PatternCache] = None):
+                        log=None, patterns: Optional[node_schur.PatternCache] = None,
+                        stage_cost: Optional[np.ndarray] = None):
     """Minimise Stage ``stage`` (1 or 2) from (theta, poses); returns (theta, poses, StageReport).
 
     ``groups`` (n_vars,) labels independent variable groups (None or free poses = one group). Each
     iteration only the correspondences and variables of still-active groups are linearised and solved.
     ``solver`` = 'gtsam' (GTSAM elimination; the product path) or 'scipy' (benchmark reference).
     ``patterns``: coupled graph, sparsity patterns to reuse (e.g. across the passes of one refinement).
+    ``stage_cost``: without iterations (``max_iterations`` 0), the stage's cost per row at (theta, poses) as
+    its evaluation over all rows returns it, when the caller has it: only the priors are then evaluated.
     """
     t0 = time.perf_counter()
     rep = StageReport()
@@ -622,8 +625,14 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
     # iteration's linearisation (the same call on the same values); it is kept instead of computed again.
     keep_terms = graph.coupling is not None
     # no iteration (Stage II off): only the cost is needed, not the Jacobians
-    terms_here, cost, owner = _terms_and_costs(graph, stage, theta, poses,
-                                               jac=keep_terms and settings.max_iterations > 0)
+    if stage_cost is not None and settings.max_iterations == 0:
+        # the same concatenation as _terms_and_costs; rows come in obs order (sorted by pair)
+        _, pc, pown = graph.prior_terms(theta, False)
+        terms_here, cost = None, np.concatenate([stage_cost, pc])
+        owner = np.concatenate([owner_blocks, pown]).astype(np.int64)
+    else:
+        terms_here, cost, owner = _terms_and_costs(graph, stage, theta, poses,
+                                                   jac=keep_terms and settings.max_iterations > 0)
     priors, pcost = graph.pose_priors(poses)
     gcost = np.bincount(groups[owner], cost, minlength=G)
     gcost[0] += pcost

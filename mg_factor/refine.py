@@ -458,12 +458,44 @@ def _unit_variances(graph, theta, poses) -> tuple[float, float]:
     return max(s1, 1e-16), max(s2, 1e-12)
 
 
-def _reproj_stats(graph, theta, poses) -> tuple[dict, np.ndarray, np.ndarray]:
-    """(summary, reprojection error per Stage II half (px), 3D distance per correspondence (m)) at theta."""
-    _, _, e2 = graph.stage2(theta, poses, jac=False)
-    _, _, e3 = graph.stage1(theta, poses, jac=False)
-    return ({"reproj_median_px": float(np.median(e2)), "reproj_mean_px": float(np.mean(np.minimum(e2, 1e3))),
-             "dist3d_median_mm": float(np.median(e3) * 1e3)}, e2, e3)
+@dataclass(frozen=True)
+class _Errors:
+    """Errors at one estimate: reprojection error per Stage II half (px), 3D distance per correspondence (m),
+    Stage II cost per half (Q x Huber, px^2), and the estimate they were evaluated at."""
+
+    e2: np.ndarray
+    e3: np.ndarray
+    cost2: np.ndarray
+    theta: np.ndarray
+
+    @property
+    def summary(self) -> dict:
+        e2, e3 = self.e2, self.e3
+        return {"reproj_median_px": float(np.median(e2)), "reproj_mean_px": float(np.mean(np.minimum(e2, 1e3))),
+                "dist3d_median_mm": float(np.median(e3) * 1e3)}
+
+
+def _errors(graph, theta, poses, previous: Optional[_Errors] = None) -> _Errors:
+    """``_Errors`` at (theta, poses). With ``previous`` (at the same poses), only the rows that see a
+    per-pixel variable whose value changed are evaluated again (the revert step changes a few hundred); every
+    row is computed on its own, so the result is the same as a full evaluation."""
+    if previous is None:
+        _, cost2, e2 = graph.stage2(theta, poses, jac=False)
+        _, _, e3 = graph.stage1(theta, poses, jac=False)
+        return _Errors(e2, e3, cost2, theta.copy())
+    V = graph.vars
+    changed = theta[:V.n_vars] != previous.theta[:V.n_vars]
+    if not np.array_equal(theta[V.n_vars:], previous.theta[V.n_vars:]):
+        raise ValueError("_errors: only per-pixel variables may change against the previous evaluation")
+    rows = changed[V.var_a] | changed[V.var_b]
+    rows2 = np.r_[changed[V.var_a], changed[V.var_b]]
+    e2, e3, cost2 = previous.e2.copy(), previous.e3.copy(), previous.cost2.copy()
+    if rows.any():
+        # the halves and correspondences come back in row order (rows are sorted by pair)
+        _, c2, e2_rows = graph.stage2(theta, poses, jac=False, rows=rows2)
+        e2[rows2], cost2[rows2] = e2_rows, c2
+        e3[rows] = graph.stage1(theta, poses, jac=False, rows=rows)[2]
+    return _Errors(e2, e3, cost2, theta.copy())
 
 
 def build_graph(scene: Scene, depth: DepthMaps, matches: Sequence[Correspondences], config: RefineConfig,
@@ -545,10 +577,10 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
         config.kernel_3d)
     # the errors at the start are only reported: evaluated (read-only on the graph) beside the data-only pass
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="mg-factor-summary") as bg:
-        before = bg.submit(_reproj_stats, graph, theta.copy(), [T.copy() for T in poses])
+        before = bg.submit(_errors, graph, theta.copy(), [T.copy() for T in poses])
         theta1, poses1, rep1 = fsolver.levenberg_marquardt(graph1, 1, theta, poses, settings1, V.component,
                                                            config.solver)
-    stats["before"] = before.result()[0]
+    stats["before"] = before.result().summary
     grid, field_est = None, None
     if config.mode == "pixel" and config.log_depth_prior:
         # MAP with the front end's depth: sigma(C_hat) is fitted to the data-only solution (every variable
@@ -597,10 +629,11 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
             rep1.iterations += rep1b.iterations
             rep1.cost_final, rep1.seconds = rep1b.cost_final, rep1.seconds + rep1b.seconds
             rep1.seconds_linear_solve += rep1b.seconds_linear_solve
-    stats["after_stage1"], e2_stage1, _ = _reproj_stats(graph, theta1, poses1)
+    errors1 = _errors(graph, theta1, poses1)
+    stats["after_stage1"] = errors1.summary
     progress.log(f"refine stage I: {rep1.iterations} iterations, cost {rep1.cost_initial:.4g} -> {rep1.cost_final:.4g}")
     theta2, poses2, rep2 = fsolver.levenberg_marquardt(graph, 2, theta1, poses1, settings2,
-                                                       np.arange(V.n_vars), config.solver)
+                                                       np.arange(V.n_vars), config.solver, stage_cost=errors1.cost2)
     progress.log(f"refine stage II: {rep2.iterations} iterations, cost {rep2.cost_initial:.4g} -> {rep2.cost_final:.4g}")
     n_reverted, reverted, worst, field2 = 0, None, None, None
     if config.mode == "pixel" and not graph.has_prior:
@@ -615,7 +648,7 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
     if config.mode == "pixel" and (config.revert_inconsistent or config.propagate_px > 0):
         same = np.array_equal(theta2, theta1) and all(np.array_equal(a, b) for a, b in zip(poses2, poses1))
         # Stage II off (the default): its errors are those computed for the Stage I summary
-        e2 = e2_stage1 if same else graph.stage2(theta2, poses2, jac=False)[2]
+        e2 = errors1.e2 if same else graph.stage2(theta2, poses2, jac=False)[2]
         worst = np.zeros(V.n_vars)
         np.maximum.at(worst, np.r_[V.var_a, V.var_b], e2)
     if config.mode == "pixel" and config.revert_inconsistent:
@@ -632,7 +665,10 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
         theta2[:V.n_vars] = np.where(bad, back, theta2[:V.n_vars])
         n_reverted = int(bad.sum())
         reverted = bad
-    stats["after_stage2"], _, e3 = _reproj_stats(graph, theta2, poses2)
+    same_poses = all(np.array_equal(a, b) for a, b in zip(poses2, poses1))
+    errors2 = _errors(graph, theta2, poses2, errors1 if same_poses and
+                      np.array_equal(theta2[V.n_vars:], theta1[V.n_vars:]) else None)
+    stats["after_stage2"], e3 = errors2.summary, errors2.e3
     # matches the 3D kernel treats as outliers at the estimate: 3D distance beyond its threshold
     stats["outlier_share_3d"] = float(np.mean(e3 > config.delta_3d_m)) if len(e3) else 0.0
     stats["kernel_3d"] = config.kernel_3d
