@@ -222,9 +222,14 @@ class PixelBlock:
             else:
                 self.big = []
         out = np.empty(pattern.n_out)
-        status, var = small_block_inverses(pattern.indptr64, pattern.indices64,
-                                           np.ascontiguousarray(A.data, np.float64), pattern.starts, pattern.sizes,
-                                           SMALL_BLOCK, pattern.max_small, out, pattern.out_off)
+        data = np.ascontiguousarray(A.data, np.float64)
+        sizes = pattern.sizes
+        # each block's inverse is its own output: two runs of blocks, work ~ size^3
+        status, var = blocks_in_two_runs(
+            lambda lo, hi: small_block_inverses(pattern.indptr64, pattern.indices64, data, pattern.starts[lo:hi],
+                                                sizes[lo:hi], SMALL_BLOCK, pattern.max_small, out,
+                                                pattern.out_off[lo:hi]),
+            np.minimum(sizes, pattern.max_small) ** 3 + 1.0)
         if status == 2:
             raise ValueError(f"PixelBlock: A couples variables of different components (row {var})")
         if status == 1:
@@ -279,14 +284,35 @@ class PixelBlock:
             yield slice(a, a + s), cols, Bc, lu.solve(Bc.toarray())
 
 
+def _half_cut(work: np.ndarray) -> int:
+    """The item index that splits ``work`` (per item) into two runs of about equal total."""
+    cum = np.cumsum(work)
+    return int(np.searchsorted(cum, cum[-1] / 2)) + 1 if len(work) else 0
+
+
+def blocks_in_two_runs(run, work: np.ndarray) -> tuple:
+    """``run(lo, hi)`` processes items lo .. hi - 1, each writing only its own outputs and returning a
+    (status, variable) pair (0 = done): the items in two runs of about equal ``work``, the second on a second
+    thread (the compiled loops release the GIL). Returns the first run's failure if it has one, else the
+    second's: the item order of one run, so the same outputs and the same error."""
+    n = len(work)
+    cut = _half_cut(work)
+    if cut >= n:
+        return run(0, n)
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        second = pool.submit(run, cut, n)
+        first = run(0, cut)
+        later = second.result()
+    return first if first[0] else later
+
+
 def subtract_in_two_runs(run, work: np.ndarray, S: np.ndarray) -> None:
     """``run(lo, hi, out)`` subtracts items lo .. hi - 1's share from ``out``: split the items into two runs
     of about equal ``work``, the second summed into its own matrix on a second thread (the compiled loops
     release the GIL) and subtracted at the end. Always two runs, so the sums do not depend on the machine's
     core count."""
     n = len(work)
-    cum = np.cumsum(work)
-    cut = int(np.searchsorted(cum, cum[-1] / 2)) + 1 if n else 0
+    cut = _half_cut(work)
     if cut >= n:
         run(0, n, S)
         return
@@ -316,8 +342,12 @@ class BandedBlock:
         self.starts, self.sizes, self.bw = starts, sizes, bw
         self.off = np.r_[0, np.cumsum(sizes * (bw + 1))[:-1]].astype(np.int64)
         self.L = np.empty(int(np.sum(sizes * (bw + 1))))
-        status, var = banded_factor(A.indptr, A.indices, np.ascontiguousarray(A.data, np.float64), starts, sizes,
-                                    bw, self.off, self.L)
+        data = np.ascontiguousarray(A.data, np.float64)
+        # each track's factor is its own output: two runs of tracks, work ~ size x bandwidth^2
+        status, var = blocks_in_two_runs(
+            lambda lo, hi: banded_factor(A.indptr, A.indices, data, starts[lo:hi], sizes[lo:hi], bw[lo:hi],
+                                         self.off[lo:hi], self.L),
+            sizes * (bw + 1.0) ** 2)
         if status:
             PixelBlock._singular(int(var), describe)
 
@@ -325,10 +355,11 @@ class BandedBlock:
     def build(cls, A: sp.csr_matrix, starts: np.ndarray, sizes: np.ndarray, describe=None) -> "BandedBlock | None":
         """The factors of the tracks (starts, sizes) of the sorted CSR ``A``; None when the banded work (sum of
         size x bandwidth^2) exceeds ``MAX_BANDED_WORK`` (a pathological ordering)."""
-        rows = np.concatenate([np.arange(a, a + s) for a, s in zip(starts, sizes)]) if len(starts) else \
-            np.zeros(0, np.int64)
-        first_col = A.indices[A.indptr[rows]]                      # sorted rows: the leftmost column
         blk = np.repeat(np.arange(len(sizes)), sizes)
+        # every track's rows starts[k] .. + sizes[k], in track order
+        rows = np.arange(int(np.sum(sizes)), dtype=np.int64) + np.repeat(starts - np.r_[0, np.cumsum(sizes)[:-1]],
+                                                                         sizes).astype(np.int64)
+        first_col = A.indices[A.indptr[rows]]                      # sorted rows: the leftmost column
         if np.any(first_col < starts[blk]):
             raise ValueError("BandedBlock: A couples variables of different components")
         bw = np.zeros(len(sizes), np.int64)

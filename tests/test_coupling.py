@@ -369,3 +369,45 @@ def test_two_runs_sum_every_item_once_and_split_by_work():
     S = S0.copy()
     node_schur.subtract_in_two_runs(run, work[:1], S)
     assert calls == [(0, 1)] and np.allclose(S, S0 - shares[0])
+
+
+def test_block_factors_in_two_runs_equal_one_run_and_report_the_first_singular_block():
+    """PixelBlock / BandedBlock factor their blocks in two runs on two threads (blocks_in_two_runs): the inverses
+    and banded factors equal one run's bit for bit, and of two singular blocks, one in each run, the error names
+    the first in block order (as one run would)."""
+    from mg_factor.errors import DegenerateError
+    from mg_factor.kernels import banded_factor, small_block_inverses
+    sizes = np.array([1, 3, 2, 12, 5, 1, 20, 4, 2, 9])
+    starts = np.r_[0, np.cumsum(sizes)[:-1]]
+    n = int(sizes.sum())
+    A = np.zeros((n, n))
+    for a, s in zip(starts, sizes):            # banded SPD blocks (bandwidth 2)
+        M = RNG.normal(size=(s, s)) * (np.abs(np.subtract.outer(np.arange(s), np.arange(s))) <= 2)
+        A[a:a + s, a:a + s] = M @ M.T + s * np.eye(s)
+    A = sp.csr_matrix(A)
+    blk = node_schur.PixelBlock(A, np.repeat(np.arange(len(sizes)), sizes), banded=True)
+    pat = blk.pattern
+    out = np.empty(pat.n_out)
+    assert small_block_inverses(pat.indptr64, pat.indices64, A.data, pat.starts, pat.sizes, node_schur.SMALL_BLOCK,
+                                pat.max_small, out, pat.out_off) == (0, -1)
+    assert np.array_equal(blk.small_inv.data, out)
+    bb = blk.banded
+    L = np.empty_like(bb.L)
+    assert banded_factor(A.indptr, A.indices, A.data, bb.starts, bb.sizes, bb.bw, bb.off, L) == (0, -1)
+    assert len(bb.sizes) >= 2 and np.array_equal(bb.L, L)
+    np.testing.assert_allclose(A @ blk.solve(np.ones(n)), np.ones(n), rtol=0, atol=1e-9)
+    # both runs fail: the first singular block in block order is named
+    calls = []
+
+    def run(lo, hi):
+        calls.append((lo, hi))
+        return (1, 100 + lo)
+    assert node_schur.blocks_in_two_runs(run, np.ones(6)) == (1, 100) and sorted(calls) == [(0, 3), (3, 6)]
+    assert node_schur.blocks_in_two_runs(lambda lo, hi: (0, -1) if lo == 0 else (1, 7), np.ones(6)) == (1, 7)
+    bad = A.toarray()
+    for a in (starts[1], starts[8]):          # singular blocks in the first and in the second run
+        bad[a, a] = bad[a + 1, a + 1] = 1.0
+        bad[a, a + 1] = bad[a + 1, a] = 1.0
+        bad[a, a + 2:] = bad[a + 2:, a] = bad[a + 1, a + 2:] = bad[a + 2:, a + 1] = 0.0
+    with pytest.raises(DegenerateError, match=f"variable {starts[1]}"):
+        node_schur.PixelBlock(sp.csr_matrix(bad), np.repeat(np.arange(len(sizes)), sizes), banded=True)
