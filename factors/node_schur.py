@@ -306,14 +306,19 @@ def _half_cut(work: np.ndarray) -> int:
     return int(np.searchsorted(cum, cum[-1] / 2)) + 1 if len(work) else 0
 
 
+MIN_SPLIT_WORK = 2e5
+"""Total work (multiply-adds) below which :func:`blocks_in_two_runs` does not split."""
+
+
 def blocks_in_two_runs(run, work: np.ndarray) -> tuple:
     """``run(lo, hi)`` processes items lo .. hi - 1, each writing only its own outputs and returning a
     (status, variable) pair (0 = done): the items in two runs of about equal ``work``, the second on a second
     thread (the compiled loops release the GIL). Returns the first run's failure if it has one, else the
-    second's: the item order of one run, so the same outputs and the same error."""
+    second's: the item order of one run, so the same outputs and the same error. Below ``MIN_SPLIT_WORK`` in
+    total (the data-only pass's late iterations hold a few tracks) one run: a thread costs ~0.2 ms."""
     n = len(work)
     cut = _half_cut(work)
-    if cut >= n:
+    if cut >= n or float(np.sum(work)) < MIN_SPLIT_WORK:
         return run(0, n)
     with ThreadPoolExecutor(max_workers=1) as pool:
         second = pool.submit(run, cut, n)

@@ -371,12 +371,13 @@ def test_two_runs_sum_every_item_once_and_split_by_work():
     assert calls == [(0, 1)] and np.allclose(S, S0 - shares[0])
 
 
-def test_block_factors_in_two_runs_equal_one_run_and_report_the_first_singular_block():
+def test_block_factors_in_two_runs_equal_one_run_and_report_the_first_singular_block(monkeypatch):
     """PixelBlock / BandedBlock factor their blocks in two runs on two threads (blocks_in_two_runs): the inverses
     and banded factors equal one run's bit for bit, and of two singular blocks, one in each run, the error names
     the first in block order (as one run would)."""
     from mg_factor.errors import DegenerateError
     from mg_factor.kernels import banded_factor, small_block_inverses
+    monkeypatch.setattr(node_schur, "MIN_SPLIT_WORK", 0.0)      # this tiny system in two runs too
     sizes = np.array([1, 3, 2, 12, 5, 1, 20, 4, 2, 9])
     starts = np.r_[0, np.cumsum(sizes)[:-1]]
     n = int(sizes.sum())
@@ -404,6 +405,9 @@ def test_block_factors_in_two_runs_equal_one_run_and_report_the_first_singular_b
         return (1, 100 + lo)
     assert node_schur.blocks_in_two_runs(run, np.ones(6)) == (1, 100) and sorted(calls) == [(0, 3), (3, 6)]
     assert node_schur.blocks_in_two_runs(lambda lo, hi: (0, -1) if lo == 0 else (1, 7), np.ones(6)) == (1, 7)
+    monkeypatch.setattr(node_schur, "MIN_SPLIT_WORK", 7.0)      # less work than that: one run
+    calls.clear()
+    assert node_schur.blocks_in_two_runs(run, np.ones(6)) == (1, 100) and calls == [(0, 6)]
     bad = A.toarray()
     for a in (starts[1], starts[8]):          # singular blocks in the first and in the second run
         bad[a, a] = bad[a + 1, a + 1] = 1.0
