@@ -98,7 +98,9 @@ def accumulate(terms: Sequence, n_pix: int, n_nodes: int, pattern: "SystemPatter
     The first term's products (Stage I, or Stage II in the marginals) are summed on a second thread into a
     matrix of their own, the other terms' on this one, and the two added. The refinement's terms meet only on
     the pixel diagonal, where the others add one product each (the variable's prior), so every entry is the
-    same sum in the same order as one run: bit for bit (9 views: 141 -> 129 ms per coupled step, line profile).
+    same sum in the same order as one run: bit for bit. Refinements alternating with and without it: 1.06x
+    at 5 views, 1.04x at 9 (medians of paired runs). Splitting the block inverses and banded factors the
+    same way was measured too and left out: 1.05x at 5 views but 0.95-0.98x at 9.
     """
     from mg_factor.kernels import add_products
     n = n_pix + n_nodes
@@ -238,14 +240,9 @@ class PixelBlock:
             else:
                 self.big = []
         out = np.empty(pattern.n_out)
-        data = np.ascontiguousarray(A.data, np.float64)
-        sizes = pattern.sizes
-        # each block's inverse is its own output: two runs of blocks, work ~ size^3
-        status, var = blocks_in_two_runs(
-            lambda lo, hi: small_block_inverses(pattern.indptr64, pattern.indices64, data, pattern.starts[lo:hi],
-                                                sizes[lo:hi], SMALL_BLOCK, pattern.max_small, out,
-                                                pattern.out_off[lo:hi]),
-            np.minimum(sizes, pattern.max_small) ** 3 + 1.0)
+        status, var = small_block_inverses(pattern.indptr64, pattern.indices64,
+                                           np.ascontiguousarray(A.data, np.float64), pattern.starts, pattern.sizes,
+                                           SMALL_BLOCK, pattern.max_small, out, pattern.out_off)
         if status == 2:
             raise ValueError(f"PixelBlock: A couples variables of different components (row {var})")
         if status == 1:
@@ -300,40 +297,14 @@ class PixelBlock:
             yield slice(a, a + s), cols, Bc, lu.solve(Bc.toarray())
 
 
-def _half_cut(work: np.ndarray) -> int:
-    """The item index that splits ``work`` (per item) into two runs of about equal total."""
-    cum = np.cumsum(work)
-    return int(np.searchsorted(cum, cum[-1] / 2)) + 1 if len(work) else 0
-
-
-MIN_SPLIT_WORK = 2e5
-"""Total work (multiply-adds) below which :func:`blocks_in_two_runs` does not split."""
-
-
-def blocks_in_two_runs(run, work: np.ndarray) -> tuple:
-    """``run(lo, hi)`` processes items lo .. hi - 1, each writing only its own outputs and returning a
-    (status, variable) pair (0 = done): the items in two runs of about equal ``work``, the second on a second
-    thread (the compiled loops release the GIL). Returns the first run's failure if it has one, else the
-    second's: the item order of one run, so the same outputs and the same error. Below ``MIN_SPLIT_WORK`` in
-    total (the data-only pass's late iterations hold a few tracks) one run: a thread costs ~0.2 ms."""
-    n = len(work)
-    cut = _half_cut(work)
-    if cut >= n or float(np.sum(work)) < MIN_SPLIT_WORK:
-        return run(0, n)
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        second = pool.submit(run, cut, n)
-        first = run(0, cut)
-        later = second.result()
-    return first if first[0] else later
-
-
 def subtract_in_two_runs(run, work: np.ndarray, S: np.ndarray) -> None:
     """``run(lo, hi, out)`` subtracts items lo .. hi - 1's share from ``out``: split the items into two runs
     of about equal ``work``, the second summed into its own matrix on a second thread (the compiled loops
     release the GIL) and subtracted at the end. Always two runs, so the sums do not depend on the machine's
     core count."""
     n = len(work)
-    cut = _half_cut(work)
+    cum = np.cumsum(work)
+    cut = int(np.searchsorted(cum, cum[-1] / 2)) + 1 if n else 0
     if cut >= n:
         run(0, n, S)
         return
@@ -363,12 +334,8 @@ class BandedBlock:
         self.starts, self.sizes, self.bw = starts, sizes, bw
         self.off = np.r_[0, np.cumsum(sizes * (bw + 1))[:-1]].astype(np.int64)
         self.L = np.empty(int(np.sum(sizes * (bw + 1))))
-        data = np.ascontiguousarray(A.data, np.float64)
-        # each track's factor is its own output: two runs of tracks, work ~ size x bandwidth^2
-        status, var = blocks_in_two_runs(
-            lambda lo, hi: banded_factor(A.indptr, A.indices, data, starts[lo:hi], sizes[lo:hi], bw[lo:hi],
-                                         self.off[lo:hi], self.L),
-            sizes * (bw + 1.0) ** 2)
+        status, var = banded_factor(A.indptr, A.indices, np.ascontiguousarray(A.data, np.float64), starts, sizes,
+                                    bw, self.off, self.L)
         if status:
             PixelBlock._singular(int(var), describe)
 
