@@ -140,7 +140,8 @@ def _refine_stage(result: PipelineResult, config: PipelineConfig, progress: Prog
     timings = report["timings_s"]
     # The marginals need only the graph and the estimate: they run on a second thread while the refinement
     # builds its dense maps and propagation (measured at 5 views: 0.61 -> 0.40-0.45 s for the two together;
-    # the compiled loops release the GIL). "uncertainty" is then the wall time after the refinement.
+    # the compiled loops release the GIL), and while depth_sigmas computes what needs only the estimate.
+    # "uncertainty" is then the wall time after the refinement.
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="mg-factor-marginals") as pool:
         posterior = []
 
@@ -153,7 +154,7 @@ def _refine_stage(result: PipelineResult, config: PipelineConfig, progress: Prog
             if k in rres.stats["timings_s"]:
                 timings[k] = rres.stats["timings_s"][k]
         with progress.stage("uncertainty", timings):
-            unc = depth_sigmas(rres, config.uncertainty, posterior[0].result() if posterior else None)
+            unc = depth_sigmas(rres, config.uncertainty, posterior[0] if posterior else None)
     depth_out = DepthMaps(rres.depth_refined.depth, result.depth_scaled.conf, tuple(unc.sigma_ray))
     scene_out = scene
     if config.refine.pose_sigma is not None:

@@ -80,6 +80,7 @@ mode: sigma of the region's log-scale times the pixel's depth. Pixels without a 
 from __future__ import annotations
 
 import time
+from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Optional
 
@@ -614,13 +615,22 @@ def predictive_scale(V, theta, grid, prop, prior_sigma_var: np.ndarray, data_res
     return PropagationScale(centres, k, max(slope, 0.0)), k_field
 
 
-def _coupled_sigma(result, V, sd, reverted, s02, Sig_cc) -> list:
-    """z-sigma maps of the coupled graph: variables keep their marginal; every other pixel (and a reverted
-    variable, which took the field's value) gets the predictive sigma of Z_tilde exp(c_v(p)):
-    Z* sqrt(s0^2 Var(c_v(p)) + sigma(C_hat(p))^2), the field's marginal plus the pixel's own deviation from
-    the corrected network depth under the fitted prior model."""
+@dataclass(frozen=True)
+class _EstimateParts:
+    """What the coupled graph's sigma maps take from the estimate alone, not from the marginals: the predictive
+    scales of the prior's sigma (``predictive_scale``) and, per view, the largest and smallest variable depth
+    within the propagation radius of every pixel (H*W,) with the pixels holding a variable (None without
+    propagation). ``depth_sigmas`` computes them while the marginals are still running on another thread."""
+
+    k_prop: object
+    k_field: float
+    near: Optional[tuple]
+    seconds: float
+
+
+def _estimate_parts(result, V) -> _EstimateParts:
+    t0 = time.perf_counter()
     fe = result.field
-    var_c = _field_variance_maps(fe.grid, Sig_cc)
     H, W = V.hw
     prop = getattr(result, "propagation", None)
     sig_var = np.empty(V.n_vars)
@@ -628,6 +638,35 @@ def _coupled_sigma(result, V, sd, reverted, s02, Sig_cc) -> list:
         sel = V.view_of_var == v
         sig_var[sel] = np.asarray(ps, np.float64).reshape(-1)[V.pix_of_var[sel]]
     k_prop, k_field = predictive_scale(V, result.theta, fe.grid, prop, sig_var, fe.data_residual)
+    near = None
+    if prop is not None:
+        R = prop.radius_px
+        ker = np.ones((2 * R + 1, 2 * R + 1), np.uint8)
+        near = []
+        for v in range(len(fe.prior_sigma)):
+            sel = V.view_of_var == v
+            zmax = np.zeros(H * W, np.float32)
+            zmin = np.full(H * W, np.inf, np.float32)
+            zmax[V.pix_of_var[sel]] = result.theta[:V.n_vars][sel]
+            zmin[V.pix_of_var[sel]] = result.theta[:V.n_vars][sel]
+            zmax = cv2.dilate(zmax.reshape(H, W), ker).reshape(-1)
+            zmin = cv2.erode(zmin.reshape(H, W), ker, borderValue=np.inf).reshape(-1)
+            has = np.zeros(H * W, bool)
+            has[V.pix_of_var[sel]] = True
+            near.append((zmax, zmin, has))
+        near = tuple(near)
+    return _EstimateParts(k_prop, k_field, near, time.perf_counter() - t0)
+
+
+def _coupled_sigma(result, V, sd, reverted, s02, Sig_cc, parts: _EstimateParts) -> list:
+    """z-sigma maps of the coupled graph: variables keep their marginal; every other pixel (and a reverted
+    variable, which took the field's value) gets the predictive sigma of Z_tilde exp(c_v(p)):
+    Z* sqrt(s0^2 Var(c_v(p)) + sigma(C_hat(p))^2), the field's marginal plus the pixel's own deviation from
+    the corrected network depth under the fitted prior model."""
+    fe = result.field
+    var_c = _field_variance_maps(fe.grid, Sig_cc)
+    prop = getattr(result, "propagation", None)
+    k_prop, k_field = parts.k_prop, parts.k_field
     out = []
     for v, (vc, ps) in enumerate(zip(var_c, fe.prior_sigma)):
         z = np.asarray(result.depth_refined.depth[v], np.float64)
@@ -642,24 +681,14 @@ def _coupled_sigma(result, V, sd, reverted, s02, Sig_cc) -> list:
             # ~0) sits at a depth edge or is a flying pixel (measured on seed 0: 18-24 mm median error against
             # ~1 mm for propagated pixels). Its true depth may be either side's, so 2 sigma spans the farthest
             # nearby variable depth: sigma >= max |Z - Z_var| / 2 over the variables within the radius.
-            R = prop.radius_px
-            sel = V.view_of_var == v
-            zmax = np.zeros(H * W, np.float32)
-            zmin = np.full(H * W, np.inf, np.float32)
-            zmax[V.pix_of_var[sel]] = result.theta[:V.n_vars][sel]
-            zmin[V.pix_of_var[sel]] = result.theta[:V.n_vars][sel]
-            ker = np.ones((2 * R + 1, 2 * R + 1), np.uint8)
-            zmax = cv2.dilate(zmax.reshape(H, W), ker).reshape(-1)
-            zmin = cv2.erode(zmin.reshape(H, W), ker, borderValue=np.inf).reshape(-1)
-            has = np.zeros(H * W, bool)
-            has[V.pix_of_var[sel]] = True
+            zmax, zmin, has = parts.near[v]
             edge = (zmax > 0) & ~has & ~np.asarray(prop.mask[v], bool).reshape(-1) & (sig > 0)
             zf = z.reshape(-1)[edge]
             spread = np.maximum(np.abs(zmax[edge] - zf), np.abs(zf - zmin[edge]))
             sig[edge] = np.maximum(sig[edge], 0.5 * spread)
         s = np.flatnonzero((V.view_of_var == v) & ~reverted)
         sig[V.pix_of_var[s]] = sd[s]
-        out.append(sig.reshape(H, W))
+        out.append(sig.reshape(V.hw))
     return out
 
 
@@ -720,15 +749,20 @@ def marginal_posterior(graph, theta: np.ndarray, poses, config: UncertaintyConfi
 
 
 def depth_sigmas(result, config: UncertaintyConfig = UncertaintyConfig(),
-                 posterior: Optional[Posterior] = None) -> DepthUncertainty:
+                 posterior: "Posterior | Future | None" = None) -> DepthUncertainty:
     """Marginal sigma of every depth variable of a ``RefineResult`` (see module docstring); ``posterior``:
-    its :func:`marginal_posterior`, when already computed (at the result's estimate)."""
+    its :func:`marginal_posterior`, when already computed (at the result's estimate), or a ``Future`` of it
+    (computed on another thread): what needs only the estimate is computed before waiting for it."""
     graph, theta = result.graph, result.theta
     if graph is None or theta is None:
         raise DegenerateError("depth_sigmas: the RefineResult carries no graph (was it built by refine_depths?)")
-    t0 = time.perf_counter()
-    poses = list(result.T_world_cam_refined)
     V = graph.vars
+    coupled = getattr(result, "field", None) is not None
+    parts = _estimate_parts(result, V) if coupled else None
+    if isinstance(posterior, Future):
+        posterior = posterior.result()
+    t0 = time.perf_counter() - (parts.seconds if coupled else 0.0)   # the time spent waiting is not counted
+    poses = list(result.T_world_cam_refined)
     reverted = getattr(result, "reverted", None)
     if reverted is not None and not V.log_scale:
         reverted = np.asarray(reverted, bool)
@@ -774,8 +808,8 @@ def depth_sigmas(result, config: UncertaintyConfig = UncertaintyConfig(),
                 cov_world[var_i] = J[n_] @ C @ J[n_].T * s02
     sd = np.sqrt(np.maximum(var, 0))
     rel_err = None
-    if getattr(result, "field", None) is not None:
-        sig_z = _coupled_sigma(result, V, sd, reverted, s02, Sig_cc)
+    if coupled:
+        sig_z = _coupled_sigma(result, V, sd, reverted, s02, Sig_cc, parts)
         if reverted.any():
             for v in range(len(sig_z)):
                 s = np.flatnonzero((V.view_of_var == v) & reverted)
@@ -786,7 +820,7 @@ def depth_sigmas(result, config: UncertaintyConfig = UncertaintyConfig(),
     if rel_err is not None and reverted.any():
         sd[reverted] = _reverted_sigma(V, rel_err, reverted)
         var = np.where(reverted, sd ** 2, var)
-    if getattr(result, "field", None) is not None:
+    if coupled:
         pass
     elif V.log_scale:
         scale_sig = V.var_maps(sd, 0.0)
