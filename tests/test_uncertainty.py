@@ -70,15 +70,18 @@ def test_free_pose_world_covariance(case):
 @pytest.mark.parametrize("cfg", [RefineConfig(), RefineConfig(pose_sigma=(0.005, 0.005))])
 def test_posterior_from_the_estimate_hook_gives_the_same_sigmas(case, cfg):
     """The pipeline's split: the marginals computed from ``on_estimate`` (the final estimate, before the dense
-    maps exist) give depth_sigmas bit for bit the sigmas it computes itself; a posterior of another
-    estimate is refused."""
+    maps exist), passed as they are or as the Future of another thread, give depth_sigmas bit for bit the
+    sigmas it computes itself; a posterior of another estimate is refused."""
+    from concurrent.futures import ThreadPoolExecutor
     scene, dz, m = case
     seen = []
     r = refine_depths(scene, dz, m, cfg, on_estimate=lambda g, th, P: seen.append(marginal_posterior(g, th, P)))
     assert len(seen) == 1 and seen[0].theta is r.theta
     a, b = depth_sigmas(r), depth_sigmas(r, posterior=seen[0])
-    for x, y in zip(a.sigma_depth + a.sigma_ray, b.sigma_depth + b.sigma_ray):
-        assert np.array_equal(x, y) and np.any(x > 0)
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        c = depth_sigmas(r, posterior=pool.submit(marginal_posterior, r.graph, r.theta, list(r.T_world_cam_refined)))
+    for x, y, z in zip(a.sigma_depth + a.sigma_ray, b.sigma_depth + b.sigma_ray, c.sigma_depth + c.sigma_ray):
+        assert np.array_equal(x, y) and np.array_equal(x, z) and np.any(x > 0)
     assert a.variance_factor == b.variance_factor and np.array_equal(a.var_theta, b.var_theta)
     if cfg.pose_sigma is not None:
         assert np.array_equal(a.cov_world, b.cov_world)
