@@ -159,7 +159,8 @@ class BlockPattern:
         starts, sizes = _runs(component)
         self.starts, self.sizes = starts.astype(np.int64), sizes.astype(np.int64)
         self.max_small = MAX_DENSE_COMPONENT if max_small is None else int(max_small)
-        self.big = [(int(a), int(b)) for a, b in zip(starts, sizes) if b > self.max_small]
+        big = self.sizes > self.max_small
+        self.big = list(zip(self.starts[big].tolist(), self.sizes[big].tolist()))
         small = self.sizes <= self.max_small
         sq = np.where(small, self.sizes ** 2, 0)
         self.out_off = np.r_[0, np.cumsum(sq)[:-1]].astype(np.int64) if len(sq) else np.zeros(0, np.int64)
