@@ -629,6 +629,7 @@ class _EstimateParts:
 
 
 def _estimate_parts(result, V) -> _EstimateParts:
+    """The :class:`_EstimateParts` of a coupled ``RefineResult``."""
     t0 = time.perf_counter()
     fe = result.field
     H, W = V.hw
