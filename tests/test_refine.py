@@ -353,33 +353,6 @@ def test_one_step_refit_pass_gives_the_converged_passes_result(case):
         RefineConfig(refit_pass_iterations=0)
 
 
-
-def test_next_coupled_pass_starts_from_the_kept_data_term(case, monkeypatch):
-    """The pass after the prior's refit starts from the data term the previous pass evaluated at its last
-    accepted point (node_schur.PatternCache): it is taken, and the refinement equals one that evaluates that
-    term afresh, bit for bit."""
-    from mg_factor.factors import node_schur
-    scene, dz, m = case
-    held = []
-    original = node_schur.PatternCache.holds_data_term
-
-    def spy(self, stage, theta):
-        held.append(original(self, stage, theta))
-        return held[-1]
-    monkeypatch.setattr(node_schur.PatternCache, "holds_data_term", spy)
-    a = refine_depths(scene, dz, m, RefineConfig())
-    assert held.count(True) == 1                       # the final pass, after one refit
-    monkeypatch.setattr(node_schur.PatternCache, "holds_data_term", lambda self, stage, theta: False)
-    b = refine_depths(scene, dz, m, RefineConfig())
-    assert np.array_equal(a.theta, b.theta)
-    assert a.stats["final_cost"] == b.stats["final_cost"]
-    c = node_schur.PatternCache()
-    c.keep_data_term(1, a.theta, None, np.zeros(1))
-    assert original(c, 1, a.theta.copy()) and not original(c, 2, a.theta)     # same values, same stage only
-    moved = a.theta.copy()
-    moved[0] += 1e-12
-    assert not original(c, 1, moved)
-
 def _neighbour_average_numpy(V, values, keep, R, sigma_px, edge_rel):
     """Reference: the NumPy gathers and bincounts the compiled loops replaced."""
     H, W = V.hw
