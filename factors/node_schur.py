@@ -500,23 +500,10 @@ def _eliminate(graph, K: int):
 @dataclass
 class PatternCache:
     """Sparsity patterns reused across the LM iterations of one coupled solve (the terms' variables and
-    so the structure of ``A`` do not change between iterations), and the data term at the last accepted
-    point, which the next coupled pass of the same refinement starts from (the prior's refit changes only
-    the prior: 9 views, one Stage I evaluation of ~50 ms saved)."""
+    so the structure of ``A`` do not change between iterations)."""
 
     system: "SystemPattern | None" = None
     block: "BlockPattern | None" = None
-    data_term: Optional[tuple] = None
-    """(ResidualTerm, cost per row) of the stage's data term at ``_data_at`` (all rows, with Jacobians)."""
-    _data_at: Optional[tuple] = None
-
-    def keep_data_term(self, stage: int, theta: np.ndarray, term, cost: np.ndarray) -> None:
-        """Remember the data term evaluated at ``theta`` (the coupled graph's poses are fixed)."""
-        self.data_term, self._data_at = (term, cost), (int(stage), theta.copy())
-
-    def holds_data_term(self, stage: int, theta: np.ndarray) -> bool:
-        return (self._data_at is not None and self._data_at[0] == stage
-                and np.array_equal(self._data_at[1], theta))
 
     def system_pattern(self, terms: Sequence, n_pix: int, n_nodes: int) -> SystemPattern:
         if self.system is None or not self.system.matches(terms):

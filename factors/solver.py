@@ -461,12 +461,6 @@ class LMSettings:
 
 def _terms_and_costs(graph: RefinementGraph, stage: int, theta, poses, jac=True, rows=None, prior_rows=None):
     term, cost, _ = (graph.stage1 if stage == 1 else graph.stage2)(theta, poses, jac, rows)
-    return _with_priors(graph, term, cost, theta, jac, prior_rows)
-
-
-def _with_priors(graph: RefinementGraph, term, cost, theta, jac=True, prior_rows=None):
-    """The stage's evaluated data term (``term``, ``cost``) followed by the graph's prior terms at theta:
-    (terms, cost per entry, owner variable per entry)."""
     terms, costs, owners = [term], [cost], [term.var[:, 0]]
     pts, pc, pown = graph.prior_terms(theta, jac)
     if pts and prior_rows is not None and graph.coupling is None:
@@ -636,9 +630,6 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
         _, pc, pown = graph.prior_terms(theta, False)
         terms_here, cost = None, np.concatenate([stage_cost, pc])
         owner = np.concatenate([owner_blocks, pown]).astype(np.int64)
-    elif keep_terms and patterns is not None and patterns.holds_data_term(stage, theta):
-        # the previous coupled pass ended here: its data term is this pass's (only the prior changed)
-        terms_here, cost, owner = _with_priors(graph, *patterns.data_term, theta, settings.max_iterations > 0)
     else:
         terms_here, cost, owner = _terms_and_costs(graph, stage, theta, poses,
                                                    jac=keep_terms and settings.max_iterations > 0)
@@ -696,7 +687,6 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
         theta[acc_v] = new_theta[acc_v]
         if keep_terms and accept[0]:
             terms_here = nterms
-            patterns.keep_data_term(stage, theta, nterms[0], ncost[:len(nterms[0].weight)])
         if graph.free_poses and accept[0]:
             poses, priors = new_poses, npriors
             theta, poses, pc_new = graph.align_gauge(theta, poses, stage)
