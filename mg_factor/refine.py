@@ -645,8 +645,9 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
         if not seen.all():
             theta2 = np.where(seen, theta2, V.theta0)
             reverted = ~seen
+    same_poses = all(np.array_equal(a, b) for a, b in zip(poses2, poses1))
     if config.mode == "pixel" and (config.revert_inconsistent or config.propagate_px > 0):
-        same = np.array_equal(theta2, theta1) and all(np.array_equal(a, b) for a, b in zip(poses2, poses1))
+        same = same_poses and np.array_equal(theta2, theta1)
         # Stage II off (the default): its errors are those computed for the Stage I summary
         e2 = errors1.e2 if same else graph.stage2(theta2, poses2, jac=False)[2]
         worst = np.zeros(V.n_vars)
@@ -665,7 +666,6 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
         theta2[:V.n_vars] = np.where(bad, back, theta2[:V.n_vars])
         n_reverted = int(bad.sum())
         reverted = bad
-    same_poses = all(np.array_equal(a, b) for a, b in zip(poses2, poses1))
     errors2 = _errors(graph, theta2, poses2, errors1 if same_poses and
                       np.array_equal(theta2[V.n_vars:], theta1[V.n_vars:]) else None)
     stats["after_stage2"], e3 = errors2.summary, errors2.e3

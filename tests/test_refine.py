@@ -353,6 +353,32 @@ def test_one_step_refit_pass_gives_the_converged_passes_result(case):
         RefineConfig(refit_pass_iterations=0)
 
 
+def test_errors_and_stage2_cost_reused_from_an_earlier_evaluation(case):
+    """refine._errors with an earlier evaluation recomputes only the rows of changed per-pixel variables and
+    equals a full evaluation bit for bit; Stage II without iterations given that evaluation's cost reports the
+    same cost as evaluating it itself (the coupled MAP graph of the default refinement)."""
+    from mg_factor.factors import solver as fs
+    from mg_factor.refine import _errors
+    scene, dz, m = case
+    r = refine_depths(scene, dz, m, RefineConfig())
+    graph, poses = r.graph, list(r.T_world_cam_refined)
+    V = graph.vars
+    before = _errors(graph, r.theta, poses)
+    theta = r.theta.copy()
+    moved = np.random.default_rng(5).choice(V.n_vars, 40, replace=False)
+    theta[moved] *= 1.003
+    part, full = _errors(graph, theta, poses, before), _errors(graph, theta, poses)
+    assert np.array_equal(part.e2, full.e2) and np.array_equal(part.e3, full.e3)
+    assert np.array_equal(part.cost2, full.cost2) and not np.array_equal(part.e3, before.e3)
+    nodes = theta.copy()
+    nodes[V.n_vars] += 1e-3
+    with pytest.raises(ValueError, match="only per-pixel variables"):
+        _errors(graph, nodes, poses, before)
+    settings = fs.LMSettings(0)
+    a = fs.levenberg_marquardt(graph, 2, theta, poses, settings, np.arange(V.n_vars))[2]
+    b = fs.levenberg_marquardt(graph, 2, theta, poses, settings, np.arange(V.n_vars), stage_cost=full.cost2)[2]
+    assert a.cost_initial == b.cost_initial == b.cost_final and a.cost_initial > 0
+
 def _neighbour_average_numpy(V, values, keep, R, sigma_px, edge_rel):
     """Reference: the NumPy gathers and bincounts the compiled loops replaced."""
     H, W = V.hw
