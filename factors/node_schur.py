@@ -23,7 +23,7 @@ from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import gtsam
 import numpy as np
@@ -90,6 +90,19 @@ class SystemPattern:
                                                 for a, b in zip(v, self.vars))
 
 
+def _whitened(t):
+    """(sqrt(w) J, sqrt(w) r) of a ``linear.ResidualTerm``."""
+    sw = np.sqrt(t.weight)
+    return t.lin.J_theta * sw[:, None, None], t.lin.r * sw[:, None]
+
+
+def _add_gradient(grad: np.ndarray, t, Jt: np.ndarray, rw: np.ndarray) -> None:
+    """grad += J^T W r of term ``t`` from its whitened Jacobian and residual."""
+    g = np.einsum("nma,nm->na", Jt, rw)
+    has = t.var >= 0
+    grad += np.bincount(t.var[has], g[has], minlength=len(grad))
+
+
 def accumulate(terms: Sequence, n_pix: int, n_nodes: int, pattern: "SystemPattern | None" = None) -> CoupledSystem:
     """Sum J^T W J and J^T W r of ``terms`` (``linear.ResidualTerm``; var indices into [d, c], -1 = none).
 
@@ -112,13 +125,9 @@ def accumulate(terms: Sequence, n_pix: int, n_nodes: int, pattern: "SystemPatter
     h_first, first = None, None
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="mg-factor-products") as pool:
         for t, var, start in zip((t for t in terms if len(t.weight)), pattern.vars, pattern.starts):
-            sw = np.sqrt(t.weight)
-            Jt = t.lin.J_theta * sw[:, None, None]
-            rw = t.lin.r * sw[:, None]
+            Jt, rw = _whitened(t)
             f += float(np.sum(rw * rw))
-            g = np.einsum("nma,nm->na", Jt, rw)
-            has = t.var >= 0
-            grad += np.bincount(t.var[has], g[has], minlength=n)
+            _add_gradient(grad, t, Jt, rw)
             Jt = np.ascontiguousarray(Jt, np.float64)
             if first is None:
                 h_first = np.zeros(pattern.nnz)
@@ -498,12 +507,31 @@ def _eliminate(graph, K: int):
 
 
 @dataclass
+class StepFactors:
+    """The factors of one damped coupled system, kept by :func:`solve` for further right-hand sides: the pixel
+    block's factors, ``B``, and a solve with the node system ``S`` (GTSAM's Bayes net: ``R^-T`` then ``R^-1``
+    by back-substitution, 1 ms at 9 views against ~70 ms to eliminate ``S`` again)."""
+
+    blk: "PixelBlock"
+    B: sp.csr_matrix
+    node_solve: Callable[[np.ndarray], np.ndarray]
+
+    def solve(self, g_d: np.ndarray, g_c: np.ndarray):
+        """(dd, dc) with this system's matrix and the right-hand side (g_d, g_c)."""
+        y = self.blk.solve(g_d)
+        dc = self.node_solve(g_c - self.B.T @ y)
+        return self.blk.solve(g_d - self.B @ dc), dc
+
+
+@dataclass
 class PatternCache:
     """Sparsity patterns reused across the LM iterations of one coupled solve (the terms' variables and
-    so the structure of ``A`` do not change between iterations)."""
+    so the structure of ``A`` do not change between iterations), and the last step's factors
+    (``last_step``, set by :func:`solve`)."""
 
     system: "SystemPattern | None" = None
     block: "BlockPattern | None" = None
+    last_step: "StepFactors | None" = None
 
     def system_pattern(self, terms: Sequence, n_pix: int, n_nodes: int) -> SystemPattern:
         if self.system is None or not self.system.matches(terms):
@@ -564,13 +592,38 @@ def solve(system: CoupledSystem, component: np.ndarray, lam_d, lam_c, dim: Optio
     y = blk.solve(system.g_d)                                   # A^-1 g_d
     rhs = system.g_c - system.B.T @ y
     if solver == "scipy":
-        dc = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S), rhs)
+        cho = scipy.linalg.cho_factor(S)
+        dc = scipy.linalg.cho_solve(cho, rhs)
+        node_solve = lambda b: scipy.linalg.cho_solve(cho, b)          # noqa: E731
     else:
-        graph, K, _ = _node_graph(S, rhs, dim)
-        vv = _eliminate(graph, K).optimize()
-        dc = vv.vector(list(range(K))).ravel()[:len(rhs)]
+        graph, K, kd = _node_graph(S, rhs, dim)
+        bn = _eliminate(graph, K)
+        dc = bn.optimize().vector(list(range(K))).ravel()[:len(rhs)]
+        node_solve = lambda b: _bayes_net_solve(bn, b, K, kd)            # noqa: E731
     dd = blk.solve(system.g_d - system.B @ dc)
+    cache.last_step = StepFactors(blk, system.B, node_solve)
     return dd, dc
+
+
+def _bayes_net_solve(bn: gtsam.GaussianBayesNet, b: np.ndarray, K: int, dim: int) -> np.ndarray:
+    """S^-1 b from the Bayes net of S = R^T R over keys 0..K-1 of ``dim`` entries (b zero-padded)."""
+    bp = np.zeros(K * dim)
+    bp[:len(b)] = b
+    vv = gtsam.VectorValues()
+    for k in range(K):
+        vv.insert(k, bp[k * dim:(k + 1) * dim])
+    x = bn.backSubstitute(bn.backSubstituteTranspose(vv))
+    return x.vector(list(range(K))).ravel()[:len(b)]
+
+
+def gradient(terms: Sequence, n_pix: int, n_nodes: int):
+    """-J^T W r of ``terms`` split as (g_d (n_pix,), g_c (n_nodes,)): the right-hand side of
+    :func:`accumulate` without the Hessian."""
+    grad = np.zeros(n_pix + n_nodes)
+    for t in terms:
+        if len(t.weight):
+            _add_gradient(grad, t, *_whitened(t))
+    return -grad[:n_pix], -grad[n_pix:]
 
 
 def _row_quadratic_forms(X: sp.csr_matrix, Sig: np.ndarray) -> np.ndarray:

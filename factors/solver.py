@@ -56,6 +56,8 @@ class StageReport:
     n_factors_gtsam: int = 0
     held_without_information: int = 0
     """Data-only graph: most variables held in one iteration because no factor with non-zero weight saw them."""
+    chord_steps: int = 0
+    """Coupled graph: accepted steps on the last factored system (``LMSettings.chord_steps``)."""
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -454,6 +456,14 @@ class LMSettings:
     exceeds this (relative to the Hessian diagonal: the step is then ~1e-10 of a Gauss-Newton step) no
     descent step exists at machine precision and the group counts as converged (GTSAM's
     ``lambdaUpperBound`` plays the same role)."""
+    chord_steps: bool = True
+    """Coupled graph: after an accepted step, the next one reuses the last factored system with the new
+    gradient (a chord step of Newton's method: no new Hessian, no new elimination), accepted like any LM step
+    if it lowers the cost. Chord steps go on while each lowers the cost by less than a quarter of what the
+    step before it did (the stale Hessian still contracts fast: then the decreases left after it sum to under
+    a third of its own), and only such a step may end the solve by the convergence tests. A chord step that
+    raises the cost, or contracts slower, is followed by a step on a new linearisation, with the damping
+    unchanged."""
     pose_freeze_tol: float = 1e-3
     """Free poses, Stage II: once an accepted pose step is below this many prior sigmas (every tangent
     coordinate), the poses are held and the remaining depth iterations run per variable (fixed-pose path)."""
@@ -596,6 +606,15 @@ def _block_step(graph, terms, act_var, pack_comp, lam, groups, priors, solver, r
     return dx, dp
 
 
+def coupled_pattern(graph: RefinementGraph, poses: list) -> node_schur.SystemPattern:
+    """Sparsity pattern of the coupled graph's Stage I system (``node_schur.SystemPattern``). It depends only
+    on which variables the terms touch, not on theta or the prior's sigma, so it can be built before the
+    estimate it will be used at (the refinement builds it beside the data-only pass)."""
+    theta = np.r_[graph.vars.theta0, np.zeros(graph.coupling.n_nodes)]
+    terms, _, _ = _terms_and_costs(graph, 1, theta, poses, jac=False)
+    return node_schur.SystemPattern(terms, graph.vars.n_vars, graph.coupling.n_nodes)
+
+
 def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, poses: list,
                         settings: LMSettings, groups: Optional[np.ndarray], solver: str = "gtsam",
                         log=None, patterns: Optional[node_schur.PatternCache] = None,
@@ -642,6 +661,7 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
     it = 0
     schur = graph.free_poses and stage == 2 and solver == "gtsam"
     patterns = patterns if patterns is not None else node_schur.PatternCache()  # reused across iterations
+    chord, last_dec = False, np.inf       # coupled graph: whether this step reuses the last factors
     for it in range(1, settings.max_iterations + 1):
         act_var = active[groups]
         rows = active[groups[owner_blocks]]
@@ -651,10 +671,13 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
             # Coupled graph: the per-pixel depths eliminate onto the field nodes in closed form, GTSAM
             # eliminates the node system (factors.node_schur)
             ts = time.perf_counter()
-            pat = patterns.system_pattern(terms, V.n_vars, graph.coupling.n_nodes)
-            system = node_schur.accumulate(terms, V.n_vars, graph.coupling.n_nodes, pat)
-            dd, dc = node_schur.solve(system, V.component, lam[groups][:V.n_vars], float(lam[0]),
-                                      describe=graph.describe_var, cache=patterns, solver=solver)
+            if chord:
+                dd, dc = patterns.last_step.solve(*node_schur.gradient(terms, V.n_vars, graph.coupling.n_nodes))
+            else:
+                pat = patterns.system_pattern(terms, V.n_vars, graph.coupling.n_nodes)
+                system = node_schur.accumulate(terms, V.n_vars, graph.coupling.n_nodes, pat)
+                dd, dc = node_schur.solve(system, V.component, lam[groups][:V.n_vars], float(lam[0]),
+                                          describe=graph.describe_var, cache=patterns, solver=solver)
             dx, dp = np.r_[dd, dc], np.zeros((0, 6))
             rep.seconds_linear_solve += time.perf_counter() - ts
         elif schur:
@@ -696,7 +719,15 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
             pose_step = float(np.max(np.abs(dp) / graph.pose_sigma_vector)) if len(dp) else 0.0
         gcost = np.where(accept, ngcost, gcost)
         done = accept & ((rel_dec < settings.rel_cost_tol) | (step < settings.rel_step_tol))
-        lam = np.where(accept, np.maximum(lam / 10.0, 1e-12), lam * 10.0)
+        if not chord:                     # a chord step used the last step's damping: it keeps it
+            lam = np.where(accept, np.maximum(lam / 10.0, 1e-12), lam * 10.0)
+        if graph.coupling is not None and settings.chord_steps:
+            # one group; a chord step that contracted too slowly cannot say the solve has converged
+            fast = bool(accept[0]) and (not chord or rel_dec[0] < 0.25 * last_dec)
+            rep.chord_steps += int(chord and accept[0])
+            if chord and not fast:
+                done[:] = False
+            chord, last_dec = fast, (float(rel_dec[0]) if accept[0] else last_dec)
         # A rejected group is never stopped for that: it retries with 10x the damping. It stops only on
         # an accepted step that converged, or when no descent step exists even at lambda_max.
         done |= active & (lam > settings.lambda_max)

@@ -575,13 +575,22 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
     graph1 = graph if not graph.free_poses else fsolver.RefinementGraph(
         scene, graph.obs, V, config.delta_3d_m, config.delta_2d_px, None, config.log_scale_prior_sigma, config.key_dim,
         config.kernel_3d)
-    # the errors at the start are only reported: evaluated (read-only on the graph) beside the data-only pass
+    coupled = (config.mode == "pixel" and config.log_depth_prior and config.coupling == "grid"
+               and not graph.free_poses)
+    grid, field_est, patterns = None, None, PatternCache()
+    if coupled:
+        grid = CorrectionGrid(len(scene), scene.hw, config.grid_spacing_px, V.n_vars,
+                              config.grid_smooth_sigma, config.grid_node_sigma)
+        idx, w = grid.weights(V.view_of_var, V.pix_of_var)
+        cprior = CoupledLogDepthPrior(np.log(V.theta0), np.ones(V.n_vars), config.prior_huber_k, idx, w)
+    # Read-only on the graph, beside the data-only pass: the errors at the start (only reported) and the
+    # coupled passes' sparsity pattern (it depends on which variables the terms touch, not on their values)
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="mg-factor-summary") as bg:
         before = bg.submit(_errors, graph, theta.copy(), [T.copy() for T in poses])
+        pattern = bg.submit(fsolver.coupled_pattern, graph1.with_coupling(grid, cprior), poses) if coupled else None
         theta1, poses1, rep1 = fsolver.levenberg_marquardt(graph1, 1, theta, poses, settings1, V.component,
                                                            config.solver)
     stats["before"] = before.result().summary
-    grid, field_est = None, None
     if config.mode == "pixel" and config.log_depth_prior:
         # MAP with the front end's depth: sigma(C_hat) is fitted to the data-only solution (every variable
         # the triangulation of its matches), then Stage I continues with the prior, and Stage II has it too.
@@ -589,16 +598,13 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
         s1, s2 = _unit_variances(graph, theta1, poses1)
         stats["prior_model"] = {**model.as_dict(), "s0_stage1_m": float(np.sqrt(s1)), "s0_stage2_px": float(np.sqrt(s2))}
         passes = []
-        if config.coupling == "grid" and not graph.free_poses:
+        if coupled:
             # Coupling within a view: the prior points at Z_tilde exp(c_v(p)) with a smooth field c_v per view
             # (factors.coupling); after each solve sigma(C_hat) is refitted to the data-only residuals
             # around the field (the pixel's own deviation from it), then Stage I is solved again.
-            grid = CorrectionGrid(len(scene), scene.hw, config.grid_spacing_px, V.n_vars,
-                                  config.grid_smooth_sigma, config.grid_node_sigma)
-            idx, w = grid.weights(V.view_of_var, V.pix_of_var)
-            cprior = CoupledLogDepthPrior(np.log(V.theta0), prior.sigma, config.prior_huber_k, idx, w)
+            cprior = cprior.with_sigma(prior.sigma)
             theta_data = theta1
-            patterns = PatternCache()   # one sparsity structure for every coupled pass
+            patterns.system = pattern.result()   # one sparsity structure for every coupled pass
             theta1 = np.r_[theta1, np.zeros(grid.n_nodes)]
             for refit in range(1 + config.prior_refits):
                 if refit:
@@ -629,6 +635,7 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
             rep1.iterations += rep1b.iterations
             rep1.cost_final, rep1.seconds = rep1b.cost_final, rep1.seconds + rep1b.seconds
             rep1.seconds_linear_solve += rep1b.seconds_linear_solve
+            rep1.chord_steps += rep1b.chord_steps
     errors1 = _errors(graph, theta1, poses1)
     stats["after_stage1"] = errors1.summary
     progress.log(f"refine stage I: {rep1.iterations} iterations, cost {rep1.cost_initial:.4g} -> {rep1.cost_final:.4g}")

@@ -114,6 +114,28 @@ def test_node_schur_step_equals_the_dense_solve():
     assert np.allclose(np.r_[dd, dc], x, rtol=1e-8, atol=1e-10)
 
 
+@pytest.mark.parametrize("solver", ["gtsam", "scipy"])
+def test_kept_step_factors_solve_the_same_system_for_a_new_right_hand_side(solver):
+    """``solve`` keeps the damped system's factors (``PatternCache.last_step``); a solve with them for another
+    right-hand side (a chord step) equals the dense solve of the damped matrix, and ``gradient`` is
+    ``accumulate``'s right-hand side."""
+    sysm, comp, H, g = _random_coupled_system()
+    n = len(comp)
+    lam = np.full(n, 0.3)
+    cache = node_schur.PatternCache()
+    node_schur.solve(sysm, comp, lam, 0.1, dim=5, min_diag=0.0, cache=cache, solver=solver)
+    Hd = H.copy()
+    Hd[np.diag_indices_from(Hd)] *= 1.0 + np.r_[lam, np.full(len(H) - n, 0.1)]
+    g2 = RNG.normal(size=len(H))
+    dd, dc = cache.last_step.solve(g2[:n], g2[n:])
+    assert np.allclose(np.r_[dd, dc], np.linalg.solve(Hd, g2), rtol=1e-8, atol=1e-10)
+    terms = [ResidualTerm(Linearized(RNG.normal(size=(30, 2)), RNG.normal(size=(30, 2, 3))), RNG.uniform(0, 2, 30),
+                          RNG.integers(-1, n + 12, (30, 3)))]
+    full = node_schur.accumulate(terms, n, 12)
+    g_d, g_c = node_schur.gradient(terms, n, 12)
+    assert np.array_equal(g_d, full.g_d) and np.array_equal(g_c, full.g_c)
+
+
 def test_compiled_schur_complement_equals_scipys_products_and_the_dense_one():
     sysm, comp, H, g = _random_coupled_system()
     n = len(comp)

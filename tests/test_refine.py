@@ -198,6 +198,63 @@ def test_lm_matches_gtsam_levenberg_marquardt_on_customfactors(stage, with_prior
     assert rep.cost_final < rep.cost_initial
 
 
+def test_coupled_lm_with_chord_steps_matches_gtsam_levenberg_marquardt_on_customfactors():
+    """The coupled graph (Stage I, the robust coupled log-depth prior, the field's smoothness and node priors),
+    solved by our LM with chord steps (``LMSettings.chord_steps``: steps on the last factored system), reaches
+    the optimum of GTSAM's LevenbergMarquardtOptimizer over the CustomFactor / GTSAM-factor versions: relative
+    cost within 1e-6, every depth within 0.1 mm, every node within 1e-5 in log depth."""
+    import gtsam
+
+    from mg_factor.factors import solver as fs
+    from mg_factor.factors.coupling import CorrectionGrid, CoupledLogDepthPrior, make_coupled_prior_factor
+    from mg_factor.refine import build_graph
+    scene = fx.make_plane_scene(3, H=20, W=28, seed=7)
+    Z = fx.perturb_depth(scene, smooth_rel=0.02, pixel_rel=0.003, seed=8)
+    m = fx.exact_correspondences(scene, stride=4, noise_px=0.3, outlier_share=0.08, seed=9)
+    dz = DepthMaps(tuple(Z), tuple(np.ones_like(z) for z in Z))
+    graph, _ = build_graph(scene, dz, m, RefineConfig(log_depth_prior=False))
+    V = graph.vars
+    grid = CorrectionGrid(len(scene), scene.hw, 8.0, V.n_vars, smooth_sigma=0.005, node_sigma=0.2)
+    idx, w = grid.weights(V.view_of_var, V.pix_of_var)
+    sig = np.random.default_rng(3).uniform(0.002, 0.02, V.n_vars)
+    coupled = graph.with_coupling(grid, CoupledLogDepthPrior(np.log(V.theta0), sig, 2.0, idx, w))
+    n = V.n_vars + grid.n_nodes
+    nfg = _customfactor_graph(graph, 1)
+    for k in range(V.n_vars):
+        nfg.add(make_coupled_prior_factor([k, *idx[k]], V.theta0[k], w[k], sig[k], 2.0))
+    smooth = gtsam.noiseModel.Isotropic.Sigma(1, grid.smooth_sigma)
+    for a, b in zip(grid.edge_a, grid.edge_b):
+        nfg.add(gtsam.BetweenFactorVector(int(a), int(b), np.zeros(1), smooth))
+    node = gtsam.noiseModel.Isotropic.Sigma(1, grid.node_sigma)
+    for k in range(V.n_vars, n):
+        nfg.add(gtsam.PriorFactorVector(k, np.zeros(1), node))
+    theta0 = np.r_[V.theta0, np.zeros(grid.n_nodes)]
+    settings = fs.LMSettings(max_iterations=200, rel_cost_tol=1e-12, rel_step_tol=1e-10)
+    theta, _, rep = fs.levenberg_marquardt(coupled, 1, theta0, graph.poses0, settings, None)
+    assert rep.chord_steps > 0
+    vals = gtsam.Values()
+    for k in range(n):
+        vals.insert(k, theta0[k:k + 1].copy())
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(300)
+    params.setRelativeErrorTol(1e-12)
+    params.setAbsoluteErrorTol(0.0)
+    res = gtsam.LevenbergMarquardtOptimizer(nfg, vals, params).optimize()
+    ref = np.array([res.atVector(k)[0] for k in range(n)])
+    out = gtsam.Values()
+    for k in range(n):
+        out.insert(k, theta[k:k + 1].copy())
+    ours_cost, ref_cost = nfg.error(out), nfg.error(res)
+    assert abs(rep.cost_final - ours_cost) <= 1e-9 * ours_cost
+    assert abs(ours_cost - ref_cost) <= 1e-6 * ref_cost
+    assert np.max(np.abs(theta[:V.n_vars] - ref[:V.n_vars])) < 1e-4
+    assert np.max(np.abs(theta[V.n_vars:] - ref[V.n_vars:])) < 1e-5
+    # the same optimum without chord steps
+    theta_full, _, rep_full = fs.levenberg_marquardt(coupled, 1, theta0, graph.poses0,
+                                                     fs.LMSettings(200, 1e-12, 1e-10, chord_steps=False), None)
+    assert rep_full.chord_steps == 0 and np.max(np.abs(theta_full - theta)) < 1e-7
+
+
 def test_variable_without_information_is_a_degenerate_error():
     """A depth variable that no factor with non-zero weight sees is reported, never padded."""
     from mg_factor.factors import linear
