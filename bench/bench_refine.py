@@ -15,6 +15,9 @@ the backend stages are timed on those same inputs:
 * ratio_vs_scipy: the same refinement with SciPy as the linear solver (``RefineConfig.solver='scipy'``:
   SuperLU for the data-only and uncoupled systems, SciPy's dense Cholesky for the coupled graph's node system; the same
   objective, steps and iterations) over ours, whole refinement and linear solves, runs interleaved;
+* ratio_vs_no_chord_steps: the same refinement with every coupled LM step linearised and factored anew
+  (``RefineConfig.chord_steps=False``) over ours, runs interleaved with the SciPy ones, with the Stage I
+  iterations and chord steps of each;
 * ratio_vs_naive_gtsam: the data-only Stage I objective as gtsam.CustomFactors optimised by
   LevenbergMarquardtOptimizer (capped at 2 iterations) on a random subset of correspondences (the naive
   path is too slow for the full graph), over our path on the same subset, per iteration;
@@ -183,17 +186,25 @@ def main(argv=None):
         print(f"{mode}: {t:.3f} s", file=sys.stderr)
     report["modes"] = modes
     report["refine_s_median"] = modes["pixel"]["refine_s_median"]
-    runs = {"gtsam": [], "scipy": []}
-    for _ in range(max(1, reps // 2)):                   # interleaved: both see the same machine load
-        for solver in runs:
+    configs = {"gtsam": RefineConfig(), "scipy": RefineConfig(solver="scipy"),
+               "no_chord_steps": RefineConfig(chord_steps=False)}
+    runs, iters = {k: [] for k in configs}, {}
+    for _ in range(max(1, reps // 2)):                   # interleaved: all see the same machine load
+        for name, cfg in configs.items():
             t = time.perf_counter()
-            res = refine_depths(scene, depth, matches, RefineConfig(solver=solver))
-            runs[solver].append((time.perf_counter() - t, res.stats["timings_s"]["linear_solve"]))
+            res = refine_depths(scene, depth, matches, cfg)
+            runs[name].append((time.perf_counter() - t, res.stats["timings_s"]["linear_solve"]))
+            st = res.stats["stage1"]
+            iters[name] = {"iterations": st["iterations"], "chord_steps": st["chord_steps"]}
     med = {k: np.median(np.array(v), axis=0) for k, v in runs.items()}
-    report["scipy"] = {k: {"refine_s_median": float(m[0]), "linear_solve_s_median": float(m[1])} for k, m in med.items()}
+    report["scipy"] = {k: {"refine_s_median": float(med[k][0]), "linear_solve_s_median": float(med[k][1])}
+                       for k in ("gtsam", "scipy")}
     report["scipy_s_median"] = float(med["scipy"][0])
     report["ratio_vs_scipy"] = float(med["scipy"][0] / med["gtsam"][0])
     report["ratio_vs_scipy_linear_solve"] = float(med["scipy"][1] / med["gtsam"][1])
+    report["no_chord_steps"] = {k: {"refine_s_median": float(med[k][0]), **iters[k]}
+                                for k in ("gtsam", "no_chord_steps")}
+    report["ratio_vs_no_chord_steps"] = float(med["no_chord_steps"][0] / med["gtsam"][0])
     naive = _naive_vs_ours(scene, depth, matches, 1000 if a.quick else 2000)
     report["naive_gtsam"] = naive
     report["ratio_vs_naive_gtsam"] = naive["ratio_per_iteration"]
@@ -246,6 +257,7 @@ def main(argv=None):
         json.dump(report, f, indent=2, default=float)
     print(json.dumps({"backend_s_median": {k: v["backend_s_median"] for k, v in backend.items()},
                       **{k: report[k] for k in ("refine_s_median", "ratio_vs_naive_gtsam", "ratio_vs_scipy",
+                                                "ratio_vs_no_chord_steps",
                                                 "ratio_vs_scipy_linear_solve", "variances_s",
                                                 "ratio_vs_perkey_marginals", "correspondence_growth_exponent")}},
                      indent=2))

@@ -53,7 +53,8 @@ def main(argv=None) -> dict:
     from mg_factor.io.atomic import write_json
 
     write_json(out / "bench.json", report)
-    headline = {k: report[k] for k in ("refine_s_median", "ratio_vs_naive_gtsam", "ratio_vs_scipy", "variances_s",
+    headline = {k: report[k] for k in ("refine_s_median", "ratio_vs_naive_gtsam", "ratio_vs_scipy",
+                                       "ratio_vs_no_chord_steps", "variances_s",
                                        "ratio_vs_perkey_marginals")}
     headline["backend_s_median"] = {k: v["backend_s_median"] for k, v in report["backend"].items()}
     headline["correspondence_growth_exponent"] = report["correspondence_growth_exponent"]

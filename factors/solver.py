@@ -751,6 +751,7 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
             rep.n_factors_gtsam = max(rep.n_factors_gtsam, rep2.n_factors_gtsam)
             rep.seconds = time.perf_counter() - t0
             return theta, poses, rep
+    patterns.last_step = None          # this solve's factors (the next solve starts with a full step)
     rep.iterations = it
     rep.cost_final = float(gcost.sum())
     rep.converged_share = float(1.0 - active.mean())

@@ -185,6 +185,10 @@ class RefineConfig:
     for the next refit (default 1); the last pass runs to convergence (``n_3d``). The refit needs the field,
     not its last digits, and the problem is nearly quadratic around the data-only solution, so one
     Gauss-Newton step gets it (see the README's backend speed paragraph for the measurement)."""
+    chord_steps: bool = True
+    """Coupled graph: after an accepted LM step, try steps on that step's factored system with the new gradient
+    (``factors.solver.LMSettings.chord_steps``); False: every step linearises and factors anew. Measured by
+    ``bench/bench_refine.py`` (``ratio_vs_no_chord_steps``)."""
     key_dim: int = 16
     """Per-pixel mode: scalar depth variables packed per GTSAM key (default 16, measured fastest)."""
     solver: str = "gtsam"
@@ -567,9 +571,11 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
     V = graph.vars
     poses = [T.copy() for T in graph.poses0]
     theta = V.theta0.copy()
-    settings1 = fsolver.LMSettings(config.n_3d, config.rel_cost_tol, config.rel_step_tol, config.lambda_initial)
+    settings1 = fsolver.LMSettings(config.n_3d, config.rel_cost_tol, config.rel_step_tol, config.lambda_initial,
+                                   chord_steps=config.chord_steps)
     n_2d = config.n_2d if (config.n_2d > 0 or config.pose_sigma is None) else 100
-    settings2 = fsolver.LMSettings(n_2d, config.rel_cost_tol, config.rel_step_tol, config.lambda_initial)
+    settings2 = fsolver.LMSettings(n_2d, config.rel_cost_tol, config.rel_step_tol, config.lambda_initial,
+                                   chord_steps=config.chord_steps)
     # Stage I always holds the poses fixed: with free poses a 3D-distance objective is minimised by
     # shrinking the rig (a scale bias); poses are refined in Stage II, whose reprojection error is a BA.
     graph1 = graph if not graph.free_poses else fsolver.RefinementGraph(
