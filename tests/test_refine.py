@@ -125,6 +125,22 @@ def test_pure_rotation_pair_is_unobservable():
         refine_depths(scene, DepthMaps(tuple(Z), tuple(np.ones_like(z) for z in Z)), m, RefineConfig())
 
 
+def test_deduplication_keeps_the_highest_confidence_of_each_code_like_lexsort():
+    """``_best_of_each`` (stable sort by code, segment maximum) keeps what the first of each code in
+    ``lexsort((-q, code))`` keeps: the highest Q, ties to the lowest index, NaN confidences included."""
+    from mg_factor.factors.variables import _best_of_each
+    rng = np.random.default_rng(0)
+    for trial in range(300):
+        n = int(rng.integers(0, 60))
+        code, q = rng.integers(0, 8, n), rng.integers(0, 4, n).astype(float)
+        if trial % 7 == 0 and n:
+            q[rng.integers(0, n)] = np.nan
+        idx = np.flatnonzero(rng.random(n) < 0.8)
+        o = idx[np.lexsort((-q[idx], code[idx]))]
+        ref = o[np.unique(code[o], return_index=True)[1]]
+        assert np.array_equal(np.sort(_best_of_each(code, q, idx)), np.sort(ref))
+
+
 def test_both_orders_are_deduplicated(case):
     scene, dz, m = case
     doubled = list(m) + [c.swapped() for c in m]
