@@ -64,7 +64,7 @@ def _nearest_pix(uv: np.ndarray, H: int, W: int):
 
 def _make(scene, va, vb, uva, uvb, q, n_in) -> Observations:
     H, W = scene.hw
-    order = np.lexsort((np.arange(len(q)), vb, va))
+    order = np.argsort(va * len(scene) + vb, kind="stable")        # by pair, each pair's rows in order
     va, vb, uva, uvb, q = va[order], vb[order], uva[order], uvb[order], q[order]
     pa, _ = _nearest_pix(uva, H, W)
     pb, _ = _nearest_pix(uvb, H, W)
@@ -215,11 +215,8 @@ class PixelVariables:
         self.off_b = _subpixel_offsets(self.init_depth, obs.view_b, obs.uv_b, obs.pix_b, self.hw, grads)
 
     def _gather(self, maps):
-        out = np.empty(self.n_vars)
-        for v in range(len(maps)):
-            s = self.view_of_var == v
-            out[s] = maps[v].reshape(-1)[self.pix_of_var[s]]
-        return out
+        flat = np.concatenate([np.asarray(m, np.float64).reshape(-1) for m in maps])   # one gather, not a mask per view
+        return flat[self.view_of_var * (self.hw[0] * self.hw[1]) + self.pix_of_var]
 
     def depth(self, theta: np.ndarray, var: np.ndarray, off: np.ndarray = None):
         """Endpoint depths z = theta[var] (1 + off) and dz/dtheta = 1 + off (off: relative sub-pixel offsets)."""
