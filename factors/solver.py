@@ -27,6 +27,7 @@ only the pose priors fix those 7 directions. Three things keep that path right a
 from __future__ import annotations
 
 import time
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass
 from typing import Optional
 
@@ -94,6 +95,7 @@ class RefinementGraph:
         """Per-pixel mode: ``factors.prior.LogDepthPrior`` or, with coupling, ``factors.coupling.CoupledLogDepthPrior``
         (set by :meth:`with_depth_prior` / :meth:`with_coupling`), else None."""
         self._jac_cache: dict = {}
+        self._patterns: dict = {}         # coupled_pattern's cache, shared with the graphs derived from this one
         """Stage I Jacobians per view pair (``_stage1_jacobian``), shared by the graphs derived from this one."""
         self.coupling = None
         """Per-pixel mode with coupling within a view: ``factors.coupling.CorrectionGrid`` (its nodes follow the
@@ -254,7 +256,7 @@ class RefinementGraph:
         """The same graph with the per-pixel log-depth prior ``prior`` (``factors.prior.LogDepthPrior``)."""
         g = RefinementGraph(self.scene, self.obs, self.vars, self.delta_3d, self.delta_2d, self.pose_sigma,
                             self.prior_sigma, self.layout.dim, self.kernel_3d)
-        g.depth_prior, g._jac_cache = prior, self._jac_cache
+        g.depth_prior, g._jac_cache, g._patterns = prior, self._jac_cache, self._patterns
         return g
 
     def with_coupling(self, grid, prior) -> "RefinementGraph":
@@ -264,9 +266,28 @@ class RefinementGraph:
             raise ValueError("with_coupling: the correction field is for fixed poses")
         g = RefinementGraph(self.scene, self.obs, self.vars, self.delta_3d, self.delta_2d, None,
                             self.prior_sigma, self.layout.dim, self.kernel_3d)
-        g.depth_prior, g.coupling, g._jac_cache = prior, grid, self._jac_cache
+        g.depth_prior, g.coupling, g._jac_cache, g._patterns = prior, grid, self._jac_cache, self._patterns
         g.layout = KeyLayout(self.vars.n_vars + grid.n_nodes, self.layout.dim, 0, colamd=True)
         return g
+
+    def _pattern_key(self, stage: int) -> tuple:
+        c = self.coupling
+        return stage, c.n_views, c.shape, c.offset
+
+    def coupled_pattern(self, stage: int, poses) -> node_schur.SystemPattern:
+        """Sparsity pattern of this coupled graph's Stage ``stage`` system (``node_schur.SystemPattern``: the
+        coupled LM steps use Stage I's, the marginals Stage II's). It depends only on which variables the terms
+        touch, not on theta, the prior's sigma or the stage's scale, so it is built once and shared by the
+        graphs derived from one graph with the same field grid (``prepare_pattern`` builds it ahead)."""
+        key = self._pattern_key(stage)
+        hit = self._patterns.get(key)
+        if hit is None:
+            hit = self._patterns[key] = _build_pattern(self, stage, poses)
+        return hit.result() if isinstance(hit, Future) else hit
+
+    def prepare_pattern(self, stage: int, poses, executor: Executor) -> None:
+        """Start building :meth:`coupled_pattern` on ``executor`` (reads the graph only)."""
+        self._patterns[self._pattern_key(stage)] = executor.submit(_build_pattern, self, stage, poses)
 
     @property
     def n_state(self) -> int:
@@ -345,7 +366,7 @@ class RefinementGraph:
         """The same correspondences and variables with the poses held (no pose keys, no priors)."""
         g = RefinementGraph(self.scene, self.obs, self.vars, self.delta_3d, self.delta_2d, None,
                             self.prior_sigma, self.layout.dim, self.kernel_3d)
-        g.depth_prior, g._jac_cache = self.depth_prior, self._jac_cache
+        g.depth_prior, g._jac_cache, g._patterns = self.depth_prior, self._jac_cache, self._patterns
         return g
 
     def _prior_residuals(self, poses, views) -> np.ndarray:
@@ -606,12 +627,9 @@ def _block_step(graph, terms, act_var, pack_comp, lam, groups, priors, solver, r
     return dx, dp
 
 
-def coupled_pattern(graph: RefinementGraph, poses: list) -> node_schur.SystemPattern:
-    """Sparsity pattern of the coupled graph's Stage I system (``node_schur.SystemPattern``). It depends only
-    on which variables the terms touch, not on theta or the prior's sigma, so it can be built before the
-    estimate it will be used at (the refinement builds it beside the data-only pass)."""
-    theta = np.r_[graph.vars.theta0, np.zeros(graph.coupling.n_nodes)]
-    terms, _, _ = _terms_and_costs(graph, 1, theta, poses, jac=False)
+def _build_pattern(graph: RefinementGraph, stage: int, poses: list) -> node_schur.SystemPattern:
+    theta = np.r_[graph.vars.theta0, np.zeros(graph.coupling.n_nodes)]    # any values: only the structure counts
+    terms, _, _ = _terms_and_costs(graph, stage, theta, poses, jac=False)
     return node_schur.SystemPattern(terms, graph.vars.n_vars, graph.coupling.n_nodes)
 
 
@@ -674,6 +692,8 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
             if chord:
                 dd, dc = patterns.last_step.solve(*node_schur.gradient(terms, V.n_vars, graph.coupling.n_nodes))
             else:
+                if patterns.system is None:
+                    patterns.system = graph.coupled_pattern(stage, poses)
                 pat = patterns.system_pattern(terms, V.n_vars, graph.coupling.n_nodes)
                 system = node_schur.accumulate(terms, V.n_vars, graph.coupling.n_nodes, pat)
                 dd, dc = node_schur.solve(system, V.component, lam[groups][:V.n_vars], float(lam[0]),

@@ -583,17 +583,20 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
         config.kernel_3d)
     coupled = (config.mode == "pixel" and config.log_depth_prior and config.coupling == "grid"
                and not graph.free_poses)
-    grid, field_est, patterns = None, None, PatternCache()
+    grid, field_est, patterns = None, None, PatternCache()   # one cache for every coupled pass
     if coupled:
         grid = CorrectionGrid(len(scene), scene.hw, config.grid_spacing_px, V.n_vars,
                               config.grid_smooth_sigma, config.grid_node_sigma)
         idx, w = grid.weights(V.view_of_var, V.pix_of_var)
         cprior = CoupledLogDepthPrior(np.log(V.theta0), np.ones(V.n_vars), config.prior_huber_k, idx, w)
     # Read-only on the graph, beside the data-only pass: the errors at the start (only reported) and the
-    # coupled passes' sparsity pattern (it depends on which variables the terms touch, not on their values)
+    # sparsity patterns of the coupled steps and of the marginals (they depend on which variables the terms
+    # touch, not on their values)
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="mg-factor-summary") as bg:
         before = bg.submit(_errors, graph, theta.copy(), [T.copy() for T in poses])
-        pattern = bg.submit(fsolver.coupled_pattern, graph1.with_coupling(grid, cprior), poses) if coupled else None
+        if coupled:
+            for stage in (1, 2):
+                graph.with_coupling(grid, cprior).prepare_pattern(stage, poses, bg)
         theta1, poses1, rep1 = fsolver.levenberg_marquardt(graph1, 1, theta, poses, settings1, V.component,
                                                            config.solver)
     stats["before"] = before.result().summary
@@ -610,7 +613,6 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
             # around the field (the pixel's own deviation from it), then Stage I is solved again.
             cprior = cprior.with_sigma(prior.sigma)
             theta_data = theta1
-            patterns.system = pattern.result()   # one sparsity structure for every coupled pass
             theta1 = np.r_[theta1, np.zeros(grid.n_nodes)]
             for refit in range(1 + config.prior_refits):
                 if refit:

@@ -736,7 +736,9 @@ def marginal_posterior(graph, theta: np.ndarray, poses, config: UncertaintyConfi
     if graph.coupling is not None:
         # coupled graph: depths eliminated onto the field nodes in closed form, GTSAM the node system
         from mg_factor.factors import node_schur
-        var_h, Sig_cc = node_schur.marginals(node_schur.accumulate(terms, V.n_vars, graph.coupling.n_nodes),
+        pattern = graph.coupled_pattern(2, poses)      # built ahead by the refinement
+        pattern = pattern if pattern.matches(terms) else None
+        var_h, Sig_cc = node_schur.marginals(node_schur.accumulate(terms, V.n_vars, graph.coupling.n_nodes, pattern),
                                              V.component, min_diag=config.min_information)
     else:
         gfg, layout, slot, _, _ = _information_graph(graph, theta, poses, config.min_information, terms)

@@ -90,6 +90,29 @@ def test_posterior_from_the_estimate_hook_gives_the_same_sigmas(case, cfg):
         depth_sigmas(r, posterior=other)
 
 
+def test_patterns_built_ahead_by_the_refinement_give_the_same_systems(case):
+    """The coupled graph's Stage I and Stage II sparsity patterns, built by the refinement beside its data-only
+    pass and shared by the graphs derived from one graph, fit the terms at the final estimate, and the systems
+    summed with them equal those summed with fresh patterns bit for bit."""
+    from mg_factor.factors import node_schur
+    from mg_factor.factors.solver import _terms_and_costs
+    scene, dz, m = case
+    r = refine_depths(scene, dz, m, RefineConfig())
+    g, poses = r.graph, list(r.T_world_cam_refined)
+    assert g.coupling is not None
+    for stage in (1, 2):
+        pat = g.coupled_pattern(stage, poses)
+        assert g.coupled_pattern(stage, poses) is pat                  # built once
+        terms, _, _ = _terms_and_costs(g, stage, r.theta, poses, True)
+        assert pat.matches(terms)
+        a = node_schur.accumulate(terms, g.vars.n_vars, g.coupling.n_nodes, pat)
+        b = node_schur.accumulate(terms, g.vars.n_vars, g.coupling.n_nodes)
+        for x, y in ((a.A, b.A), (a.B, b.B)):
+            assert np.array_equal(x.indptr, y.indptr) and np.array_equal(x.indices, y.indices)
+            assert np.array_equal(x.data, y.data)
+        assert np.array_equal(a.C, b.C) and np.array_equal(a.g_d, b.g_d) and np.array_equal(a.g_c, b.g_c)
+
+
 # --------------------------------------------------------------------------- noise model and calibration
 @pytest.fixture(scope="module")
 def strided():
