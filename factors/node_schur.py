@@ -13,7 +13,10 @@ components of a few dozen variables at most. So ``A^-1`` is a batch of small den
 the same reduction as the free-pose Stage II (``linear.solve_pose_schur``), with the nodes in the role of
 the poses. Handing GTSAM the full graph instead (10^5 scalar depths packed into keys, each key touching
 several node keys) fills in every conditional with ~10 node keys: measured 3 s per elimination plus 1 s of
-Python factor construction for 96k variables, against well under a second here.
+Python factor construction for 96k variables, against well under a second here. :func:`solve` keeps the
+step's factors (:class:`StepFactors`: the pixel block's, and GTSAM's Bayes net of ``S``), so the LM's next
+step may be a chord step for the new gradient, at about a third of a full step's cost at 9 views
+(``factors.solver.LMSettings.chord_steps``).
 
 Marginals: ``Sigma_cc = S^-1`` from GTSAM's Bayes net of the node system (selected inversion, every node key
 in one clique), and for a depth ``Var(d_i) = [A^-1]_ii + x_i^T Sigma_cc x_i`` with ``x_i`` the i-th row of
