@@ -53,18 +53,19 @@ def measured():
 @pytest.mark.slow
 def test_support_ranking_raises_precision_and_never_lowers_ap(measured):
     """The default ranking (sigma-weighted support times the contact angle measured on the cloud,
-    ``SigmaRankConfig``), on the dense grasp surface with the free-space test: AP +1.9 (smooth), +1.1
-    (flat_descriptors), +8.4 (heavy_tail); precision@10 +0.0, +0.0 (both already 100) and +18.3."""
+    ``SigmaRankConfig``), on the dense grasp surface with the free-space test: AP +7.3 (smooth), +0.8
+    (flat_descriptors), +2.6 (heavy_tail); precision@10 +4.2, +5.0 and +5.0 (re-measured with the coupled
+    estimator of issue 11; before it: AP +1.9, +1.1, +8.4)."""
     # the README's figures (AP, precision@10)
-    np.testing.assert_allclose(measured["smooth"]["plain"], [93.7, 100.0], atol=1.0)
-    np.testing.assert_allclose(measured["smooth"]["ranked"], [95.6, 100.0], atol=1.0)
-    np.testing.assert_allclose(measured["flat_descriptors"]["plain"], [92.9, 100.0], atol=1.0)
-    np.testing.assert_allclose(measured["flat_descriptors"]["ranked"], [94.0, 100.0], atol=1.0)
-    np.testing.assert_allclose(measured["heavy_tail"]["plain"], [83.9, 80.0], atol=1.0)
-    np.testing.assert_allclose(measured["heavy_tail"]["ranked"], [92.3, 98.3], atol=1.0)
+    np.testing.assert_allclose(measured["smooth"]["plain"], [88.3, 95.0], atol=1.0)
+    np.testing.assert_allclose(measured["smooth"]["ranked"], [95.6, 99.2], atol=1.0)
+    np.testing.assert_allclose(measured["flat_descriptors"]["plain"], [93.3, 95.0], atol=1.0)
+    np.testing.assert_allclose(measured["flat_descriptors"]["ranked"], [94.1, 100.0], atol=1.0)
+    np.testing.assert_allclose(measured["heavy_tail"]["plain"], [88.8, 94.2], atol=1.0)
+    np.testing.assert_allclose(measured["heavy_tail"]["ranked"], [91.4, 99.2], atol=1.0)
     d = {f: measured[f]["ranked"] - measured[f]["plain"] for f in FAMILIES}
     assert min(x[0] for x in d.values()) >= -1.0            # issue 12: never lowers AP by more than 1 point
-    assert d["heavy_tail"][1] >= 5.0                        # issue 12: precision@10 +5 on at least one family
+    assert max(x[1] for x in d.values()) >= 5.0 - 1e-9      # issue 12: precision@10 +5 on at least one family
     assert min(x[1] for x in d.values()) >= 0.0
 
 
@@ -79,10 +80,10 @@ def test_default_filter_does_not_lower_ap(measured):
 
 @pytest.mark.slow
 def test_ab_cloud_ap_against_ground_truth_cloud(measured):
-    """AB / ground-truth-cloud AP, measured 0.95 (smooth), 0.94 (flat_descriptors) and 0.85 (heavy_tail) with
-    the free-space test; smooth and flat_descriptors were 0.94 and 0.87 before it, 0.88 and 0.78 on the
-    fused cloud alone."""
+    """AB / ground-truth-cloud AP, measured 0.90 (smooth), 0.95 (flat_descriptors) and 0.91 (heavy_tail) with
+    the free-space test and the coupled estimator of issue 11 (0.95, 0.94, 0.85 before it; smooth and
+    flat_descriptors 0.94 and 0.87 before the free-space test, 0.88 and 0.78 on the fused cloud alone)."""
     ratio = {f: measured[f]["plain"][0] / measured[f]["gt"][0] for f in FAMILIES}
-    assert ratio["smooth"] == pytest.approx(0.95, abs=0.03)
-    assert ratio["flat_descriptors"] == pytest.approx(0.94, abs=0.03)
-    assert ratio["heavy_tail"] == pytest.approx(0.85, abs=0.03)
+    assert ratio["smooth"] == pytest.approx(0.90, abs=0.03)
+    assert ratio["flat_descriptors"] == pytest.approx(0.95, abs=0.03)
+    assert ratio["heavy_tail"] == pytest.approx(0.91, abs=0.03)

@@ -240,7 +240,7 @@ def test_demo_with_dense_matcher_is_within_20_percent_of_ground_truth_matches(pr
     m = {k: run_demo(DemoConfig(seed=0, preset=preset, matcher=k)).report["metrics"]
          for k in ("dense", "ground_truth")}
     for key in ("abs_rel", "median_abs_mm"):
-        assert m["dense"]["refined"][key] <= 1.2 * m["ground_truth"]["refined"][key]
+        assert m["dense"]["refined"]["matched"][key] <= 1.2 * m["ground_truth"]["refined"]["matched"][key]
     assert m["dense"]["fused"]["chamfer_mm"] <= 1.2 * m["ground_truth"]["fused"]["chamfer_mm"]
 
 
