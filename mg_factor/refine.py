@@ -603,8 +603,10 @@ def refine_depths(scene: Scene, depth: DepthMaps, matches: Sequence[Corresponden
     if config.mode == "pixel" and config.log_depth_prior:
         # MAP with the front end's depth: sigma(C_hat) is fitted to the data-only solution (every variable
         # the triangulation of its matches), then Stage I continues with the prior, and Stage II has it too.
-        prior, model = _fit_depth_prior(V, theta1, depth.conf, config)
-        s1, s2 = _unit_variances(graph, theta1, poses1)
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="mg-factor-unit-variances") as bg:
+            units = bg.submit(_unit_variances, graph, theta1, poses1)    # read-only, beside the fit
+            prior, model = _fit_depth_prior(V, theta1, depth.conf, config)
+            s1, s2 = units.result()
         stats["prior_model"] = {**model.as_dict(), "s0_stage1_m": float(np.sqrt(s1)), "s0_stage2_px": float(np.sqrt(s2))}
         passes = []
         if coupled:
