@@ -133,14 +133,15 @@ def accumulate(terms: Sequence, n_pix: int, n_nodes: int, pattern: "SystemPatter
             _add_gradient(grad, t, Jt, rw)
             Jt = np.ascontiguousarray(Jt, np.float64)
             if first is None:
-                h_first = np.zeros(pattern.nnz)
+                # no node variable (Stage I, Stage II): its products all sit in the pixel rows, before C
+                h_first = np.zeros(pattern.nnz_pix if int(var.max(initial=-1)) < n_pix else pattern.nnz)
                 first = pool.submit(add_products, Jt, var, n_pix, pattern.pos, start, h_first, pattern.nnz_pix,
                                     n_nodes)
             else:
                 add_products(Jt, var, n_pix, pattern.pos, start, h, pattern.nnz_pix, n_nodes)
         if first is not None:
             first.result()
-            h += h_first
+            h[:len(h_first)] += h_first
     A = sp.csr_matrix((h[pattern.sel_A], *pattern.A_struct), shape=(n_pix, n_pix))
     B = sp.csr_matrix((h[pattern.sel_B], *pattern.B_struct), shape=(n_pix, n_nodes))
     C = h[pattern.nnz_pix:].reshape(n_nodes, n_nodes)
