@@ -440,8 +440,9 @@ def solve_pose_schur(system: PoseSchurSystem, layout: KeyLayout, lam_var, lam_po
     return dx, dp
 
 
-def solve_scipy(system: BlockSystem, layout: KeyLayout):
-    """The same system assembled as a scipy.sparse matrix and solved with SuperLU (benchmark reference)."""
+def solve_scipy(system: BlockSystem, layout: KeyLayout, keep: Optional[list] = None):
+    """The same system assembled as a scipy.sparse matrix and solved with SuperLU (benchmark reference).
+    ``keep``: when a list, SuperLU's factorisation is appended to it (for further right-hand sides)."""
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
     K, D, N = layout.n_keys, layout.dim, layout.n_poses
@@ -468,5 +469,10 @@ def solve_scipy(system: BlockSystem, layout: KeyLayout):
         rows.append(K * D + pr); cols.append(K * D + pc); vals.append(Gp.ravel())
     H = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
     rhs = np.concatenate([system.g.ravel(), system.g_pose.ravel()])
-    x = spla.spsolve(H, rhs)
+    if keep is None:
+        x = spla.spsolve(H, rhs)
+    else:
+        lu = spla.splu(H)
+        keep.append(lu)
+        x = lu.solve(rhs)
     return x[:layout.n_vars], x[K * D:].reshape(-1, 6)

@@ -554,6 +554,37 @@ def _pixel_system(terms, n: int) -> node_schur.CoupledSystem:
     return node_schur.CoupledSystem(A, sp.csr_matrix((n, 0)), np.zeros((0, 0)), -grad, np.zeros(0), f)
 
 
+class _StepFactor:
+    """The factored system of one data-only step over the variables ``avars`` (of ``n``). ``solve(g)`` is the
+    step for another right-hand side ``g`` (n,) = -J^T W r (a chord step): the tracks are independent, so a
+    track whose ``g`` is zero does not move, and only tracks inside ``avars`` may have a non-zero ``g``."""
+
+    def __init__(self, avars: np.ndarray, n: int, solve_local):
+        self.avars, self.n, self.solve_local = avars, n, solve_local
+
+    def solve(self, g: np.ndarray) -> np.ndarray:
+        dx = np.zeros(self.n)
+        dx[self.avars] = self.solve_local(np.ascontiguousarray(g[self.avars]))
+        return dx
+
+
+def _data_only(graph) -> bool:
+    """The data-only graph with fixed poses: independent tracks (the chord steps' per-group path)."""
+    return not graph.free_poses and graph.coupling is None and not graph.has_prior and not graph.vars.log_scale
+
+
+def _rhs(terms, n: int) -> np.ndarray:
+    """-J^T W r (n,) of ``terms`` over the variables (var -1: none)."""
+    g = np.zeros(n)
+    for t in terms:
+        if len(t.weight):
+            sw = np.sqrt(t.weight)
+            gt = np.einsum("nma,nm->na", t.lin.J_theta * sw[:, None, None], t.lin.r * sw[:, None])
+            has = t.var >= 0
+            g -= np.bincount(t.var[has], gt[has], minlength=n)
+    return g
+
+
 def _track_step(graph, terms, avars, n, lam, groups, rep):
     """LM step of the data-only graph (fixed poses, no prior, no field: the data-only pass that the prior's
     noise model is fitted to). Its system is the pixel block alone, whose blocks are independent tracks
@@ -586,15 +617,14 @@ def _track_step(graph, terms, avars, n, lam, groups, rep):
     rep.seconds_linear_solve += time.perf_counter() - ts
     dx = np.zeros(n)
     dx[avars] = dxs
-    return dx, np.zeros((0, 6))
+    return dx, np.zeros((0, 6)), _StepFactor(avars, n, blk.solve)
 
 
 def _block_step(graph, terms, act_var, pack_comp, lam, groups, priors, solver, rep):
     """LM step of the active variables through the block-sparse system (GTSAM elimination or SciPy)."""
     n = len(act_var)
     avars = np.flatnonzero(act_var)
-    if (solver == "gtsam" and not graph.free_poses and graph.coupling is None and not graph.has_prior
-            and not graph.vars.log_scale):
+    if solver == "gtsam" and _data_only(graph):
         return _track_step(graph, terms, avars, n, lam, groups, rep)
     slot_local, n_slots, n_last = graph.pack(avars)
     slot_of_var = np.full(n, -1, np.int64)
@@ -616,15 +646,25 @@ def _block_step(graph, terms, act_var, pack_comp, lam, groups, priors, solver, r
     lam_slot[slot_local] = lam[groups[avars]]
     dsys = linear.damped(system, layout, lam_slot, float(lam[0]) if graph.free_poses else 0.0)
     ts = time.perf_counter()
+    factor = None
     if solver == "gtsam":
         dxs, dp, _ = linear.solve(dsys, layout, priors, graph.describe_key)
     else:
-        dxs, dp = linear.solve_scipy(dsys, layout)
+        kept = [] if _data_only(graph) else None
+        dxs, dp = linear.solve_scipy(dsys, layout, kept)
+        if kept:
+            lu, n_rows = kept[0], layout.n_keys * layout.dim
+
+            def solve_local(g_act):
+                b = np.zeros(n_rows)
+                b[slot_local] = g_act
+                return lu.solve(b)[slot_local]
+            factor = _StepFactor(avars, n, solve_local)
     rep.seconds_linear_solve += time.perf_counter() - ts
     rep.n_factors_gtsam = max(rep.n_factors_gtsam, layout.n_keys)
     dx = np.zeros(n)
     dx[avars] = dxs[slot_local]
-    return dx, dp
+    return dx, dp, factor
 
 
 def _build_pattern(graph: RefinementGraph, stage: int, poses: list) -> node_schur.SystemPattern:
@@ -680,6 +720,9 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
     schur = graph.free_poses and stage == 2 and solver == "gtsam"
     patterns = patterns if patterns is not None else node_schur.PatternCache()  # reused across iterations
     chord, last_dec = False, np.inf       # coupled graph: whether this step reuses the last factors
+    # data-only graph, per group: whether this step is a chord step, and the relative decrease of its last
+    # full step; the factored system of the last iteration's full steps
+    chord_g, last_dec_g, factor = np.zeros(G, bool), np.full(G, np.inf), None
     for it in range(1, settings.max_iterations + 1):
         act_var = active[groups]
         rows = active[groups[owner_blocks]]
@@ -710,7 +753,17 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
             rep.seconds_linear_solve += time.perf_counter() - ts
             rep.n_factors_gtsam = max(rep.n_factors_gtsam, len(priors) * (len(priors) + 3) // 2)
         else:
-            dx, dp = _block_step(graph, terms, act_var, pack_comp, lam, groups, priors, solver, rep)
+            chord_g &= active
+            chord_v = chord_g[groups]
+            full_v = act_var & ~chord_v
+            dx, dp, new_factor = np.zeros(n), np.zeros((0, 6)), None
+            if full_v.any():
+                dx, dp, new_factor = _block_step(graph, terms, full_v, pack_comp, lam, groups, priors, solver, rep)
+            if chord_v.any():
+                # the gradient of the chord groups' rows only (a track's rows touch only its own variables)
+                ts = time.perf_counter()
+                dx += factor.solve(np.where(chord_v, _rhs(terms, n), 0.0))
+                rep.seconds_linear_solve += time.perf_counter() - ts
         new_theta = theta + dx
         new_poses = graph.retract_poses(poses, dp)
         nterms, ncost, nown = _terms_and_costs(graph, stage, new_theta, new_poses, keep_terms, rows, prior_rows)
@@ -739,7 +792,18 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
             pose_step = float(np.max(np.abs(dp) / graph.pose_sigma_vector)) if len(dp) else 0.0
         gcost = np.where(accept, ngcost, gcost)
         done = accept & ((rel_dec < settings.rel_cost_tol) | (step < settings.rel_step_tol))
-        if not chord:                     # a chord step used the last step's damping: it keeps it
+        if graph.coupling is None and not schur:
+            # data-only chord steps, per group: they keep the damping they were factored with, only a fast
+            # one may end a group, and a group's accepted full step is followed by a chord step
+            stepped = chord_g.copy()
+            fast = accept & (rel_dec < 0.25 * last_dec_g)
+            done &= ~stepped | fast
+            rep.chord_steps += int((stepped & accept).any())
+            lam = np.where(stepped, lam, np.where(accept, np.maximum(lam / 10.0, 1e-12), lam * 10.0))
+            last_dec_g = np.where(accept & ~stepped, rel_dec, last_dec_g)
+            chord_g = (settings.chord_steps and new_factor is not None) & accept & ~stepped & active
+            factor = new_factor if new_factor is not None else factor
+        elif not chord:                   # a chord step used the last step's damping: it keeps it
             lam = np.where(accept, np.maximum(lam / 10.0, 1e-12), lam * 10.0)
         if graph.coupling is not None and settings.chord_steps:
             # one group; a chord step that contracted too slowly cannot say the solve has converged

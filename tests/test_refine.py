@@ -528,9 +528,14 @@ def test_closed_form_track_step_equals_the_block_system_step_and_holds_unseen_va
         lam = np.random.default_rng(stage).uniform(1e-4, 1e-1, int(groups.max()) + 1)
         act = np.ones(n, bool)
         rep_a, rep_b = fs.StageReport(), fs.StageReport()
-        dx, _ = fs._block_step(graph, terms, act, graph.pack_components(), lam, groups, [], "gtsam", rep_a)
-        ref, _ = fs._block_step(graph, terms, act, graph.pack_components(), lam, groups, [], "scipy", rep_b)
+        dx, _, fa = fs._block_step(graph, terms, act, graph.pack_components(), lam, groups, [], "gtsam", rep_a)
+        ref, _, fb = fs._block_step(graph, terms, act, graph.pack_components(), lam, groups, [], "scipy", rep_b)
         assert np.abs(dx).max() > 1e-6
         np.testing.assert_allclose(dx, ref, rtol=1e-9, atol=1e-12)
+        # the kept factors (chord steps): the step's own right-hand side gives the step again, and another one
+        # the same step from both paths
+        np.testing.assert_allclose(fa.solve(fs._rhs(terms, n)), dx, rtol=1e-9, atol=1e-12)
+        g2 = np.random.default_rng(5).normal(size=n)
+        np.testing.assert_allclose(fa.solve(g2), fb.solve(g2), rtol=1e-8, atol=1e-12)
         assert dx[unseen] == 0.0 and rep_a.held_without_information >= 1
         assert rep_a.held_without_information == rep_b.held_without_information
