@@ -478,13 +478,15 @@ class LMSettings:
     descent step exists at machine precision and the group counts as converged (GTSAM's
     ``lambdaUpperBound`` plays the same role)."""
     chord_steps: bool = True
-    """Coupled graph: after an accepted step, the next one reuses the last factored system with the new
-    gradient (a chord step of Newton's method: no new Hessian, no new elimination), accepted like any LM step
-    if it lowers the cost. Chord steps go on while each lowers the cost by less than a quarter of what the
-    step before it did (the stale Hessian still contracts fast: then the decreases left after it sum to under
-    a third of its own), and only such a step may end the solve by the convergence tests. A chord step that
-    raises the cost, or contracts slower, is followed by a step on a new linearisation, with the damping
-    unchanged."""
+    """After an accepted step, the next one reuses the last factored system with the new gradient (a chord
+    step of Newton's method: no new Hessian, no new elimination), accepted like any LM step if it lowers the
+    cost, and keeping the damping it was factored with. Only a chord step that lowers the cost by less than a
+    quarter of what the step before it did (the stale Hessian still contracts fast: the decreases left after
+    it then sum to under a third of its own) may end a solve by the convergence tests. Coupled graph: chord
+    steps go on while they contract that fast; a chord step that raises the cost or contracts slower is
+    followed by a step on a new linearisation. Data-only graph, per track group: a group's accepted full step
+    is followed by one chord step, then a full step again (one factored system is kept: the last
+    iteration's). Other graphs take no chord steps."""
     pose_freeze_tol: float = 1e-3
     """Free poses, Stage II: once an accepted pose step is below this many prior sigmas (every tangent
     coordinate), the poses are held and the remaining depth iterations run per variable (fixed-pose path)."""

@@ -186,9 +186,9 @@ class RefineConfig:
     not its last digits, and the problem is nearly quadratic around the data-only solution, so one
     Gauss-Newton step gets it (see the README's backend speed paragraph for the measurement)."""
     chord_steps: bool = True
-    """Coupled graph: after an accepted LM step, try steps on that step's factored system with the new gradient
-    (``factors.solver.LMSettings.chord_steps``); False: every step linearises and factors anew. Measured by
-    ``bench/bench_refine.py`` (``ratio_vs_no_chord_steps``)."""
+    """Coupled graph and data-only pass: after an accepted LM step, try a step on that step's factored system
+    with the new gradient (``factors.solver.LMSettings.chord_steps``); False: every step linearises and
+    factors anew. Measured by ``bench/bench_refine.py`` (``ratio_vs_no_chord_steps``)."""
     key_dim: int = 16
     """Per-pixel mode: scalar depth variables packed per GTSAM key (default 16, measured fastest)."""
     solver: str = "gtsam"
