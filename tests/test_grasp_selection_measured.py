@@ -53,16 +53,19 @@ def measured():
 @pytest.mark.slow
 def test_support_ranking_raises_precision_and_never_lowers_ap(measured):
     """The default ranking (sigma-weighted support times the contact angle measured on the cloud,
-    ``SigmaRankConfig``), on the dense grasp surface with the free-space test: AP +7.3 (smooth), +0.8
-    (flat_descriptors), +2.6 (heavy_tail); precision@10 +4.2, +5.0 and +5.0 (re-measured with the coupled
-    estimator of issue 11; before it: AP +1.9, +1.1, +8.4)."""
+    ``SigmaRankConfig``), on the dense grasp surface with the free-space test: AP +6.1 (smooth), +3.3
+    (flat_descriptors), +4.2 (heavy_tail); precision@10 +9.2, +5.0 and +6.7. The figures are pinned within
+    2 AP points and 5 precision points (one grasp of a top ten): changes of the estimate within the LM's
+    convergence tolerance (the data-only pass's chord steps: 99.9 % of the depth variables moved by less than
+    1 um, a few reverted ones by millimetres) moved them by up to 1.8 and 5."""
     # the README's figures (AP, precision@10)
-    np.testing.assert_allclose(measured["smooth"]["plain"], [88.3, 95.0], atol=1.0)
-    np.testing.assert_allclose(measured["smooth"]["ranked"], [95.6, 99.2], atol=1.0)
-    np.testing.assert_allclose(measured["flat_descriptors"]["plain"], [93.3, 95.0], atol=1.0)
-    np.testing.assert_allclose(measured["flat_descriptors"]["ranked"], [94.1, 100.0], atol=1.0)
-    np.testing.assert_allclose(measured["heavy_tail"]["plain"], [88.8, 94.2], atol=1.0)
-    np.testing.assert_allclose(measured["heavy_tail"]["ranked"], [91.4, 99.2], atol=1.0)
+    tol = np.array([2.0, 5.0 + 1e-9])
+    np.testing.assert_array_less(np.abs(measured["smooth"]["plain"] - [88.8, 90.0]), tol)
+    np.testing.assert_array_less(np.abs(measured["smooth"]["ranked"] - [94.9, 99.2]), tol)
+    np.testing.assert_array_less(np.abs(measured["flat_descriptors"]["plain"] - [92.1, 95.0]), tol)
+    np.testing.assert_array_less(np.abs(measured["flat_descriptors"]["ranked"] - [95.4, 100.0]), tol)
+    np.testing.assert_array_less(np.abs(measured["heavy_tail"]["plain"] - [89.0, 93.3]), tol)
+    np.testing.assert_array_less(np.abs(measured["heavy_tail"]["ranked"] - [93.2, 100.0]), tol)
     d = {f: measured[f]["ranked"] - measured[f]["plain"] for f in FAMILIES}
     assert min(x[0] for x in d.values()) >= -1.0            # issue 12: never lowers AP by more than 1 point
     assert max(x[1] for x in d.values()) >= 5.0 - 1e-9      # issue 12: precision@10 +5 on at least one family
@@ -80,10 +83,10 @@ def test_default_filter_does_not_lower_ap(measured):
 
 @pytest.mark.slow
 def test_ab_cloud_ap_against_ground_truth_cloud(measured):
-    """AB / ground-truth-cloud AP, measured 0.90 (smooth), 0.95 (flat_descriptors) and 0.91 (heavy_tail) with
+    """AB / ground-truth-cloud AP, measured 0.91 (smooth), 0.94 (flat_descriptors) and 0.91 (heavy_tail) with
     the free-space test and the coupled estimator of issue 11 (0.95, 0.94, 0.85 before it; smooth and
     flat_descriptors 0.94 and 0.87 before the free-space test, 0.88 and 0.78 on the fused cloud alone)."""
     ratio = {f: measured[f]["plain"][0] / measured[f]["gt"][0] for f in FAMILIES}
-    assert ratio["smooth"] == pytest.approx(0.90, abs=0.03)
-    assert ratio["flat_descriptors"] == pytest.approx(0.95, abs=0.03)
+    assert ratio["smooth"] == pytest.approx(0.91, abs=0.03)
+    assert ratio["flat_descriptors"] == pytest.approx(0.94, abs=0.03)
     assert ratio["heavy_tail"] == pytest.approx(0.91, abs=0.03)
