@@ -58,7 +58,8 @@ class StageReport:
     held_without_information: int = 0
     """Data-only graph: most variables held in one iteration because no factor with non-zero weight saw them."""
     chord_steps: int = 0
-    """Coupled graph: accepted steps on the last factored system (``LMSettings.chord_steps``)."""
+    """Iterations with an accepted step on the last factored system (``LMSettings.chord_steps``): the coupled
+    graph's one group, or some of the data-only graph's track groups."""
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -95,8 +96,9 @@ class RefinementGraph:
         """Per-pixel mode: ``factors.prior.LogDepthPrior`` or, with coupling, ``factors.coupling.CoupledLogDepthPrior``
         (set by :meth:`with_depth_prior` / :meth:`with_coupling`), else None."""
         self._jac_cache: dict = {}
-        self._patterns: dict = {}         # coupled_pattern's cache, shared with the graphs derived from this one
         """Stage I Jacobians per view pair (``_stage1_jacobian``), shared by the graphs derived from this one."""
+        self._patterns: dict = {}
+        """Sparsity patterns of the coupled systems per stage (``coupled_pattern``), shared the same way."""
         self.coupling = None
         """Per-pixel mode with coupling within a view: ``factors.coupling.CorrectionGrid`` (its nodes follow the
         per-pixel variables in the state vector), else None."""

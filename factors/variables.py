@@ -85,7 +85,7 @@ def _make(scene, va, vb, uva, uvb, q, n_in) -> Observations:
 def _best_of_each(code: np.ndarray, q: np.ndarray, idx: np.ndarray) -> np.ndarray:
     """Of the entries ``idx``, one per distinct ``code``: the highest ``q``, ties to the lowest index (what the
     first of each code in ``lexsort((-q, code))`` is). A stable sort by code alone, which the matchers' nearly
-    sorted codes make fast, then a segment maximum: 51 -> 8 ms for the 330k matches of 9 views."""
+    sorted codes make fast, then a segment maximum: 51 -> 13 ms for the 330k matches of 9 views."""
     c = code[idx]
     o = np.argsort(c, kind="stable")
     cs, qs = c[o], q[idx][o]
