@@ -194,6 +194,7 @@ def test_lm_matches_gtsam_levenberg_marquardt_on_customfactors(stage, with_prior
     settings = fs.LMSettings(max_iterations=500, rel_cost_tol=1e-13, rel_step_tol=1e-12)
     groups = V.component if stage == 1 else np.arange(V.n_vars)
     theta, _, rep = fs.levenberg_marquardt(graph, stage, V.theta0, graph.poses0, settings, groups)
+    assert (rep.chord_steps > 0) == (not with_prior)       # the data-only graph's per-track chord steps
     vals = gtsam.Values()
     for k in range(V.n_vars):
         vals.insert(k, np.array([V.theta0[k]]))
