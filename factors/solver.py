@@ -577,18 +577,6 @@ def _data_only(graph) -> bool:
     return not graph.free_poses and graph.coupling is None and not graph.has_prior and not graph.vars.log_scale
 
 
-def _rhs(terms, n: int) -> np.ndarray:
-    """-J^T W r (n,) of ``terms`` over the variables (var -1: none)."""
-    g = np.zeros(n)
-    for t in terms:
-        if len(t.weight):
-            sw = np.sqrt(t.weight)
-            gt = np.einsum("nma,nm->na", t.lin.J_theta * sw[:, None, None], t.lin.r * sw[:, None])
-            has = t.var >= 0
-            g -= np.bincount(t.var[has], gt[has], minlength=n)
-    return g
-
-
 def _track_step(graph, terms, avars, n, lam, groups, rep):
     """LM step of the data-only graph (fixed poses, no prior, no field: the data-only pass that the prior's
     noise model is fitted to). Its system is the pixel block alone, whose blocks are independent tracks
@@ -766,7 +754,7 @@ def levenberg_marquardt(graph: RefinementGraph, stage: int, theta: np.ndarray, p
             if chord_v.any():
                 # the gradient of the chord groups' rows only (a track's rows touch only its own variables)
                 ts = time.perf_counter()
-                dx += factor.solve(np.where(chord_v, _rhs(terms, n), 0.0))
+                dx += factor.solve(np.where(chord_v, node_schur.gradient(terms, n, 0)[0], 0.0))
                 rep.seconds_linear_solve += time.perf_counter() - ts
         new_theta = theta + dx
         new_poses = graph.retract_poses(poses, dp)

@@ -168,6 +168,17 @@ def _customfactor_graph(graph, stage: int):
     return nfg
 
 
+def _small_data_only_graph():
+    """The data-only graph of a 3-view plane scene of 20 x 28 px with 8 % outlier matches (80-300 variables),
+    small enough for GTSAM's optimizer over CustomFactors."""
+    from mg_factor.refine import build_graph
+    scene = fx.make_plane_scene(3, H=20, W=28, seed=7)
+    Z = fx.perturb_depth(scene, smooth_rel=0.02, pixel_rel=0.003, seed=8)
+    m = fx.exact_correspondences(scene, stride=4, noise_px=0.3, outlier_share=0.08, seed=9)
+    dz = DepthMaps(tuple(Z), tuple(np.ones_like(z) for z in Z))
+    return build_graph(scene, dz, m, RefineConfig(log_depth_prior=False))[0]
+
+
 @pytest.mark.parametrize("stage,with_prior", [(1, False), (2, False), (2, True)])
 def test_lm_matches_gtsam_levenberg_marquardt_on_customfactors(stage, with_prior):
     """Our bulk LM and GTSAM's LevenbergMarquardtOptimizer over the CustomFactor versions reach the same
@@ -177,12 +188,7 @@ def test_lm_matches_gtsam_levenberg_marquardt_on_customfactors(stage, with_prior
 
     from mg_factor.factors import solver as fs
     from mg_factor.factors.prior import LogDepthPrior, make_log_depth_prior_factor
-    from mg_factor.refine import build_graph
-    scene = fx.make_plane_scene(3, H=20, W=28, seed=7)
-    Z = fx.perturb_depth(scene, smooth_rel=0.02, pixel_rel=0.003, seed=8)
-    m = fx.exact_correspondences(scene, stride=4, noise_px=0.3, outlier_share=0.08, seed=9)
-    dz = DepthMaps(tuple(Z), tuple(np.ones_like(z) for z in Z))
-    graph, _ = build_graph(scene, dz, m, RefineConfig(log_depth_prior=False))
+    graph = _small_data_only_graph()
     V = graph.vars
     assert 80 < V.n_vars < 300
     nfg = _customfactor_graph(graph, stage)
@@ -224,13 +230,8 @@ def test_coupled_lm_with_chord_steps_matches_gtsam_levenberg_marquardt_on_custom
 
     from mg_factor.factors import solver as fs
     from mg_factor.factors.coupling import CorrectionGrid, CoupledLogDepthPrior, make_coupled_prior_factor
-    from mg_factor.refine import build_graph
-    scene = fx.make_plane_scene(3, H=20, W=28, seed=7)
-    Z = fx.perturb_depth(scene, smooth_rel=0.02, pixel_rel=0.003, seed=8)
-    m = fx.exact_correspondences(scene, stride=4, noise_px=0.3, outlier_share=0.08, seed=9)
-    dz = DepthMaps(tuple(Z), tuple(np.ones_like(z) for z in Z))
-    graph, _ = build_graph(scene, dz, m, RefineConfig(log_depth_prior=False))
-    V = graph.vars
+    graph = _small_data_only_graph()
+    V, scene = graph.vars, graph.scene
     grid = CorrectionGrid(len(scene), scene.hw, 8.0, V.n_vars, smooth_sigma=0.005, node_sigma=0.2)
     idx, w = grid.weights(V.view_of_var, V.pix_of_var)
     sig = np.random.default_rng(3).uniform(0.002, 0.02, V.n_vars)
@@ -535,7 +536,7 @@ def test_closed_form_track_step_equals_the_block_system_step_and_holds_unseen_va
         np.testing.assert_allclose(dx, ref, rtol=1e-9, atol=1e-12)
         # the kept factors (chord steps): the step's own right-hand side gives the step again, and another one
         # the same step from both paths
-        np.testing.assert_allclose(fa.solve(fs._rhs(terms, n)), dx, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(fa.solve(node_schur.gradient(terms, n, 0)[0]), dx, rtol=1e-9, atol=1e-12)
         g2 = np.random.default_rng(5).normal(size=n)
         np.testing.assert_allclose(fa.solve(g2), fb.solve(g2), rtol=1e-8, atol=1e-12)
         assert dx[unseen] == 0.0 and rep_a.held_without_information >= 1
